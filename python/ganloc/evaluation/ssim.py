@@ -1,0 +1,193 @@
+"""SSIM between fused feature maps, and the query x database SSIM score matrix.
+
+The work runs in ganloc's Rust core (``ganloc._core``) with the GIL released; this module
+checks arguments so every mistake is reported with the argument's name.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Optional
+
+import numpy as np
+import numpy.typing as npt
+
+from ganloc import _core
+from ganloc.exceptions import ParameterError, ShapeError
+
+__all__ = ["score_matrix", "ssim"]
+
+WindowName = Literal["gaussian", "uniform"]
+
+
+def _as_maps(x: Any, name: str, ndims: tuple[int, ...]) -> npt.NDArray[np.floating[Any]]:
+    """Return ``x`` as a float32/float64 ndarray (no copy when possible) or raise TypeError."""
+    if x is None or isinstance(x, (str, bytes)):
+        raise TypeError(f"{name}: expected a float32 or float64 array, got {type(x).__name__}")
+    arr = np.asarray(x)
+    if arr.dtype not in (np.float32, np.float64):
+        raise TypeError(
+            f"{name}: expected dtype float32 or float64, got {arr.dtype} "
+            f"(convert with .astype(np.float32))"
+        )
+    if arr.ndim not in ndims:
+        want = " or ".join(f"{d}-D" for d in ndims)
+        raise TypeError(f"{name}: expected a {want} array, got shape {arr.shape}")
+    if not arr.dtype.isnative:
+        arr = arr.astype(arr.dtype.newbyteorder("="))
+    return arr
+
+
+def _check_options(win_size: Optional[int], threads: Optional[int]) -> None:
+    if win_size is not None and (not isinstance(win_size, (int, np.integer)) or win_size < 3
+                                 or win_size % 2 == 0):
+        raise ParameterError(f"win_size: must be an odd integer >= 3, got {win_size!r}")
+    if threads is not None and (not isinstance(threads, (int, np.integer)) or threads < 1):
+        raise ParameterError(f"threads: must be an integer >= 1 or None, got {threads!r}")
+
+
+def score_matrix(
+    q: npt.ArrayLike,
+    db: npt.ArrayLike,
+    *,
+    window: WindowName = "gaussian",
+    win_size: Optional[int] = None,
+    sigma: float = 1.5,
+    data_range: float = 1.0,
+    normalize: bool = True,
+    k1: float = 0.01,
+    k2: float = 0.03,
+    out: Optional[npt.NDArray[np.float32]] = None,
+    threads: Optional[int] = None,
+) -> npt.NDArray[np.float32]:
+    """Mean SSIM between every query map and every database map.
+
+    Entry ``[i, j]`` is the mean SSIM of ``q[i]`` and ``db[j]`` over the valid region (every
+    pixel whose window lies inside the map), exactly scikit-image's
+    ``structural_similarity``:
+
+    * ``window="gaussian"`` (the paper's setting): 11 x 11 Gaussian, sigma 1.5, population
+      covariance, i.e. ``structural_similarity(a, b, gaussian_weights=True, sigma=1.5,
+      use_sample_covariance=False, data_range=1.0)``.
+    * ``window="uniform"``: 7 x 7 uniform window with sample covariance, scikit-image's
+      defaults.
+
+    Per-map statistics are computed once per map in float64; the cross term runs in float32
+    on mean-centred maps (agreement with scikit-image better than 1e-5 absolute). Results
+    do not depend on ``threads``.
+
+    Args:
+        q: Query maps, shape (Q, H, W), or one (H, W) map. float32 or float64, any strides.
+        db: Database maps, shape (D, H, W), or one (H, W) map, same H and W as ``q``.
+        window: ``"gaussian"`` or ``"uniform"``.
+        win_size: Odd window side >= 3. ``None``: 2 * int(3.5 * sigma + 0.5) + 1 (11) for
+            the Gaussian window (as scikit-image), 7 for the uniform one. A Gaussian window
+            with an explicit ``win_size`` is truncated to that size and renormalised.
+        sigma: Standard deviation of the Gaussian window.
+        data_range: Dynamic range L used in C1 = (k1 L)^2 and C2 = (k2 L)^2.
+        normalize: Rescale each map to [0, 1] by its own min and max first (fused maps are
+            unbounded channel sums); a constant map becomes all zeros. ``False`` uses the
+            values as given.
+        k1: SSIM constant K1 > 0.
+        k2: SSIM constant K2 > 0.
+        out: Optional writable float32 array of shape (Q, D), e.g. an ``np.memmap``, filled
+            in place and returned. The inputs are packed block by block, so the call needs
+            at most about 128 MiB on top of the inputs and ``out`` whatever Q and D: with
+            memory-mapped ``q``, ``db`` and ``out``, a database larger than RAM is scored
+            with bounded memory.
+        threads: Number of worker threads; ``None`` uses all cores (or
+            ``RAYON_NUM_THREADS``).
+
+    Returns:
+        The (Q, D) float32 score matrix (``out`` itself when given). Values lie in [-1, 1];
+        higher means more similar.
+
+    Raises:
+        TypeError: ``q``, ``db`` not float32/float64, or not 2-D/3-D.
+        ShapeError: Different H, W; maps smaller than the window; ``out`` of the wrong
+            shape.
+        ParameterError: Even or too small ``win_size``; ``sigma``, ``data_range``, ``k1``,
+            ``k2`` not finite and positive; bad ``threads`` or ``window``.
+        NonFiniteError: NaN or Inf in ``q`` or ``db`` (found before anything is written).
+        ValueError: ``out`` not a writable float32 ndarray (all of the above except
+            TypeError are ValueErrors too).
+
+    Example:
+        >>> import numpy as np, ganloc
+        >>> rng = np.random.default_rng(0)
+        >>> db = rng.random((5, 64, 64), dtype=np.float32)
+        >>> S = ganloc.score_matrix(db[:2], db)
+        >>> S.shape, int(S[1].argmax())
+        ((2, 5), 1)
+    """
+    qa = _as_maps(q, "q", (2, 3))
+    da = _as_maps(db, "db", (2, 3))
+    if qa.ndim == 2:
+        qa = qa[None]
+    if da.ndim == 2:
+        da = da[None]
+    _check_options(win_size, threads)
+    if out is not None:
+        if not isinstance(out, np.ndarray):
+            raise ShapeError(f"out: expected a numpy array, got {type(out).__name__}")
+        if out.dtype != np.float32:
+            raise ShapeError(f"out: expected dtype float32, got {out.dtype}")
+        if out.shape != (qa.shape[0], da.shape[0]):
+            raise ShapeError(
+                f"out: must have shape ({qa.shape[0]}, {da.shape[0]}), got {out.shape}"
+            )
+        if not out.flags.writeable:
+            raise ShapeError("out: array is read-only")
+        if not out.dtype.isnative:
+            raise ShapeError("out: array must be in native byte order")
+    res = _core.score_matrix(
+        qa, da, window=window, win_size=win_size, sigma=float(sigma),
+        data_range=float(data_range), normalize=bool(normalize), k1=float(k1), k2=float(k2),
+        out=out, threads=threads,
+    )
+    return out if out is not None else res
+
+
+def ssim(
+    a: npt.ArrayLike,
+    b: npt.ArrayLike,
+    *,
+    window: WindowName = "gaussian",
+    win_size: Optional[int] = None,
+    sigma: float = 1.5,
+    data_range: float = 1.0,
+    normalize: bool = True,
+    k1: float = 0.01,
+    k2: float = 0.03,
+) -> float:
+    """Mean SSIM of one pair of maps, computed in float64.
+
+    The options are those of :func:`score_matrix`; this function does not use the batched
+    float32 kernel, so it also serves as a reference for it (they agree within 1e-6).
+
+    Args:
+        a: A map, shape (H, W), float32 or float64.
+        b: A map of the same shape.
+        window: ``"gaussian"`` or ``"uniform"``.
+        win_size: Odd window side >= 3, or ``None`` for the window's default.
+        sigma: Standard deviation of the Gaussian window.
+        data_range: Dynamic range L used in C1 and C2.
+        normalize: Rescale each map to [0, 1] by its own min and max first.
+        k1: SSIM constant K1 > 0.
+        k2: SSIM constant K2 > 0.
+
+    Returns:
+        The mean SSIM, in [-1, 1].
+
+    Raises:
+        TypeError: Wrong dtype or not 2-D.
+        ShapeError, ParameterError, NonFiniteError: As in :func:`score_matrix`.
+    """
+    aa = _as_maps(a, "a", (2,))
+    ba = _as_maps(b, "b", (2,))
+    if aa.shape != ba.shape:
+        raise ShapeError(f"b: must have the shape of a {aa.shape}, got {ba.shape}")
+    _check_options(win_size, None)
+    return float(_core.ssim(
+        aa, ba, window=window, win_size=win_size, sigma=float(sigma),
+        data_range=float(data_range), normalize=bool(normalize), k1=float(k1), k2=float(k2),
+    ))

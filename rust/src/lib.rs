@@ -1,0 +1,17 @@
+//! ganloc's Rust core: parallel SSIM score matrices over fused feature maps.
+//!
+//! The core is pure Rust: `ndarray` views in, [`error::Result`] out, no Python types. The
+//! optional `python` feature adds the thin pyo3 glue that maturin builds into
+//! `ganloc._core`.
+
+pub mod error;
+pub mod parallel;
+pub mod ssim;
+
+#[cfg(feature = "python")]
+mod python;
+
+pub use error::{GanlocError, Result};
+
+/// The crate version, the single source of the Python package's version too.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,67 @@
+//! pyo3 glue for `ganloc._core`: argument conversion, GIL release, error mapping. No logic.
+//!
+//! One submodule per core module (`python/ssim.rs`, ...), each with a `register` function.
+
+use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
+use pyo3::prelude::*;
+
+use crate::error::GanlocError;
+
+mod ssim;
+
+pyo3::create_exception!(_core, GanlocValueError, PyValueError, "Base class of ganloc's ValueErrors.");
+pyo3::create_exception!(_core, ShapeError, GanlocValueError, "Array shapes that do not fit the operation.");
+pyo3::create_exception!(_core, ParameterError, GanlocValueError, "A parameter outside its allowed range.");
+pyo3::create_exception!(_core, NonFiniteError, GanlocValueError, "NaN or infinite values in an input array.");
+
+/// Maps a core error to its typed Python exception.
+pub(crate) fn to_py(e: GanlocError) -> PyErr {
+    let msg = e.to_string();
+    match e {
+        GanlocError::Shape { .. } => ShapeError::new_err(msg),
+        GanlocError::Parameter { .. } => ParameterError::new_err(msg),
+        GanlocError::NonFinite { .. } => NonFiniteError::new_err(msg),
+        GanlocError::Interrupted => PyKeyboardInterrupt::new_err(msg),
+    }
+}
+
+/// Runs a score-matrix computation with the GIL released, checking for Ctrl-C between blocks.
+pub(crate) fn run_detached<F>(py: Python<'_>, f: F) -> PyResult<()>
+where
+    F: FnOnce(&mut dyn FnMut() -> bool) -> crate::Result<()> + Send,
+{
+    let mut pending: Option<PyErr> = None;
+    let res = py.detach(|| {
+        let mut keep_going = || match Python::attach(|py| py.check_signals()) {
+            Ok(()) => true,
+            Err(e) => {
+                pending = Some(e);
+                false
+            }
+        };
+        f(&mut keep_going)
+    });
+    match (res, pending) {
+        (Err(GanlocError::Interrupted), Some(e)) => Err(e),
+        (r, _) => r.map_err(to_py),
+    }
+}
+
+/// The number of threads `threads=None` uses.
+#[pyfunction]
+fn default_threads() -> usize {
+    crate::parallel::effective_threads(None)
+}
+
+#[pymodule(gil_used = false)]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add("__version__", crate::VERSION.replace("-alpha", "a").replace("-beta", "b"))?;
+    m.add("GanlocValueError", py.get_type::<GanlocValueError>())?;
+    m.add("ShapeError", py.get_type::<ShapeError>())?;
+    m.add("ParameterError", py.get_type::<ParameterError>())?;
+    m.add("NonFiniteError", py.get_type::<NonFiniteError>())?;
+    m.add_function(wrap_pyfunction!(default_threads, m)?)?;
+    ssim::register(m)?;
+    Ok(())
+}

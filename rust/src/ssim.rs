@@ -1,0 +1,988 @@
+//! SSIM between 2-D maps and the query × database SSIM score matrix.
+//!
+//! # Method
+//! For two maps `a`, `b` and a normalised separable window `w` (Gaussian or uniform),
+//! scikit-image's SSIM is the mean over the *valid* region (every output pixel whose window
+//! lies inside the map) of
+//!
+//! ```text
+//! S = (2 μa μb + C1)(2 σab + C2) / ((μa² + μb² + C1)(σa² + σb² + C2))
+//! ```
+//!
+//! with `μ = w * x`, `σx² = n (w * x² − μx²)`, `σab = n (w * ab − μa μb)`, `n` the sample
+//! covariance factor (1 for the Gaussian window, `N/(N−1)` for the uniform one), `C1 = (k1 L)²`,
+//! `C2 = (k2 L)²`.
+//!
+//! Everything that depends on one map only (μ, σ², the min–max normalisation) is computed once
+//! per map in `f64`. Only the cross term `w * ab` depends on the pair; it is computed in `f32`
+//! on maps centred on their own mean (which keeps the cancellation in `σab` small), 16 database
+//! maps at a time with the database index in the SIMD lanes: the product, the horizontal and
+//! the vertical pass are pure lane-wise FMAs without shuffles, and the vertical pass streams
+//! through a ring buffer of `win` rows, so the working set of one (query, 16 maps) unit stays
+//! in L1/L2. The kernel is compiled three times (AVX-512, AVX2 + FMA, portable) and chosen at
+//! run time, so the build stays portable.
+//!
+//! Each entry is computed by one thread in a fixed order, so results do not depend on the
+//! number of threads.
+
+use std::sync::OnceLock;
+
+use ndarray::{ArrayView2, ArrayView3, ArrayViewMut2, Axis};
+use rayon::prelude::*;
+
+use crate::error::{GanlocError, Result};
+use crate::parallel::Threads;
+
+/// Number of database maps scored together, one per SIMD lane.
+pub const LANES: usize = 16;
+type Lane = [f32; LANES];
+
+/// Bytes of packed map data the score matrix keeps per side (queries, database) at a time.
+pub const BLOCK_BUDGET_BYTES: usize = 64 << 20;
+
+/// The SSIM window.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Window {
+    /// Gaussian weights (σ = `sigma`), population covariance: scikit-image's
+    /// `gaussian_weights=True, use_sample_covariance=False`.
+    Gaussian,
+    /// Uniform `win_size × win_size` weights, sample covariance: scikit-image's default.
+    Uniform,
+}
+
+impl std::str::FromStr for Window {
+    type Err = GanlocError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "gaussian" => Ok(Self::Gaussian),
+            "uniform" => Ok(Self::Uniform),
+            other => Err(GanlocError::parameter(
+                "window",
+                format!("must be 'gaussian' or 'uniform', got {other:?}"),
+            )),
+        }
+    }
+}
+
+/// SSIM options; the defaults are the paper's setting (Gaussian σ = 1.5, 11 × 11).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SsimParams {
+    /// Window shape.
+    pub window: Window,
+    /// Odd window side ≥ 3; `None`: 2·⌊3.5σ + 0.5⌋ + 1 (11 for σ = 1.5) for the Gaussian
+    /// window, as scikit-image, and 7 for the uniform one.
+    pub win_size: Option<usize>,
+    /// Standard deviation of the Gaussian window.
+    pub sigma: f64,
+    /// Dynamic range L of the values, used in C1 and C2.
+    pub data_range: f64,
+    /// Rescale every map to [0, 1] by its own min and max first (a constant map becomes 0).
+    pub normalize: bool,
+    /// C1 = (k1 L)².
+    pub k1: f64,
+    /// C2 = (k2 L)².
+    pub k2: f64,
+}
+
+impl Default for SsimParams {
+    fn default() -> Self {
+        Self {
+            window: Window::Gaussian,
+            win_size: None,
+            sigma: 1.5,
+            data_range: 1.0,
+            normalize: true,
+            k1: 0.01,
+            k2: 0.03,
+        }
+    }
+}
+
+/// Validated, resolved SSIM constants.
+#[derive(Clone, Debug)]
+pub struct SsimKernel {
+    w64: Vec<f64>,
+    w32: Vec<f32>,
+    win: usize,
+    cov_norm: f64,
+    c1: f64,
+    c2: f64,
+    normalize: bool,
+}
+
+impl SsimKernel {
+    /// The window side.
+    pub fn win(&self) -> usize {
+        self.win
+    }
+
+    /// The 1-D window weights (they sum to 1; the 2-D window is their outer product).
+    pub fn weights(&self) -> &[f64] {
+        &self.w64
+    }
+}
+
+fn check_positive(arg: &'static str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(GanlocError::parameter(arg, format!("must be a finite number > 0, got {v}")))
+    }
+}
+
+impl SsimParams {
+    /// Validates the options and resolves the window.
+    ///
+    /// # Errors
+    /// [`GanlocError::Parameter`] for an even or too small `win_size`, or a `sigma`,
+    /// `data_range`, `k1` or `k2` that is not finite and positive.
+    pub fn kernel(&self) -> Result<SsimKernel> {
+        check_positive("data_range", self.data_range)?;
+        check_positive("k1", self.k1)?;
+        check_positive("k2", self.k2)?;
+        if self.window == Window::Gaussian {
+            check_positive("sigma", self.sigma)?;
+        }
+        let win = match self.win_size {
+            Some(n) => n,
+            None => match self.window {
+                // scikit-image: r = int(3.5 * sigma + 0.5), win = 2r + 1.
+                Window::Gaussian => {
+                    let r = (3.5 * self.sigma + 0.5).floor();
+                    if r > 1e6 {
+                        return Err(GanlocError::parameter(
+                            "sigma",
+                            format!("gives a window wider than any map ({})", self.sigma),
+                        ));
+                    }
+                    2 * (r as usize) + 1
+                }
+                Window::Uniform => 7,
+            },
+        };
+        if win < 3 || win % 2 == 0 {
+            return Err(GanlocError::parameter(
+                "win_size",
+                format!("must be odd and at least 3, got {win}"),
+            ));
+        }
+        let w64: Vec<f64> = match self.window {
+            Window::Gaussian => {
+                let r = (win / 2) as f64;
+                let raw: Vec<f64> = (0..win)
+                    .map(|i| {
+                        let x = i as f64 - r;
+                        (-0.5 * x * x / (self.sigma * self.sigma)).exp()
+                    })
+                    .collect();
+                let s: f64 = raw.iter().sum();
+                raw.iter().map(|v| v / s).collect()
+            }
+            Window::Uniform => vec![1.0 / win as f64; win],
+        };
+        let np = (win * win) as f64;
+        let cov_norm = match self.window {
+            Window::Gaussian => 1.0,
+            Window::Uniform => np / (np - 1.0),
+        };
+        Ok(SsimKernel {
+            w32: w64.iter().map(|&v| v as f32).collect(),
+            w64,
+            win,
+            cov_norm,
+            c1: (self.k1 * self.data_range).powi(2),
+            c2: (self.k2 * self.data_range).powi(2),
+            normalize: self.normalize,
+        })
+    }
+}
+
+/// Map sizes shared by every map of one computation.
+#[derive(Clone, Copy, Debug)]
+struct Geom {
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geom {
+    fn new(h: usize, w: usize, win: usize) -> Self {
+        Self { h, w, ho: h + 1 - win, wo: w + 1 - win }
+    }
+}
+
+/// What one map contributes, independent of the other map of a pair.
+struct MapStats {
+    /// The (normalised) map minus its mean, row-major `h × w`.
+    centered: Vec<f32>,
+    /// The mean subtracted.
+    mean: f64,
+    /// Local means over the valid region, `ho × wo`.
+    mu: Vec<f64>,
+    /// Local variances `n (w * x² − μ²)` over the valid region.
+    var: Vec<f64>,
+}
+
+/// Valid-region separable filter of a row-major `h × w` map.
+fn filter_valid(x: &[f64], g: Geom, w: &[f64]) -> Vec<f64> {
+    let win = w.len();
+    let mut hz = vec![0.0; g.h * g.wo];
+    for r in 0..g.h {
+        let row = &x[r * g.w..(r + 1) * g.w];
+        for c in 0..g.wo {
+            hz[r * g.wo + c] = (0..win).map(|k| w[k] * row[c + k]).sum();
+        }
+    }
+    let mut out = vec![0.0; g.ho * g.wo];
+    for o in 0..g.ho {
+        for c in 0..g.wo {
+            out[o * g.wo + c] = (0..win).map(|k| w[k] * hz[(o + k) * g.wo + c]).sum();
+        }
+    }
+    out
+}
+
+fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> MapStats {
+    let mut x: Vec<f64> = map.iter().map(|&v| v.into()).collect();
+    if k.normalize {
+        let (lo, hi) = x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        if hi > lo {
+            let s = 1.0 / (hi - lo);
+            x.iter_mut().for_each(|v| *v = (*v - lo) * s);
+        } else {
+            x.iter_mut().for_each(|v| *v = 0.0);
+        }
+    }
+    let mean = x.iter().sum::<f64>() / x.len() as f64;
+    let mu = filter_valid(&x, g, &k.w64);
+    let sq: Vec<f64> = x.iter().map(|v| v * v).collect();
+    let exx = filter_valid(&sq, g, &k.w64);
+    let var = exx.iter().zip(&mu).map(|(e, m)| k.cov_norm * (e - m * m)).collect();
+    MapStats { centered: x.iter().map(|v| (v - mean) as f32).collect(), mean, mu, var }
+}
+
+/// A query map, packed for the kernel: the centred map and per valid pixel
+/// `[2 μa, 2 n (μa − ca), μa², σa²]`.
+struct PackedQuery {
+    a: Vec<f32>,
+    px: Vec<[f32; 4]>,
+}
+
+fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
+    let s = map_stats(map, g, k);
+    let px = s
+        .mu
+        .iter()
+        .zip(&s.var)
+        .map(|(&m, &v)| {
+            [(2.0 * m) as f32, (2.0 * k.cov_norm * (m - s.mean)) as f32, (m * m) as f32, v as f32]
+        })
+        .collect();
+    PackedQuery { a: s.centered, px }
+}
+
+/// Up to [`LANES`] database maps, interleaved lane-wise: centred maps (`h·w` lanes), per valid
+/// pixel `[μb, μb² + C1, σb² + C2]`, and the means subtracted.
+struct PackedGroup {
+    b: Vec<Lane>,
+    st: Vec<[Lane; 3]>,
+    mean: Lane,
+}
+
+fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
+    let mut grp = PackedGroup {
+        b: vec![[0.0; LANES]; g.h * g.w],
+        st: vec![[[0.0; LANES]; 3]; g.ho * g.wo],
+        mean: [0.0; LANES],
+    };
+    // Padding lanes keep an all-zero map (μ = σ = 0): finite, and discarded.
+    for l in 0..LANES {
+        grp.st.iter_mut().for_each(|p| {
+            p[1][l] = k.c1 as f32;
+            p[2][l] = k.c2 as f32;
+        });
+    }
+    for (l, map) in maps.axis_iter(Axis(0)).enumerate() {
+        let s = map_stats(map, g, k);
+        grp.mean[l] = s.mean as f32;
+        for (dst, &v) in grp.b.iter_mut().zip(&s.centered) {
+            dst[l] = v;
+        }
+        for ((dst, &m), &v) in grp.st.iter_mut().zip(&s.mu).zip(&s.var) {
+            dst[0][l] = m as f32;
+            dst[1][l] = (m * m + k.c1) as f32;
+            dst[2][l] = (v + k.c2) as f32;
+        }
+    }
+    grp
+}
+
+/// Per-call constants of the kernel.
+struct KernelConsts<'a> {
+    w: &'a [f32],
+    two_cn: f32,
+    c1: f32,
+    c2: f32,
+    inv_area: f64,
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// Mean SSIM of one query against the maps of one group. `W` is the window side when known
+/// at compile time (0: use `kc.w.len()`), so the common windows get fully unrolled loops.
+#[inline(always)]
+fn unit<const W: usize, const FMA: bool>(
+    q: &PackedQuery,
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    ring: &mut [Lane],
+    prod: &mut [Lane],
+) -> Lane {
+    let win = if W > 0 { W } else { kc.w.len() };
+    let w = &kc.w[..win];
+    let (wd, wo) = (g.w, g.wo);
+    let mut total = [0.0f64; LANES];
+    for r in 0..g.h {
+        // Product of the query row with the group's rows, then the horizontal pass.
+        let arow = &q.a[r * wd..(r + 1) * wd];
+        let brow = &grp.b[r * wd..(r + 1) * wd];
+        for ((p, &a), b) in prod[..wd].iter_mut().zip(arow).zip(brow) {
+            for l in 0..LANES {
+                p[l] = a * b[l];
+            }
+        }
+        let slot = r % win;
+        let dst = &mut ring[slot * wo..(slot + 1) * wo];
+        for (c, d) in dst.iter_mut().enumerate() {
+            let mut acc = [0.0f32; LANES];
+            for (k, &wk) in w.iter().enumerate() {
+                let p = &prod[c + k];
+                for l in 0..LANES {
+                    acc[l] = madd::<FMA>(wk, p[l], acc[l]);
+                }
+            }
+            *d = acc;
+        }
+        if r + 1 < win {
+            continue;
+        }
+        // Vertical pass for output row o, fused with the SSIM formula.
+        let o = r + 1 - win;
+        let mut row_acc = [0.0f32; LANES];
+        let qpx = &q.px[o * wo..(o + 1) * wo];
+        let gst = &grp.st[o * wo..(o + 1) * wo];
+        for c in 0..wo {
+            let mut v = [0.0f32; LANES];
+            for (k, &wk) in w.iter().enumerate() {
+                let h = &ring[((o + k) % win) * wo + c];
+                for l in 0..LANES {
+                    v[l] = madd::<FMA>(wk, h[l], v[l]);
+                }
+            }
+            let [qa2, qb, qa_sq, qvar] = qpx[c];
+            let [mub, yb, zb] = &gst[c];
+            for l in 0..LANES {
+                let a1 = madd::<FMA>(qa2, mub[l], kc.c1);
+                let t = madd::<FMA>(kc.two_cn, v[l], kc.c2);
+                let a2 = madd::<FMA>(-qb, mub[l] - grp.mean[l], t);
+                let b1 = qa_sq + yb[l];
+                let b2 = qvar + zb[l];
+                row_acc[l] += (a1 * a2) / (b1 * b2);
+            }
+        }
+        for l in 0..LANES {
+            total[l] += f64::from(row_acc[l]);
+        }
+    }
+    let mut out = [0.0f32; LANES];
+    for l in 0..LANES {
+        out[l] = (total[l] * kc.inv_area) as f32;
+    }
+    out
+}
+
+#[inline(always)]
+fn run_task<const W: usize, const FMA: bool>(
+    qs: &[PackedQuery],
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    out: &mut Vec<Lane>,
+) {
+    let win = kc.w.len();
+    let mut ring = vec![[0.0f32; LANES]; win * g.wo];
+    let mut prod = vec![[0.0f32; LANES]; g.w];
+    for q in qs {
+        out.push(unit::<W, FMA>(q, grp, g, kc, &mut ring, &mut prod));
+    }
+}
+
+/// The instruction sets the kernel is compiled for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// AVX-512 F/VL/DQ with FMA.
+    Avx512,
+    /// AVX2 with FMA.
+    Avx2,
+    /// Whatever the build target allows (no FMA contraction).
+    Portable,
+}
+
+impl Isa {
+    /// Whether this CPU can run the kernel compiled for `self`.
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The best supported kernel, or the one named by `GANLOC_SIMD` (`avx512`, `avx2`,
+    /// `portable`) when that is supported.
+    pub fn detect() -> Isa {
+        static ISA: OnceLock<Isa> = OnceLock::new();
+        *ISA.get_or_init(|| {
+            let wanted = std::env::var("GANLOC_SIMD").ok().and_then(|v| match v.to_ascii_lowercase().as_str() {
+                "avx512" => Some(Isa::Avx512),
+                "avx2" => Some(Isa::Avx2),
+                "portable" => Some(Isa::Portable),
+                _ => None,
+            });
+            match wanted {
+                Some(i) if i.supported() => i,
+                _ => [Isa::Avx512, Isa::Avx2].into_iter().find(|i| i.supported()).unwrap_or(Isa::Portable),
+            }
+        })
+    }
+
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
+            Isa::Portable => "portable",
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+fn task_avx512<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
+    run_task::<W, true>(qs, grp, g, kc, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn task_avx2<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
+    run_task::<W, true>(qs, grp, g, kc, out);
+}
+
+fn task_portable<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
+    run_task::<W, false>(qs, grp, g, kc, out);
+}
+
+fn dispatch<const W: usize>(isa: Isa, qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>) -> Vec<Lane> {
+    let mut out = Vec::with_capacity(qs.len());
+    match isa {
+        // SAFETY: `Isa::supported` checked these CPU features before `isa` was chosen.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { task_avx512::<W>(qs, grp, g, kc, &mut out) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { task_avx2::<W>(qs, grp, g, kc, &mut out) },
+        _ => task_portable::<W>(qs, grp, g, kc, &mut out),
+    }
+    out
+}
+
+fn run_units(isa: Isa, qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>) -> Vec<Lane> {
+    match kc.w.len() {
+        7 => dispatch::<7>(isa, qs, grp, g, kc),
+        11 => dispatch::<11>(isa, qs, grp, g, kc),
+        _ => dispatch::<0>(isa, qs, grp, g, kc),
+    }
+}
+
+fn first_non_finite<T: Copy + Into<f64> + Sync>(x: ArrayView3<'_, T>, arg: &'static str) -> Result<()> {
+    let bad = x.axis_iter(Axis(0)).into_par_iter().enumerate().find_map_first(|(n, m)| {
+        m.indexed_iter().find(|(_, &v)| !v.into().is_finite()).map(|((r, c), &v)| (n, r, c, v.into()))
+    });
+    match bad {
+        None => Ok(()),
+        Some((n, r, c, v)) => Err(GanlocError::non_finite(
+            arg,
+            format!("contains non-finite values (first: {v} at [{n}, {r}, {c}])"),
+        )),
+    }
+}
+
+/// Validates the shapes of a score-matrix call and returns the resolved kernel and map size.
+fn check_inputs<TQ, TD>(q: &ArrayView3<'_, TQ>, db: &ArrayView3<'_, TD>, params: &SsimParams) -> Result<(SsimKernel, Geom)> {
+    let k = params.kernel()?;
+    let (_, h, w) = q.dim();
+    let (_, hd, wdb) = db.dim();
+    if (h, w) != (hd, wdb) {
+        return Err(GanlocError::shape(
+            "db",
+            format!("maps must have the same (H, W) as q: q has ({h}, {w}), db has ({hd}, {wdb})"),
+        ));
+    }
+    if h < k.win || w < k.win {
+        return Err(GanlocError::shape(
+            "q",
+            format!("maps of ({h}, {w}) are smaller than the {0} x {0} window", k.win),
+        ));
+    }
+    let g = Geom::new(h, w, k.win);
+    Ok((k, g))
+}
+
+/// Maps of `h × w` that fit into [`BLOCK_BUDGET_BYTES`], rounded to whole lane groups.
+fn block_len(g: Geom) -> usize {
+    let per_map = 4 * (g.h * g.w + 4 * g.ho * g.wo);
+    ((BLOCK_BUDGET_BYTES / per_map.max(1)) / LANES).max(1) * LANES
+}
+
+/// Queries handed to one task together.
+const QUERY_CHUNK: usize = 8;
+
+/// Fills `out[i, j]` with the mean SSIM of `q[i]` and `db[j]`.
+///
+/// `q`: (Q, H, W), `db`: (D, H, W), `out`: (Q, D), any strides. The inputs are packed block
+/// by block, so besides the inputs and `out` the call needs at most about
+/// 2 × [`BLOCK_BUDGET_BYTES`] (plus 50 kB per thread), whatever Q and D.
+/// `keep_going` is called on the calling thread between blocks; when it returns `false` the
+/// call stops with [`GanlocError::Interrupted`] (rows already written stay written).
+///
+/// # Errors
+/// [`GanlocError::Shape`] for mismatched or too small maps or a wrong `out` shape,
+/// [`GanlocError::Parameter`] for invalid options or `threads = Some(0)`,
+/// [`GanlocError::NonFinite`] for NaN/Inf inputs (checked before anything is written).
+pub fn score_matrix_into<TQ, TD>(
+    q: ArrayView3<'_, TQ>,
+    db: ArrayView3<'_, TD>,
+    params: &SsimParams,
+    threads: Option<usize>,
+    out: ArrayViewMut2<'_, f32>,
+    keep_going: &mut dyn FnMut() -> bool,
+) -> Result<()>
+where
+    TQ: Copy + Into<f64> + Send + Sync,
+    TD: Copy + Into<f64> + Send + Sync,
+{
+    score_matrix_into_isa(q, db, params, threads, out, keep_going, Isa::detect())
+}
+
+/// [`score_matrix_into`] with an explicit kernel choice (tests and benchmarks).
+///
+/// # Errors
+/// As [`score_matrix_into`], and [`GanlocError::Parameter`] when `isa` is not supported here.
+pub fn score_matrix_into_isa<TQ, TD>(
+    q: ArrayView3<'_, TQ>,
+    db: ArrayView3<'_, TD>,
+    params: &SsimParams,
+    threads: Option<usize>,
+    out: ArrayViewMut2<'_, f32>,
+    keep_going: &mut dyn FnMut() -> bool,
+    isa: Isa,
+) -> Result<()>
+where
+    TQ: Copy + Into<f64> + Send + Sync,
+    TD: Copy + Into<f64> + Send + Sync,
+{
+    if !isa.supported() {
+        return Err(GanlocError::parameter("isa", format!("{} is not supported by this CPU", isa.name())));
+    }
+    let (k, g) = check_inputs(&q, &db, params)?;
+    let (nq, nd) = (q.dim().0, db.dim().0);
+    if out.dim() != (nq, nd) {
+        return Err(GanlocError::shape(
+            "out",
+            format!("must have shape ({nq}, {nd}), got {:?}", out.dim()),
+        ));
+    }
+    let pool = Threads::new(threads)?;
+    pool.install(|| {
+        first_non_finite(q, "q")?;
+        first_non_finite(db, "db")
+    })?;
+    if nq == 0 || nd == 0 {
+        return Ok(());
+    }
+    // The database runs along the SIMD lanes: with few database maps and many queries,
+    // swap the roles (SSIM is symmetric) instead of leaving most lanes empty.
+    if nd < LANES && nq > nd {
+        compute(db, q, &k, g, out.reversed_axes(), keep_going, isa, &pool)
+    } else {
+        compute(q, db, &k, g, out, keep_going, isa, &pool)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn compute<TQ, TD>(
+    q: ArrayView3<'_, TQ>,
+    db: ArrayView3<'_, TD>,
+    k: &SsimKernel,
+    g: Geom,
+    mut out: ArrayViewMut2<'_, f32>,
+    keep_going: &mut dyn FnMut() -> bool,
+    isa: Isa,
+    pool: &Threads,
+) -> Result<()>
+where
+    TQ: Copy + Into<f64> + Send + Sync,
+    TD: Copy + Into<f64> + Send + Sync,
+{
+    let (nq, nd) = (q.dim().0, db.dim().0);
+    let block = block_len(g);
+    let kc = KernelConsts {
+        w: &k.w32,
+        two_cn: (2.0 * k.cov_norm) as f32,
+        c1: k.c1 as f32,
+        c2: k.c2 as f32,
+        inv_area: 1.0 / (g.ho * g.wo) as f64,
+    };
+    let pack_queries = |start: usize| -> Vec<PackedQuery> {
+        let end = (start + block).min(nq);
+        pool.install(|| (start..end).into_par_iter().map(|i| pack_query(q.index_axis(Axis(0), i), g, k)).collect())
+    };
+    // With a single query block, pack it once for every database block.
+    let single = if nq <= block { Some(pack_queries(0)) } else { None };
+    for d0 in (0..nd).step_by(block) {
+        let d1 = (d0 + block).min(nd);
+        let starts: Vec<usize> = (d0..d1).step_by(LANES).collect();
+        let groups: Vec<PackedGroup> = pool.install(|| {
+            starts
+                .into_par_iter()
+                .map(|s| pack_group(db.slice(ndarray::s![s..(s + LANES).min(d1), .., ..]), g, k))
+                .collect()
+        });
+        for q0 in (0..nq).step_by(block) {
+            let owned;
+            let qs: &[PackedQuery] = match &single {
+                Some(v) => v,
+                None => {
+                    owned = pack_queries(q0);
+                    &owned
+                }
+            };
+            let n_chunks = qs.len().div_ceil(QUERY_CHUNK);
+            let results: Vec<Vec<Lane>> = pool.install(|| {
+                (0..groups.len() * n_chunks)
+                    .into_par_iter()
+                    .map(|t| {
+                        let (gi, ci) = (t / n_chunks, t % n_chunks);
+                        let chunk = &qs[ci * QUERY_CHUNK..((ci + 1) * QUERY_CHUNK).min(qs.len())];
+                        run_units(isa, chunk, &groups[gi], g, &kc)
+                    })
+                    .collect()
+            });
+            for (t, lanes) in results.iter().enumerate() {
+                let (gi, ci) = (t / n_chunks, t % n_chunks);
+                let j0 = d0 + gi * LANES;
+                let nl = (d1 - j0).min(LANES);
+                for (qi, lane) in lanes.iter().enumerate() {
+                    let i = q0 + ci * QUERY_CHUNK + qi;
+                    for (l, &v) in lane[..nl].iter().enumerate() {
+                        out[[i, j0 + l]] = v;
+                    }
+                }
+            }
+            if !keep_going() {
+                return Err(GanlocError::Interrupted);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Mean SSIM of every query map against every database map, as a new (Q, D) array.
+///
+/// # Errors
+/// As [`score_matrix_into`].
+pub fn score_matrix<TQ, TD>(
+    q: ArrayView3<'_, TQ>,
+    db: ArrayView3<'_, TD>,
+    params: &SsimParams,
+    threads: Option<usize>,
+) -> Result<ndarray::Array2<f32>>
+where
+    TQ: Copy + Into<f64> + Send + Sync,
+    TD: Copy + Into<f64> + Send + Sync,
+{
+    let mut out = ndarray::Array2::<f32>::zeros((q.dim().0, db.dim().0));
+    score_matrix_into(q, db, params, threads, out.view_mut(), &mut || true)?;
+    Ok(out)
+}
+
+/// Mean SSIM of one pair of maps, computed entirely in `f64` (a reference path: it does not
+/// use the packed kernel).
+///
+/// # Errors
+/// As [`score_matrix_into`].
+pub fn ssim_f64<TA, TB>(a: ArrayView2<'_, TA>, b: ArrayView2<'_, TB>, params: &SsimParams) -> Result<f64>
+where
+    TA: Copy + Into<f64> + Send + Sync,
+    TB: Copy + Into<f64> + Send + Sync,
+{
+    let qa = a.insert_axis(Axis(0));
+    let qb = b.insert_axis(Axis(0));
+    let (k, g) = check_inputs(&qa, &qb, params)?;
+    first_non_finite(qa, "a")?;
+    first_non_finite(qb, "b")?;
+    let sa = map_stats(a, g, &k);
+    let sb = map_stats(b, g, &k);
+    let prod: Vec<f64> = sa
+        .centered
+        .iter()
+        .zip(&sb.centered)
+        .map(|(&x, &y)| f64::from(x) * f64::from(y))
+        .collect();
+    let exy = filter_valid(&prod, g, &k.w64);
+    let mut total = 0.0;
+    for p in 0..g.ho * g.wo {
+        let (ma, mb) = (sa.mu[p], sb.mu[p]);
+        let vxy = k.cov_norm * (exy[p] - (ma - sa.mean) * (mb - sb.mean));
+        total += ((2.0 * ma * mb + k.c1) * (2.0 * vxy + k.c2))
+            / ((ma * ma + mb * mb + k.c1) * (sa.var[p] + sb.var[p] + k.c2));
+    }
+    Ok(total / (g.ho * g.wo) as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array2, Array3};
+
+    /// A small deterministic generator (xorshift), so tests need no extra crates.
+    fn rand_maps(n: usize, h: usize, w: usize, seed: u64) -> Array3<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        Array3::from_shape_fn((n, h, w), |_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        })
+    }
+
+    /// Textbook SSIM straight from the definition: full 2-D window sums, no centring, f64.
+    fn naive(a: &Array2<f64>, b: &Array2<f64>, p: &SsimParams) -> f64 {
+        let k = p.kernel().expect("valid params");
+        let norm = |x: &Array2<f64>| {
+            let lo = x.iter().cloned().fold(f64::INFINITY, f64::min);
+            let hi = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            if p.normalize {
+                if hi > lo { x.mapv(|v| (v - lo) / (hi - lo)) } else { x.mapv(|_| 0.0) }
+            } else {
+                x.clone()
+            }
+        };
+        let (a, b) = (norm(a), norm(b));
+        let (h, w) = a.dim();
+        let win = k.win;
+        let mut total = 0.0;
+        for r in 0..=h - win {
+            for c in 0..=w - win {
+                let (mut ma, mut mb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0);
+                for i in 0..win {
+                    for j in 0..win {
+                        let wt = k.w64[i] * k.w64[j];
+                        let (x, y) = (a[[r + i, c + j]], b[[r + i, c + j]]);
+                        ma += wt * x;
+                        mb += wt * y;
+                        saa += wt * x * x;
+                        sbb += wt * y * y;
+                        sab += wt * x * y;
+                    }
+                }
+                let n = k.cov_norm;
+                let (va, vb, vab) = (n * (saa - ma * ma), n * (sbb - mb * mb), n * (sab - ma * mb));
+                total += ((2.0 * ma * mb + k.c1) * (2.0 * vab + k.c2))
+                    / ((ma * ma + mb * mb + k.c1) * (va + vb + k.c2));
+            }
+        }
+        total / ((h - win + 1) * (w - win + 1)) as f64
+    }
+
+    #[test]
+    fn kernel_defaults_match_scikit_image() {
+        let k = SsimParams::default().kernel().expect("valid");
+        assert_eq!(k.win(), 11);
+        let s: f64 = k.weights().iter().sum();
+        assert!((s - 1.0).abs() < 1e-12);
+        let u = SsimParams { window: Window::Uniform, ..Default::default() }.kernel().expect("valid");
+        assert_eq!(u.win(), 7);
+        assert!((u.cov_norm - 49.0 / 48.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn matrix_matches_naive_definition_for_every_isa_and_window() {
+        let q = rand_maps(5, 23, 19, 1);
+        let db = rand_maps(21, 23, 19, 2);
+        for window in [Window::Gaussian, Window::Uniform] {
+            for normalize in [true, false] {
+                let p = SsimParams { window, normalize, ..Default::default() };
+                for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+                    if !isa.supported() {
+                        continue;
+                    }
+                    let mut out = Array2::<f32>::zeros((5, 21));
+                    score_matrix_into_isa(q.view(), db.view(), &p, Some(2), out.view_mut(), &mut || true, isa)
+                        .expect("valid input");
+                    for i in 0..5 {
+                        for j in 0..21 {
+                            let a = q.index_axis(Axis(0), i).mapv(f64::from);
+                            let b = db.index_axis(Axis(0), j).mapv(f64::from);
+                            let want = naive(&a, &b, &p);
+                            let got = f64::from(out[[i, j]]);
+                            assert!((got - want).abs() < 2e-6, "{window:?} {isa:?} [{i},{j}]: {got} vs {want}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn odd_window_sizes_use_the_generic_kernel() {
+        let q = rand_maps(2, 15, 17, 3);
+        let db = rand_maps(3, 15, 17, 4);
+        let p = SsimParams { window: Window::Uniform, win_size: Some(5), ..Default::default() };
+        let s = score_matrix(q.view(), db.view(), &p, None).expect("valid");
+        for i in 0..2 {
+            for j in 0..3 {
+                let want = naive(&q.index_axis(Axis(0), i).mapv(f64::from), &db.index_axis(Axis(0), j).mapv(f64::from), &p);
+                assert!((f64::from(s[[i, j]]) - want).abs() < 2e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn identical_maps_score_one_and_swap_path_agrees() {
+        let m = rand_maps(3, 20, 20, 5);
+        let p = SsimParams::default();
+        let s = score_matrix(m.view(), m.view(), &p, None).expect("valid");
+        for i in 0..3 {
+            assert!((s[[i, i]] - 1.0).abs() < 1e-6);
+        }
+        // Many queries, few database maps: the roles are swapped internally.
+        let q = rand_maps(40, 20, 20, 6);
+        let a = score_matrix(q.view(), m.view(), &p, None).expect("valid");
+        let b = score_matrix(m.view(), q.view(), &p, None).expect("valid");
+        for i in 0..40 {
+            for j in 0..3 {
+                assert!((a[[i, j]] - b[[j, i]]).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn thread_count_does_not_change_bits() {
+        let q = rand_maps(9, 16, 16, 7);
+        let db = rand_maps(40, 16, 16, 8);
+        let p = SsimParams::default();
+        let one = score_matrix(q.view(), db.view(), &p, Some(1)).expect("valid");
+        let two = score_matrix(q.view(), db.view(), &p, Some(2)).expect("valid");
+        let five = score_matrix(q.view(), db.view(), &p, Some(5)).expect("valid");
+        assert_eq!(one, two);
+        assert_eq!(one, five);
+    }
+
+    #[test]
+    fn f64_reference_path_agrees() {
+        let q = rand_maps(1, 30, 25, 9);
+        let db = rand_maps(1, 30, 25, 10);
+        let p = SsimParams::default();
+        let s = score_matrix(q.view(), db.view(), &p, None).expect("valid");
+        let r = ssim_f64(q.index_axis(Axis(0), 0), db.index_axis(Axis(0), 0), &p).expect("valid");
+        assert!((f64::from(s[[0, 0]]) - r).abs() < 1e-6);
+    }
+
+    #[test]
+    fn constant_maps_normalise_to_zero() {
+        let c = Array3::<f32>::from_elem((1, 12, 12), 3.0);
+        let z = Array3::<f32>::zeros((1, 12, 12));
+        let s = score_matrix(c.view(), z.view(), &SsimParams::default(), None).expect("valid");
+        assert!((s[[0, 0]] - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bad_inputs_are_errors_not_panics() {
+        let a = rand_maps(2, 16, 16, 11);
+        let p = SsimParams::default();
+        let small = rand_maps(2, 8, 8, 12);
+        assert!(matches!(score_matrix(small.view(), small.view(), &p, None), Err(GanlocError::Shape { .. })));
+        let other = rand_maps(2, 16, 17, 13);
+        assert!(matches!(score_matrix(a.view(), other.view(), &p, None), Err(GanlocError::Shape { arg: "db", .. })));
+        let mut nan = a.clone();
+        nan[[1, 3, 4]] = f32::NAN;
+        let e = score_matrix(a.view(), nan.view(), &p, None).expect_err("NaN");
+        assert!(matches!(e, GanlocError::NonFinite { arg: "db", .. }), "{e}");
+        assert!(e.to_string().contains("[1, 3, 4]"));
+        for bad in [
+            SsimParams { win_size: Some(4), ..p.clone() },
+            SsimParams { win_size: Some(1), ..p.clone() },
+            SsimParams { data_range: 0.0, ..p.clone() },
+            SsimParams { data_range: f64::NAN, ..p.clone() },
+            SsimParams { sigma: -1.0, ..p.clone() },
+            SsimParams { k1: 0.0, ..p.clone() },
+        ] {
+            assert!(matches!(score_matrix(a.view(), a.view(), &bad, None), Err(GanlocError::Parameter { .. })));
+        }
+        assert!(matches!(score_matrix(a.view(), a.view(), &p, Some(0)), Err(GanlocError::Parameter { arg: "threads", .. })));
+        let mut out = Array2::<f32>::zeros((3, 2));
+        let e = score_matrix_into(a.view(), a.view(), &p, None, out.view_mut(), &mut || true).expect_err("shape");
+        assert!(matches!(e, GanlocError::Shape { arg: "out", .. }));
+    }
+
+    #[test]
+    fn empty_inputs_give_empty_matrices() {
+        let a = rand_maps(0, 16, 16, 14);
+        let b = rand_maps(3, 16, 16, 15);
+        let s = score_matrix(a.view(), b.view(), &SsimParams::default(), None).expect("valid");
+        assert_eq!(s.dim(), (0, 3));
+        let s = score_matrix(b.view(), a.view(), &SsimParams::default(), None).expect("valid");
+        assert_eq!(s.dim(), (3, 0));
+    }
+
+    #[test]
+    fn interruption_stops_between_blocks() {
+        let a = rand_maps(2, 16, 16, 16);
+        let mut out = Array2::<f32>::zeros((2, 2));
+        let e = score_matrix_into(a.view(), a.view(), &SsimParams::default(), None, out.view_mut(), &mut || false);
+        assert_eq!(e, Err(GanlocError::Interrupted));
+    }
+
+    #[test]
+    fn strided_inputs_and_outputs() {
+        let big = rand_maps(6, 20, 40, 17);
+        let q = big.slice(ndarray::s![..;2, .., ..;2]);
+        let dense = q.to_owned();
+        let p = SsimParams::default();
+        let want = score_matrix(dense.view(), dense.view(), &p, None).expect("valid");
+        let mut store = Array2::<f32>::zeros((3, 6));
+        let view = store.slice_mut(ndarray::s![.., ..;2]);
+        score_matrix_into(q, q, &p, None, view, &mut || true).expect("valid");
+        assert_eq!(store.slice(ndarray::s![.., ..;2]), want);
+    }
+}

@@ -1,0 +1,40 @@
+"""Shared fixtures: the real Nordland frames (skipped cleanly when absent) and RNGs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_HERE = Path(__file__).resolve().parent
+NORDLAND_64X32 = Path(
+    os.environ.get("GANLOC_NORDLAND_64X32", _HERE.parent.parent / "shared" / "data" / "nordland-64x32")
+)
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A seeded NumPy generator."""
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def nordland_root() -> Path:
+    """Root of the 64x32 Nordland frames (``summer/``, ``winter/``); skips when absent."""
+    if not (NORDLAND_64X32 / "summer").is_dir() or not (NORDLAND_64X32 / "winter").is_dir():
+        pytest.skip(f"Nordland frames not found at {NORDLAND_64X32}")
+    return NORDLAND_64X32
+
+
+def load_nordland(root: Path, season: str, names: list[str]) -> np.ndarray:
+    """Load frames ``names`` of ``season`` as a (N, 32, 64) float32 array in [0, 1]."""
+    import cv2
+
+    out = []
+    for name in names:
+        img = cv2.imread(str(root / season / name), cv2.IMREAD_GRAYSCALE)
+        assert img is not None, f"cannot read {root / season / name}"
+        out.append(img.astype(np.float32) / 255.0)
+    return np.stack(out)
