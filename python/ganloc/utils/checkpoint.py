@@ -1,0 +1,82 @@
+"""Atomic checkpoint writing and safe loading.
+
+Checkpoints are plain ``torch.save`` files of nested dicts/lists of tensors, numbers and
+strings, so they load with ``torch.load(..., weights_only=True)``: nothing in them can run
+code. RNG states are stored as uint8 tensors, image pools as stacked tensors.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping, Union
+
+import torch
+
+from ganloc.exceptions import GanlocValueError
+
+__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+class CheckpointError(GanlocValueError):
+    """A checkpoint file that is missing, truncated, corrupted or not a ganloc checkpoint."""
+
+
+def save_checkpoint(path: PathLike, state: Mapping[str, Any]) -> Path:
+    """Write ``state`` to ``path`` atomically.
+
+    The data goes to a temporary file in the same directory, is flushed to disk, and then
+    replaces ``path`` in one rename, so a crash never leaves a half-written checkpoint
+    under the final name.
+
+    Args:
+        path: Destination file; its directory is created if needed.
+        state: A mapping of tensors, numbers, strings and nested lists/dicts of them.
+
+    Returns:
+        The destination path.
+    """
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(dict(state), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dest)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return dest
+
+
+def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cpu") -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint` (or any weights-only file).
+
+    Args:
+        path: The checkpoint file.
+        map_location: Where to put the tensors.
+
+    Returns:
+        The stored dict.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        CheckpointError: The file is truncated, corrupted, not a dict, or holds objects
+            other than tensors and plain containers.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    try:
+        obj = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
+        raise CheckpointError(f"{p}: cannot be loaded as a checkpoint "
+                              f"(truncated, corrupted or unsafe): {e}") from e
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{p}: expected a dict checkpoint, got {type(obj).__name__}")
+    return obj
