@@ -225,20 +225,24 @@ struct MapStats {
     var: Vec<f64>,
 }
 
-/// Valid-region separable filter of a row-major `h × w` map.
+/// Valid-region separable filter of a row-major `h × w` map. For each output the taps are
+/// summed in order `k = 0..win` (the loops are arranged so the compiler vectorises across
+/// columns without changing that order).
 fn filter_valid(x: &[f64], g: Geom, w: &[f64]) -> Vec<f64> {
-    let win = w.len();
     let mut hz = vec![0.0; g.h * g.wo];
-    for r in 0..g.h {
-        let row = &x[r * g.w..(r + 1) * g.w];
-        for c in 0..g.wo {
-            hz[r * g.wo + c] = (0..win).map(|k| w[k] * row[c + k]).sum();
+    for (row, out) in x.chunks_exact(g.w).zip(hz.chunks_exact_mut(g.wo)) {
+        for (k, &wk) in w.iter().enumerate() {
+            for (o, &v) in out.iter_mut().zip(&row[k..k + g.wo]) {
+                *o += wk * v;
+            }
         }
     }
     let mut out = vec![0.0; g.ho * g.wo];
-    for o in 0..g.ho {
-        for c in 0..g.wo {
-            out[o * g.wo + c] = (0..win).map(|k| w[k] * hz[(o + k) * g.wo + c]).sum();
+    for (o, dst) in out.chunks_exact_mut(g.wo).enumerate() {
+        for (k, &wk) in w.iter().enumerate() {
+            for (d, &v) in dst.iter_mut().zip(&hz[(o + k) * g.wo..(o + k + 1) * g.wo]) {
+                *d += wk * v;
+            }
         }
     }
     out
@@ -328,19 +332,203 @@ struct KernelConsts<'a> {
     inv_area: f64,
 }
 
-#[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA {
-        a.mul_add(b, c)
-    } else {
-        a * b + c
+/// 16 f32 lanes as the kernel computes with them. Implemented for AVX-512 (one register),
+/// AVX2 (two registers) and portable arrays; every method is `#[inline(always)]` so that,
+/// inlined into a `#[target_feature]` function, it becomes one or two instructions.
+///
+/// The x86 implementations call CPU-specific intrinsics: they are only used inside
+/// `task_avx512` / `task_avx2`, which run only after [`Isa::supported`] said yes.
+trait Simd: Copy {
+    fn splat(x: f32) -> Self;
+    fn load(x: &Lane) -> Self;
+    fn store(self, out: &mut Lane);
+    /// `self * b + c`.
+    fn fma(self, b: Self, c: Self) -> Self;
+    fn mul(self, b: Self) -> Self;
+    fn add(self, b: Self) -> Self;
+    fn sub(self, b: Self) -> Self;
+    /// `self / b` (the SIMD flavours refine a reciprocal estimate with Newton steps: a
+    /// relative error of about 1e-7, like a division, at a fraction of its cost).
+    fn div(self, b: Self) -> Self;
+}
+
+#[derive(Clone, Copy)]
+struct Portable(Lane);
+
+impl Simd for Portable {
+    #[inline(always)]
+    fn splat(x: f32) -> Self {
+        Self([x; LANES])
     }
+    #[inline(always)]
+    fn load(x: &Lane) -> Self {
+        Self(*x)
+    }
+    #[inline(always)]
+    fn store(self, out: &mut Lane) {
+        *out = self.0;
+    }
+    #[inline(always)]
+    fn fma(self, b: Self, c: Self) -> Self {
+        Self(std::array::from_fn(|l| self.0[l] * b.0[l] + c.0[l]))
+    }
+    #[inline(always)]
+    fn mul(self, b: Self) -> Self {
+        Self(std::array::from_fn(|l| self.0[l] * b.0[l]))
+    }
+    #[inline(always)]
+    fn add(self, b: Self) -> Self {
+        Self(std::array::from_fn(|l| self.0[l] + b.0[l]))
+    }
+    #[inline(always)]
+    fn sub(self, b: Self) -> Self {
+        Self(std::array::from_fn(|l| self.0[l] - b.0[l]))
+    }
+    #[inline(always)]
+    fn div(self, b: Self) -> Self {
+        Self(std::array::from_fn(|l| self.0[l] / b.0[l]))
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    //! SAFETY (whole module): these types are only created inside functions compiled with
+    //! the matching `#[target_feature]` and called only after run-time feature detection;
+    //! `Lane` is 16 f32, so every load/store below stays inside its array.
+    use super::{Lane, Simd};
+    use std::arch::x86_64::*;
+
+    #[derive(Clone, Copy)]
+    pub(super) struct Avx512(__m512);
+
+    impl Simd for Avx512 {
+        #[inline(always)]
+        fn splat(x: f32) -> Self {
+            Self(unsafe { _mm512_set1_ps(x) })
+        }
+        #[inline(always)]
+        fn load(x: &Lane) -> Self {
+            Self(unsafe { _mm512_loadu_ps(x.as_ptr()) })
+        }
+        #[inline(always)]
+        fn store(self, out: &mut Lane) {
+            unsafe { _mm512_storeu_ps(out.as_mut_ptr(), self.0) }
+        }
+        #[inline(always)]
+        fn fma(self, b: Self, c: Self) -> Self {
+            Self(unsafe { _mm512_fmadd_ps(self.0, b.0, c.0) })
+        }
+        #[inline(always)]
+        fn mul(self, b: Self) -> Self {
+            Self(unsafe { _mm512_mul_ps(self.0, b.0) })
+        }
+        #[inline(always)]
+        fn add(self, b: Self) -> Self {
+            Self(unsafe { _mm512_add_ps(self.0, b.0) })
+        }
+        #[inline(always)]
+        fn sub(self, b: Self) -> Self {
+            Self(unsafe { _mm512_sub_ps(self.0, b.0) })
+        }
+        #[inline(always)]
+        fn div(self, b: Self) -> Self {
+            unsafe {
+                // rcp14 (2^-14) + one Newton step.
+                let r = _mm512_rcp14_ps(b.0);
+                let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(b.0, r, _mm512_set1_ps(2.0)));
+                Self(_mm512_mul_ps(self.0, r))
+            }
+        }
+    }
+
+    #[derive(Clone, Copy)]
+    pub(super) struct Avx2([__m256; 2]);
+
+    impl Simd for Avx2 {
+        #[inline(always)]
+        fn splat(x: f32) -> Self {
+            unsafe { Self([_mm256_set1_ps(x); 2]) }
+        }
+        #[inline(always)]
+        fn load(x: &Lane) -> Self {
+            unsafe { Self([_mm256_loadu_ps(x.as_ptr()), _mm256_loadu_ps(x.as_ptr().add(8))]) }
+        }
+        #[inline(always)]
+        fn store(self, out: &mut Lane) {
+            unsafe {
+                _mm256_storeu_ps(out.as_mut_ptr(), self.0[0]);
+                _mm256_storeu_ps(out.as_mut_ptr().add(8), self.0[1]);
+            }
+        }
+        #[inline(always)]
+        fn fma(self, b: Self, c: Self) -> Self {
+            unsafe { Self([_mm256_fmadd_ps(self.0[0], b.0[0], c.0[0]), _mm256_fmadd_ps(self.0[1], b.0[1], c.0[1])]) }
+        }
+        #[inline(always)]
+        fn mul(self, b: Self) -> Self {
+            unsafe { Self([_mm256_mul_ps(self.0[0], b.0[0]), _mm256_mul_ps(self.0[1], b.0[1])]) }
+        }
+        #[inline(always)]
+        fn add(self, b: Self) -> Self {
+            unsafe { Self([_mm256_add_ps(self.0[0], b.0[0]), _mm256_add_ps(self.0[1], b.0[1])]) }
+        }
+        #[inline(always)]
+        fn sub(self, b: Self) -> Self {
+            unsafe { Self([_mm256_sub_ps(self.0[0], b.0[0]), _mm256_sub_ps(self.0[1], b.0[1])]) }
+        }
+        #[inline(always)]
+        fn div(self, b: Self) -> Self {
+            unsafe {
+                // rcp (2^-12) + two Newton steps.
+                let two = _mm256_set1_ps(2.0);
+                let f = |n: __m256, d: __m256| {
+                    let r = _mm256_rcp_ps(d);
+                    let r = _mm256_mul_ps(r, _mm256_fnmadd_ps(d, r, two));
+                    let r = _mm256_mul_ps(r, _mm256_fnmadd_ps(d, r, two));
+                    _mm256_mul_ps(n, r)
+                };
+                Self([f(self.0[0], b.0[0]), f(self.0[1], b.0[1])])
+            }
+        }
+    }
+}
+
+/// Output columns computed together: independent FMA chains hide the FMA latency.
+const CB: usize = 8;
+
+/// `Σ_k w[k] src[k·stride + c + j]` for the `N` outputs `j` starting at column `c`.
+#[inline(always)]
+fn taps<const N: usize, V: Simd>(w: &[f32], src: &[Lane], stride: usize, c: usize) -> [V; N] {
+    let mut acc = [V::splat(0.0); N];
+    for (k, &wk) in w.iter().enumerate() {
+        let wv = V::splat(wk);
+        let s = &src[k * stride + c..k * stride + c + N];
+        for j in 0..N {
+            acc[j] = wv.fma(V::load(&s[j]), acc[j]);
+        }
+    }
+    acc
+}
+
+/// The SSIM formula for one valid pixel of 16 pairs, given the cross term `v = w * (a'b')`.
+#[inline(always)]
+fn ssim_pixel<V: Simd>(v: V, qpx: &[f32; 4], gst: &[Lane; 3], mean_b: V, kc: &KernelConsts<'_>) -> V {
+    let [qa2, qb, qa_sq, qvar] = *qpx;
+    let mub = V::load(&gst[0]);
+    let a1 = V::splat(qa2).fma(mub, V::splat(kc.c1));
+    let t = V::splat(kc.two_cn).fma(v, V::splat(kc.c2));
+    let a2 = V::splat(-qb).fma(mub.sub(mean_b), t);
+    let den = V::splat(qa_sq).add(V::load(&gst[1])).mul(V::splat(qvar).add(V::load(&gst[2])));
+    a1.mul(a2).div(den)
 }
 
 /// Mean SSIM of one query against the maps of one group. `W` is the window side when known
 /// at compile time (0: use `kc.w.len()`), so the common windows get fully unrolled loops.
+///
+/// `ring` holds `2 win` rows of the horizontal pass: row `r` is stored at slots `r % win`
+/// and `r % win + win`, so the `win` rows output row `o` needs are contiguous.
 #[inline(always)]
-fn unit<const W: usize, const FMA: bool>(
+fn unit<const W: usize, V: Simd>(
     q: &PackedQuery,
     grp: &PackedGroup,
     g: Geom,
@@ -351,57 +539,60 @@ fn unit<const W: usize, const FMA: bool>(
     let win = if W > 0 { W } else { kc.w.len() };
     let w = &kc.w[..win];
     let (wd, wo) = (g.w, g.wo);
+    let mean_b = V::load(&grp.mean);
     let mut total = [0.0f64; LANES];
     for r in 0..g.h {
         // Product of the query row with the group's rows, then the horizontal pass.
         let arow = &q.a[r * wd..(r + 1) * wd];
         let brow = &grp.b[r * wd..(r + 1) * wd];
         for ((p, &a), b) in prod[..wd].iter_mut().zip(arow).zip(brow) {
-            for l in 0..LANES {
-                p[l] = a * b[l];
-            }
+            V::splat(a).mul(V::load(b)).store(p);
         }
+        let (lo, hi) = ring.split_at_mut(win * wo);
         let slot = r % win;
-        let dst = &mut ring[slot * wo..(slot + 1) * wo];
-        for (c, d) in dst.iter_mut().enumerate() {
-            let mut acc = [0.0f32; LANES];
-            for (k, &wk) in w.iter().enumerate() {
-                let p = &prod[c + k];
-                for l in 0..LANES {
-                    acc[l] = madd::<FMA>(wk, p[l], acc[l]);
-                }
+        let (lo, hi) = (&mut lo[slot * wo..(slot + 1) * wo], &mut hi[slot * wo..(slot + 1) * wo]);
+        let mut c = 0;
+        while c + CB <= wo {
+            let acc = taps::<CB, V>(w, prod, 1, c);
+            for (j, a) in acc.iter().enumerate() {
+                a.store(&mut lo[c + j]);
+                a.store(&mut hi[c + j]);
             }
-            *d = acc;
+            c += CB;
+        }
+        while c < wo {
+            let [a] = taps::<1, V>(w, prod, 1, c);
+            a.store(&mut lo[c]);
+            a.store(&mut hi[c]);
+            c += 1;
         }
         if r + 1 < win {
             continue;
         }
         // Vertical pass for output row o, fused with the SSIM formula.
         let o = r + 1 - win;
-        let mut row_acc = [0.0f32; LANES];
+        let rows = &ring[(o % win) * wo..(o % win + win) * wo];
         let qpx = &q.px[o * wo..(o + 1) * wo];
         let gst = &grp.st[o * wo..(o + 1) * wo];
-        for c in 0..wo {
-            let mut v = [0.0f32; LANES];
-            for (k, &wk) in w.iter().enumerate() {
-                let h = &ring[((o + k) % win) * wo + c];
-                for l in 0..LANES {
-                    v[l] = madd::<FMA>(wk, h[l], v[l]);
-                }
+        let mut row_acc = [V::splat(0.0); 2];
+        let mut c = 0;
+        while c + CB <= wo {
+            let v = taps::<CB, V>(w, rows, wo, c);
+            for (j, vj) in v.into_iter().enumerate() {
+                let s = ssim_pixel(vj, &qpx[c + j], &gst[c + j], mean_b, kc);
+                row_acc[j % 2] = row_acc[j % 2].add(s);
             }
-            let [qa2, qb, qa_sq, qvar] = qpx[c];
-            let [mub, yb, zb] = &gst[c];
-            for l in 0..LANES {
-                let a1 = madd::<FMA>(qa2, mub[l], kc.c1);
-                let t = madd::<FMA>(kc.two_cn, v[l], kc.c2);
-                let a2 = madd::<FMA>(-qb, mub[l] - grp.mean[l], t);
-                let b1 = qa_sq + yb[l];
-                let b2 = qvar + zb[l];
-                row_acc[l] += (a1 * a2) / (b1 * b2);
-            }
+            c += CB;
         }
+        while c < wo {
+            let [v] = taps::<1, V>(w, rows, wo, c);
+            row_acc[0] = row_acc[0].add(ssim_pixel(v, &qpx[c], &gst[c], mean_b, kc));
+            c += 1;
+        }
+        let mut lanes = [0.0f32; LANES];
+        row_acc[0].add(row_acc[1]).store(&mut lanes);
         for l in 0..LANES {
-            total[l] += f64::from(row_acc[l]);
+            total[l] += f64::from(lanes[l]);
         }
     }
     let mut out = [0.0f32; LANES];
@@ -412,7 +603,7 @@ fn unit<const W: usize, const FMA: bool>(
 }
 
 #[inline(always)]
-fn run_task<const W: usize, const FMA: bool>(
+fn run_task<const W: usize, V: Simd>(
     qs: &[PackedQuery],
     grp: &PackedGroup,
     g: Geom,
@@ -420,10 +611,10 @@ fn run_task<const W: usize, const FMA: bool>(
     out: &mut Vec<Lane>,
 ) {
     let win = kc.w.len();
-    let mut ring = vec![[0.0f32; LANES]; win * g.wo];
+    let mut ring = vec![[0.0f32; LANES]; 2 * win * g.wo];
     let mut prod = vec![[0.0f32; LANES]; g.w];
     for q in qs {
-        out.push(unit::<W, FMA>(q, grp, g, kc, &mut ring, &mut prod));
+        out.push(unit::<W, V>(q, grp, g, kc, &mut ring, &mut prod));
     }
 }
 
@@ -488,17 +679,17 @@ impl Isa {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
 fn task_avx512<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
-    run_task::<W, true>(qs, grp, g, kc, out);
+    run_task::<W, x86::Avx512>(qs, grp, g, kc, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn task_avx2<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
-    run_task::<W, true>(qs, grp, g, kc, out);
+    run_task::<W, x86::Avx2>(qs, grp, g, kc, out);
 }
 
 fn task_portable<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
-    run_task::<W, false>(qs, grp, g, kc, out);
+    run_task::<W, Portable>(qs, grp, g, kc, out);
 }
 
 fn dispatch<const W: usize>(isa: Isa, qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>) -> Vec<Lane> {

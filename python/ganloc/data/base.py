@@ -1,0 +1,671 @@
+"""The :class:`Route` abstraction: the same route traversed under several conditions.
+
+A :class:`Route` holds, per condition (season, weather, run, ...), an ordered list of image
+files, plus what ground truth needs:
+
+* ``places``: an integer place id per image. For time-synchronised datasets (Nordland,
+  Virtual KITTI, the synthetic route, plain folders with equal counts) the place id is the
+  frame index, so image ``i`` of every condition is the same place. Ground truth in
+  ``gt_mode="place"``: query ``i`` matches database ``j`` when
+  ``|place_db[j] - place_q[i]| <= tolerance`` (tolerance in frames).
+* ``positions``: ``(N, 3)`` metres per image (from the poses when there are poses). Ground
+  truth in ``gt_mode="position"``: match when the Euclidean distance is ``<= tolerance`` metres.
+* explicit per-query positive lists (VPR-Bench's ``*_gt.npy``): ``gt_mode="explicit"``.
+* optional 6-DoF poses ``(N, 7)`` float64, camera-to-world ``[x, y, z, qw, qx, qy, qz]``
+  with unit quaternions (``w >= 0``), camera axes x right, y down, z forward.
+
+Ground truth is returned as per-query arrays of positive database indices (the sparse form
+the metrics core accepts, e.g. ``ganloc.evaluation.metrics.gt_from_lists(lists, n_db)``)
+or as a dense ``(Q, D)`` boolean matrix.
+
+Images always come out as RGB ``uint8``: ``load_image`` gives ``(H, W, 3)``, ``load_images``
+``(N, H, W, 3)`` or ``(N, H, W)`` with ``gray=True``. ``size`` is an int (square) or
+``(height, width)``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Union
+
+import cv2
+import numpy as np
+
+from ganloc._logging import logger
+from ganloc.data.poses import canonical_quat
+from ganloc.exceptions import GanlocValueError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ganloc.data.torch_dataset import TorchRouteDataset
+
+__all__ = [
+    "DatasetError",
+    "DatasetNotFoundError",
+    "GT_MODES",
+    "Route",
+    "Size",
+    "atomic_directory",
+    "read_rgb",
+    "resize_image",
+]
+
+PathLike = Union[str, "os.PathLike[str]"]
+Size = Union[int, tuple[int, int], None]
+GT_MODES = ("place", "position", "explicit")
+
+
+class DatasetError(GanlocValueError):
+    """A dataset on disk is malformed: unreadable image, bad pose file, mismatched counts.
+
+    The message names the file (and the line for text files).
+    """
+
+
+class DatasetNotFoundError(DatasetError, FileNotFoundError):
+    """A dataset folder or file that must exist is missing (also a FileNotFoundError)."""
+
+
+def read_rgb(path: PathLike) -> np.ndarray:
+    """Read an image file as RGB uint8.
+
+    Grayscale files are replicated to three channels; 16-bit files are scaled to 8 bits.
+
+    Args:
+        path: Image file.
+
+    Returns:
+        ``(H, W, 3)`` uint8 RGB array.
+
+    Raises:
+        DatasetNotFoundError: If the file does not exist.
+        DatasetError: If the file cannot be decoded (unreadable, truncated, not an image).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetNotFoundError(f"image file not found: {p}")
+    data = np.fromfile(str(p), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise DatasetError(f"cannot decode image (unreadable or truncated): {p}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _size_hw(size: Size, name: str = "size") -> tuple[int, int] | None:
+    if size is None:
+        return None
+    if isinstance(size, (bool, np.bool_)):
+        raise TypeError(f"{name}: expected int or (height, width), got bool")
+    if isinstance(size, (int, np.integer)):
+        hw = (int(size), int(size))
+    elif isinstance(size, (tuple, list)) and len(size) == 2 and all(
+            isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in size):
+        hw = (int(size[0]), int(size[1]))
+    else:
+        raise TypeError(f"{name}: expected int or (height, width) of ints, got {size!r}")
+    if hw[0] < 1 or hw[1] < 1:
+        raise GanlocValueError(f"{name}: must be positive, got {size!r}")
+    return hw
+
+
+def resize_image(img: np.ndarray, size: Size) -> np.ndarray:
+    """Resize an image to ``size`` (int = square, or ``(height, width)``).
+
+    Area interpolation when shrinking, bilinear when enlarging.
+
+    Args:
+        img: ``(H, W)`` or ``(H, W, C)`` array.
+        size: Target size, or None to return ``img`` unchanged.
+
+    Returns:
+        The resized array (same dtype).
+    """
+    hw = _size_hw(size)
+    if hw is None or img.shape[:2] == hw:
+        return img
+    shrink = hw[0] * hw[1] < img.shape[0] * img.shape[1]
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return cv2.resize(img, (hw[1], hw[0]), interpolation=interp)
+
+
+@contextlib.contextmanager
+def atomic_directory(out_dir: PathLike, *, overwrite: bool = False) -> Iterator[Path]:
+    """Build a directory in a temporary sibling and move it into place only on success.
+
+    Nothing is left at ``out_dir`` if the body raises; the temporary directory is removed.
+
+    Args:
+        out_dir: Final directory; must not exist unless ``overwrite``.
+        overwrite: Replace an existing ``out_dir`` (only after the new one is complete).
+
+    Yields:
+        The temporary directory to write into.
+
+    Raises:
+        FileExistsError: If ``out_dir`` exists and ``overwrite`` is False.
+    """
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"output directory already exists: {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _as_index_array(idx: Any, n: int, name: str) -> np.ndarray:
+    if idx is None:
+        return np.arange(n, dtype=np.int64)
+    if isinstance(idx, range):
+        idx = np.arange(idx.start, idx.stop, idx.step, dtype=np.int64)
+    a = np.asarray(idx)
+    if a.dtype == bool:
+        if a.shape != (n,):
+            raise GanlocValueError(f"{name}: boolean mask of shape {a.shape}, expected ({n},)")
+        return np.flatnonzero(a).astype(np.int64)
+    if a.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if not np.issubdtype(a.dtype, np.integer):
+        raise TypeError(f"{name}: expected integer indices, got dtype {a.dtype}")
+    a = a.astype(np.int64).ravel()
+    if a.min() < -n or a.max() >= n:
+        raise GanlocValueError(f"{name}: index out of range for {n} images")
+    return np.where(a < 0, a + n, a)
+
+
+class Route:
+    """One route under several conditions, with per-image place ids, positions and poses.
+
+    Args:
+        name: Dataset name used in logs and reports (e.g. ``"nordland"``).
+        images: Condition name -> ordered image paths. The mapping order is the condition order.
+        places: Condition name -> ``(N,)`` int place ids. Default: the frame index when every
+            condition has the same number of images (time-synchronised routes), else none.
+        positions: Condition name -> ``(N, 3)`` positions in metres (taken from ``poses``
+            when those are given).
+        poses: Condition name -> ``(N, 7)`` camera-to-world ``[x, y, z, qw, qx, qy, qz]``.
+            Quaternions are normalised and put on ``w >= 0``.
+        timestamps: Condition name -> ``(N,)`` int64 timestamps (e.g. RobotCar microseconds).
+        gt_mode: ``"place"`` (|place difference| <= tolerance frames), ``"position"``
+            (distance <= tolerance metres) or ``"explicit"`` (lists in ``explicit_gt``).
+            Default: ``"explicit"`` if given, else ``"place"`` if place ids exist, else
+            ``"position"``.
+        tolerance: Default ground-truth tolerance (frames or metres, see ``gt_mode``).
+        roles: Suggested evaluation roles, e.g. ``{"database": "summer", "query": "winter"}``.
+        reader: Function path -> ``(H, W, 3)`` uint8 RGB (default :func:`read_rgb`; RobotCar
+            passes a demosaicing reader).
+        meta: Free-form provenance (source, filtering applied, generator parameters).
+        explicit_gt: ``(query_condition, db_condition)`` -> per-query positive db index arrays.
+
+    Raises:
+        DatasetError: If lengths disagree, poses are malformed or a condition is empty.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        images: Mapping[str, Sequence[PathLike]],
+        *,
+        places: Mapping[str, np.ndarray] | None = None,
+        positions: Mapping[str, np.ndarray] | None = None,
+        poses: Mapping[str, np.ndarray] | None = None,
+        timestamps: Mapping[str, np.ndarray] | None = None,
+        gt_mode: str | None = None,
+        tolerance: float = 0.0,
+        roles: Mapping[str, str] | None = None,
+        reader: Callable[[Path], np.ndarray] | None = None,
+        meta: Mapping[str, Any] | None = None,
+        explicit_gt: Mapping[tuple[str, str], Sequence[np.ndarray]] | None = None,
+    ) -> None:
+        if not isinstance(name, str):
+            raise TypeError(f"name: expected str, got {type(name).__name__}")
+        if not isinstance(images, Mapping) or len(images) == 0:
+            raise DatasetError(f"route {name!r}: at least one condition with images is needed")
+        self.name = name
+        self.conditions: tuple[str, ...] = tuple(str(c) for c in images)
+        self.images: dict[str, list[Path]] = {}
+        for c in self.conditions:
+            paths = [Path(p) for p in images[c]]
+            if not paths:
+                raise DatasetError(f"route {name!r}: condition {c!r} has no images")
+            self.images[c] = paths
+        n = {c: len(v) for c, v in self.images.items()}
+        self._reader = reader or read_rgb
+        self.roles: dict[str, str] = dict(roles or {})
+        for role, cond in self.roles.items():
+            if cond not in self.images:
+                raise DatasetError(f"route {name!r}: role {role!r} names unknown condition {cond!r}")
+        self.meta: dict[str, Any] = dict(meta or {})
+
+        def per_cond(arg: Mapping[str, np.ndarray] | None, what: str,
+                     tail: tuple[int, ...], dtype: Any) -> dict[str, np.ndarray] | None:
+            if arg is None:
+                return None
+            out = {}
+            for c, a in arg.items():
+                if c not in self.images:
+                    raise DatasetError(f"route {name!r}: {what} for unknown condition {c!r}")
+                arr = np.asarray(a, dtype=dtype)
+                if arr.shape != (n[c],) + tail:
+                    raise DatasetError(f"route {name!r}: {what}[{c!r}] has shape {arr.shape}, "
+                                       f"expected {(n[c],) + tail}")
+                out[c] = arr
+            missing = [c for c in self.conditions if c not in out]
+            if missing:
+                raise DatasetError(f"route {name!r}: {what} missing for conditions {missing}")
+            return out
+
+        self._poses = per_cond(poses, "poses", (7,), np.float64)
+        if self._poses is not None:
+            for c, p in self._poses.items():
+                if not np.all(np.isfinite(p)):
+                    raise DatasetError(f"route {name!r}: poses[{c!r}] contain NaN or Inf")
+                if np.any(np.linalg.norm(p[:, 3:], axis=1) < 1e-9):
+                    raise DatasetError(f"route {name!r}: poses[{c!r}] have a zero quaternion")
+                p[:, 3:] = canonical_quat(p[:, 3:])
+        if self._poses is not None:
+            self._positions: dict[str, np.ndarray] | None = {
+                c: p[:, :3].copy() for c, p in self._poses.items()}
+        else:
+            self._positions = per_cond(positions, "positions", (3,), np.float64)
+        if self._positions is not None:
+            for c, p in self._positions.items():
+                if not np.all(np.isfinite(p)):
+                    raise DatasetError(f"route {name!r}: positions[{c!r}] contain NaN or Inf")
+        if places is None and len(set(n.values())) == 1 and explicit_gt is None:
+            places = {c: np.arange(n[c]) for c in self.conditions}
+        self._places = per_cond(places, "places", (), np.int64)
+        self._timestamps = per_cond(timestamps, "timestamps", (), np.int64)
+        self._explicit: dict[tuple[str, str], list[np.ndarray]] = {}
+        for key, lists in (explicit_gt or {}).items():
+            qc, dc = key
+            if qc not in self.images or dc not in self.images:
+                raise DatasetError(f"route {name!r}: explicit ground truth for unknown {key}")
+            if len(lists) != n[qc]:
+                raise DatasetError(f"route {name!r}: explicit ground truth {key} has {len(lists)} "
+                                   f"lists for {n[qc]} query images")
+            conv = []
+            for i, lst in enumerate(lists):
+                a = np.unique(np.asarray(lst, dtype=np.int64).ravel())
+                if a.size and (a.min() < 0 or a.max() >= n[dc]):
+                    raise DatasetError(f"route {name!r}: explicit ground truth {key} query {i} "
+                                       f"has a database index outside [0, {n[dc]})")
+                conv.append(a)
+            self._explicit[(qc, dc)] = conv
+        if gt_mode is None:
+            gt_mode = ("explicit" if self._explicit else
+                       "place" if self._places is not None else "position")
+        if gt_mode not in GT_MODES:
+            raise GanlocValueError(f"gt_mode: expected one of {GT_MODES}, got {gt_mode!r}")
+        if gt_mode == "place" and self._places is None:
+            raise DatasetError(f"route {name!r}: gt_mode='place' but no place ids "
+                               "(conditions have different lengths; pass places=)")
+        if gt_mode == "position" and self._positions is None:
+            raise DatasetError(f"route {name!r}: gt_mode='position' but no positions or poses")
+        self.gt_mode = gt_mode
+        if not np.isfinite(tolerance) or tolerance < 0:
+            raise GanlocValueError(f"tolerance: must be finite and >= 0, got {tolerance}")
+        self.tolerance = float(tolerance)
+
+    # ------------------------------------------------------------------ basic queries
+    @property
+    def tolerance_unit(self) -> str:
+        """``"frames"`` (place mode), ``"m"`` (position mode) or ``"n/a"`` (explicit lists)."""
+        return {"place": "frames", "position": "m", "explicit": "n/a"}[self.gt_mode]
+
+    @property
+    def has_poses(self) -> bool:
+        """Whether 6-DoF poses exist for every condition."""
+        return self._poses is not None
+
+    @property
+    def aligned(self) -> bool:
+        """Whether image ``i`` is the same place in every condition (equal place-id arrays)."""
+        if self._places is None:
+            return False
+        first = self._places[self.conditions[0]]
+        return all(np.array_equal(first, self._places[c]) for c in self.conditions)
+
+    def _check(self, condition: str) -> str:
+        if not isinstance(condition, str):
+            raise TypeError(f"condition: expected str, got {type(condition).__name__}")
+        if condition not in self.images:
+            raise GanlocValueError(f"condition: {condition!r} is not in route {self.name!r} "
+                                   f"(conditions: {list(self.conditions)})")
+        return condition
+
+    def n_images(self, condition: str) -> int:
+        """Number of images of ``condition``."""
+        return len(self.images[self._check(condition)])
+
+    def condition_index(self, condition: str) -> int:
+        """Position of ``condition`` in :attr:`conditions` (the torch dataset's label)."""
+        return self.conditions.index(self._check(condition))
+
+    def places(self, condition: str) -> np.ndarray:
+        """``(N,)`` int64 place ids of ``condition``.
+
+        Raises:
+            DatasetError: If this route has no place ids.
+        """
+        self._check(condition)
+        if self._places is None:
+            raise DatasetError(f"route {self.name!r} has no place ids")
+        return self._places[condition]
+
+    def positions(self, condition: str) -> np.ndarray:
+        """``(N, 3)`` float64 positions (metres) of ``condition``.
+
+        Raises:
+            DatasetError: If this route has neither poses nor positions.
+        """
+        self._check(condition)
+        if self._positions is None:
+            raise DatasetError(f"route {self.name!r} has no positions or poses")
+        return self._positions[condition]
+
+    def poses(self, condition: str) -> np.ndarray:
+        """``(N, 7)`` float64 camera-to-world poses ``[x, y, z, qw, qx, qy, qz]``.
+
+        Raises:
+            DatasetError: If this route has no poses.
+        """
+        self._check(condition)
+        if self._poses is None:
+            raise DatasetError(f"route {self.name!r} has no 6-DoF poses")
+        return self._poses[condition]
+
+    def timestamps(self, condition: str) -> np.ndarray:
+        """``(N,)`` int64 timestamps of ``condition``.
+
+        Raises:
+            DatasetError: If this route has no timestamps.
+        """
+        self._check(condition)
+        if self._timestamps is None:
+            raise DatasetError(f"route {self.name!r} has no timestamps")
+        return self._timestamps[condition]
+
+    # ------------------------------------------------------------------ images
+    def load_image(self, condition: str, i: int) -> np.ndarray:
+        """Image ``i`` of ``condition`` as ``(H, W, 3)`` uint8 RGB.
+
+        Raises:
+            DatasetError: If the file is missing or cannot be decoded (names the file).
+        """
+        paths = self.images[self._check(condition)]
+        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
+            raise TypeError(f"i: expected int, got {type(i).__name__}")
+        if not -len(paths) <= i < len(paths):
+            raise IndexError(f"i: {i} out of range for {len(paths)} images of {condition!r}")
+        img = self._reader(paths[int(i)])
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise DatasetError(f"reader returned {img.dtype} {img.shape} for {paths[int(i)]}, "
+                               "expected (H, W, 3) uint8")
+        return img
+
+    def load_images(self, condition: str, indices: Any = None, size: Size = None,
+                    gray: bool = False, progress: bool = False) -> np.ndarray:
+        """Load several images of one condition into one array.
+
+        Args:
+            condition: Condition name.
+            indices: Image indices (ints, a range or a boolean mask); None = all.
+            size: Resize to this (int = square, or ``(height, width)``); None keeps the size,
+                which must then agree across the images.
+            gray: Return luminance (OpenCV RGB->gray) instead of RGB.
+            progress: Show a tqdm bar.
+
+        Returns:
+            ``(N, H, W, 3)`` uint8 RGB, or ``(N, H, W)`` uint8 when ``gray``.
+
+        Raises:
+            DatasetError: If an image is missing/unreadable or sizes disagree with ``size=None``.
+        """
+        self._check(condition)
+        idx = _as_index_array(indices, self.n_images(condition), "indices")
+        hw = _size_hw(size)
+        it: Any = idx
+        if progress:
+            from tqdm.auto import tqdm
+            it = tqdm(idx, desc=f"{self.name}/{condition}", unit="img", leave=False)
+        out: np.ndarray | None = None
+        for k, i in enumerate(it):
+            img = self.load_image(condition, int(i))
+            if hw is not None:
+                img = resize_image(img, hw)
+            if gray:
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            if out is None:
+                out = np.empty((idx.size,) + img.shape, dtype=np.uint8)
+            elif img.shape != out.shape[1:]:
+                raise DatasetError(f"image {self.images[condition][int(i)]} has shape "
+                                   f"{img.shape}, expected {out.shape[1:]} (pass size=)")
+            out[k] = img
+        if out is None:
+            h, w = hw if hw is not None else (0, 0)
+            return np.zeros((0, h, w) if gray else (0, h, w, 3), dtype=np.uint8)
+        return out
+
+    # ------------------------------------------------------------------ ground truth
+    def ground_truth(self, query_condition: str, db_condition: str,
+                     tolerance: float | None = None, *, query_indices: Any = None,
+                     db_indices: Any = None) -> list[np.ndarray]:
+        """Positive database indices of every query, for the metrics core.
+
+        Args:
+            query_condition: Condition of the queries.
+            db_condition: Condition of the database.
+            tolerance: Frames (``gt_mode="place"``) or metres (``"position"``); default the
+                route's :attr:`tolerance`. Ignored (must be None) in ``"explicit"`` mode.
+            query_indices: Subset of query images (default all); output row k is query
+                ``query_indices[k]``.
+            db_indices: Subset of database images (default all); returned indices are
+                positions within this subset.
+
+        Returns:
+            A list of length Q of sorted int64 arrays of positive database indices, e.g. for
+            ``ganloc.evaluation.metrics.gt_from_lists(lists, n_db)``.
+        """
+        self._check(query_condition)
+        self._check(db_condition)
+        qi = _as_index_array(query_indices, self.n_images(query_condition), "query_indices")
+        di = _as_index_array(db_indices, self.n_images(db_condition), "db_indices")
+        tol = self.tolerance if tolerance is None else float(tolerance)
+        if not np.isfinite(tol) or tol < 0:
+            raise GanlocValueError(f"tolerance: must be finite and >= 0, got {tolerance}")
+        if self.gt_mode == "explicit":
+            if tolerance is not None:
+                raise GanlocValueError("tolerance: this route's ground truth is an explicit "
+                                       "list (gt_mode='explicit'); tolerance does not apply")
+            key = (query_condition, db_condition)
+            if key not in self._explicit:
+                raise DatasetError(f"route {self.name!r}: no ground truth for query "
+                                   f"{query_condition!r} vs database {db_condition!r} "
+                                   f"(available: {list(self._explicit)})")
+            remap = np.full(self.n_images(db_condition), -1, dtype=np.int64)
+            remap[di] = np.arange(di.size)
+            res = []
+            for i in qi:
+                m = remap[self._explicit[key][i]]
+                res.append(np.sort(m[m >= 0]))
+            return res
+        if self.gt_mode == "place":
+            pq = self.places(query_condition)[qi]
+            pd = self.places(db_condition)[di]
+            order = np.argsort(pd, kind="stable")
+            sd = pd[order]
+            lo = np.searchsorted(sd, pq - tol, side="left")
+            hi = np.searchsorted(sd, pq + tol, side="right")
+            return [np.sort(order[a:b]).astype(np.int64) for a, b in zip(lo, hi)]
+        xq = self.positions(query_condition)[qi]
+        xd = self.positions(db_condition)[di]
+        res = []
+        chunk = max(1, 2_000_000 // max(1, xd.shape[0]))
+        for s in range(0, xq.shape[0], chunk):
+            d2 = ((xq[s:s + chunk, None, :] - xd[None, :, :]) ** 2).sum(-1)
+            for row in d2:
+                res.append(np.flatnonzero(row <= tol * tol).astype(np.int64))
+        return res
+
+    def ground_truth_matrix(self, query_condition: str, db_condition: str,
+                            tolerance: float | None = None, *, query_indices: Any = None,
+                            db_indices: Any = None) -> np.ndarray:
+        """Dense ``(Q, D)`` boolean version of :meth:`ground_truth` (same arguments)."""
+        lists = self.ground_truth(query_condition, db_condition, tolerance,
+                                  query_indices=query_indices, db_indices=db_indices)
+        nd = _as_index_array(db_indices, self.n_images(db_condition), "db_indices").size
+        m = np.zeros((len(lists), nd), dtype=bool)
+        for i, lst in enumerate(lists):
+            m[i, lst] = True
+        return m
+
+    # ------------------------------------------------------------------ derived routes
+    def _derive(self, keep: Mapping[str, np.ndarray], conditions: Sequence[str] | None = None,
+                meta_update: Mapping[str, Any] | None = None) -> Route:
+        conds = list(conditions or self.conditions)
+
+        def sub(d: dict[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:
+            return None if d is None else {c: d[c][keep[c]] for c in conds}
+
+        explicit = {}
+        for (qc, dc), lists in self._explicit.items():
+            if qc in conds and dc in conds:
+                remap = np.full(self.n_images(dc), -1, dtype=np.int64)
+                remap[keep[dc]] = np.arange(keep[dc].size)
+                new = []
+                for i in keep[qc]:
+                    m = remap[lists[i]]
+                    new.append(m[m >= 0])
+                explicit[(qc, dc)] = new
+        meta = dict(self.meta)
+        meta.update(meta_update or {})
+        roles = {r: c for r, c in self.roles.items() if c in conds}
+        return Route(self.name, {c: [self.images[c][i] for i in keep[c]] for c in conds},
+                     places=sub(self._places), positions=sub(self._positions),
+                     poses=sub(self._poses), timestamps=sub(self._timestamps),
+                     gt_mode=self.gt_mode if (self.gt_mode != "explicit" or explicit) else None,
+                     tolerance=self.tolerance, roles=roles, reader=self._reader, meta=meta,
+                     explicit_gt=explicit or None)
+
+    def select(self, conditions: Sequence[str]) -> Route:
+        """A route restricted to ``conditions`` (in that order)."""
+        if isinstance(conditions, str):
+            conditions = [conditions]
+        for c in conditions:
+            self._check(c)
+        keep = {c: np.arange(self.n_images(c)) for c in conditions}
+        return self._derive(keep, conditions)
+
+    def subset(self, indices: Any) -> Route:
+        """A route keeping some images.
+
+        Args:
+            indices: Indices applied to every condition (aligned routes), or a mapping
+                condition -> indices.
+        """
+        if isinstance(indices, Mapping):
+            keep = {c: _as_index_array(indices.get(c), self.n_images(c), f"indices[{c!r}]")
+                    for c in self.conditions}
+        else:
+            keep = {c: _as_index_array(indices, self.n_images(c), "indices")
+                    for c in self.conditions}
+        return self._derive(keep)
+
+    def image_means(self, condition: str, progress: bool = False) -> np.ndarray:
+        """``(N,)`` mean grayscale intensity (0-255) of every image of ``condition``."""
+        self._check(condition)
+        out = np.empty(self.n_images(condition))
+        rng: Any = range(self.n_images(condition))
+        if progress:
+            from tqdm.auto import tqdm
+            rng = tqdm(rng, desc=f"brightness {condition}", leave=False)
+        for i in rng:
+            out[i] = cv2.cvtColor(self.load_image(condition, i), cv2.COLOR_RGB2GRAY).mean()
+        return out
+
+    def filter_dark(self, threshold: float = 5.0, progress: bool = False) -> Route:
+        """Drop near-black frames (tunnels, night) whose mean gray level is below ``threshold``.
+
+        On aligned routes a frame index is dropped from every condition when it is dark in
+        any of them (so correspondence is kept); otherwise each condition is filtered alone.
+        The count and threshold are recorded in ``meta["dark_filter"]``.
+
+        Args:
+            threshold: Mean intensity threshold on the 0-255 scale.
+            progress: Show progress bars.
+
+        Returns:
+            The filtered route.
+        """
+        means = {c: self.image_means(c, progress) for c in self.conditions}
+        if self.aligned:
+            dark = np.zeros(self.n_images(self.conditions[0]), dtype=bool)
+            for m in means.values():
+                dark |= m < threshold
+            keep = {c: np.flatnonzero(~dark) for c in self.conditions}
+            removed: dict[str, int] = {c: int(dark.sum()) for c in self.conditions}
+        else:
+            keep = {c: np.flatnonzero(m >= threshold) for c, m in means.items()}
+            removed = {c: int((m < threshold).sum()) for c, m in means.items()}
+        for c in self.conditions:
+            if keep[c].size == 0:
+                raise DatasetError(f"route {self.name!r}: every image of {c!r} is darker than "
+                                   f"{threshold}")
+        logger.info("%s: dark-frame filter (mean < %g) removed %s", self.name, threshold, removed)
+        return self._derive(keep, meta_update={"dark_filter": {"threshold": threshold,
+                                                               "removed": removed}})
+
+    # ------------------------------------------------------------------ views and reports
+    def torch_dataset(self, conditions: Sequence[str] | None = None, size: Size = None,
+                      transform: Callable[[np.ndarray], Any] | None = None,
+                      value_range: tuple[float, float] = (0.0, 1.0),
+                      gray: bool = False) -> TorchRouteDataset:
+        """A ``torch.utils.data.Dataset`` over some conditions; see :class:`TorchRouteDataset`."""
+        from ganloc.data.torch_dataset import TorchRouteDataset
+
+        return TorchRouteDataset(self, conditions, size=size, transform=transform,
+                                 value_range=value_range, gray=gray)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable summary: conditions, counts, ground-truth mode/tolerance, roles."""
+        return {
+            "name": self.name,
+            "conditions": list(self.conditions),
+            "n_images": {c: self.n_images(c) for c in self.conditions},
+            "gt_mode": self.gt_mode,
+            "tolerance": self.tolerance,
+            "tolerance_unit": self.tolerance_unit,
+            "roles": dict(self.roles),
+            "has_poses": self.has_poses,
+            "aligned": self.aligned,
+            "meta": {k: v for k, v in self.meta.items()
+                     if isinstance(v, (str, int, float, bool, list, dict, type(None)))},
+        }
+
+    def describe(self) -> str:
+        """One-line human-readable summary (used in logs and reports)."""
+        counts = ", ".join(f"{c}: {self.n_images(c)}" for c in self.conditions)
+        tol = (f"tolerance {self.tolerance:g} {self.tolerance_unit}"
+               if self.gt_mode != "explicit" else "explicit ground-truth lists")
+        roles = (" roles " + ", ".join(f"{k}={v}" for k, v in self.roles.items())
+                 if self.roles else "")
+        return (f"{self.name}: {counts}; ground truth by {self.gt_mode}, {tol}"
+                f"{'; poses' if self.has_poses else ''}{roles}")
+
+    def __repr__(self) -> str:
+        return f"Route({self.describe()})"

@@ -1,0 +1,63 @@
+"""Image input helpers shared by the feature extractor and the CycleGAN trainer."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+import torch
+
+from ganloc.exceptions import ShapeError
+
+__all__ = ["ImageLike", "as_rgb_uint8", "read_rgb", "to_network_input"]
+
+ImageLike = Union[np.ndarray, str, "os.PathLike[str]"]
+
+
+def read_rgb(path: Union[str, "os.PathLike[str]"]) -> np.ndarray:
+    """Read an image file as an (H, W, 3) uint8 RGB array.
+
+    Raises:
+        FileNotFoundError: The file does not exist.
+        ValueError: OpenCV cannot decode it.
+    """
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"image not found: {p}")
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ShapeError(f"{p}: cannot be decoded as an image")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
+    """Return ``img`` (path, or (H, W, 3) / (H, W) uint8 array) as (H, W, 3) uint8 RGB.
+
+    Raises:
+        TypeError: Not a path or uint8 array.
+        ShapeError: Not (H, W), (H, W, 1) or (H, W, 3).
+    """
+    if isinstance(img, (str, os.PathLike)):
+        return read_rgb(img)
+    if not isinstance(img, np.ndarray):
+        raise TypeError(f"{name}: expected an (H, W, 3) uint8 array or an image path, "
+                        f"got {type(img).__name__}")
+    if img.dtype != np.uint8:
+        raise TypeError(f"{name}: expected dtype uint8, got {img.dtype}")
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.ndim != 3 or img.shape[2] not in (1, 3) or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ShapeError(f"{name}: expected shape (H, W, 3), got {img.shape}")
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    return img
+
+
+def to_network_input(batch: np.ndarray, device: torch.device) -> torch.Tensor:
+    """(N, H, W, 3) uint8 -> (N, 3, H, W) float32 in [-1, 1] on ``device`` (CycleGAN's range)."""
+    t = torch.from_numpy(np.ascontiguousarray(batch)).to(device, non_blocking=True)
+    return t.permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)

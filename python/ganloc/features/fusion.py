@@ -1,0 +1,158 @@
+"""The paper's 15 named layers of G_AB, configurable tap points, and Eq. 4 fusion.
+
+Layer names (paper Fig. 3 / Table 1) map onto the official ``ResnetGenerator.model``
+indices (for 9 residual blocks; see :meth:`ganloc.models.ResnetGenerator.layers`)::
+
+    name    conv   norm  relu   size at 256 x 256 input, ngf 64 (C x h x w)
+    conv1   1      2     3      64  x 256 x 256
+    conv2   4      5     6      128 x 128 x 128
+    conv3   7      8     9      256 x 64  x 64
+    res1-9  10-18  (block output, see below)   256 x 64 x 64
+    uconv1  19     20    21     128 x 128 x 128
+    uconv2  22     23    24     64  x 256 x 256
+    uconv3  26     -     27     3   x 256 x 256
+
+conv1-conv3 and res1-res9 have Table 1's sizes exactly. For the decoder, Table 1 lists
+Uconv1 64x64x256, Uconv2 128x128x128, Uconv3 256x256x3; a stride-2 transposed convolution
+of a 64 x 64 input cannot output 64 x 64, so the table is taken to be shifted for the first
+two decoder rows, and the three decoder layers here are the two transposed convolutions
+and the output convolution (Table 1's Uconv3 size matches the last one).
+
+Tap points (``tap``):
+
+* ``"conv"``: the raw convolution output, before instance norm.
+* ``"norm"``: after instance norm (affine-free). Every channel then has zero spatial mean
+  and unit variance *per image*, so the Eq. 4 channel sum has exactly zero spatial mean and
+  each channel contributes with the same energy however informative it is; positive and
+  negative responses of different channels cancel. This is the tap that makes the fused
+  map ≈ 0 (up to the cancellations) and is kept only for experiments.
+* ``"relu"`` (**default**): after the ReLU, i.e. the layer's output as the paper describes
+  it ("instance normalization after convolution operation ... Relu is used to activate
+  these layers"), and what a TensorFlow layer ``relu(instance_norm(conv(x)))`` returns.
+  The sum then counts where channels fire and how strongly, is non-negative and keeps
+  structure (edges, geometry) rather than absolute brightness, which instance norm has
+  removed. The pre-norm ``"conv"`` map, in contrast, still carries the image's global
+  brightness and contrast through the conv's linear response: exactly the appearance
+  changes the features should be invariant to.
+
+Residual blocks have no norm/ReLU after their sum ``x + conv_block(x)``; for them every tap
+is the block output. For ``uconv3`` (the output conv, no norm) ``"conv"`` is the pre-Tanh
+response and ``"norm"``/``"relu"`` the Tanh output (the translated image).
+
+Fusion (Eq. 4): ``f_fus = sum_i f_i`` over the channel axis, giving an (N, h, w) map.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Mapping, Sequence
+
+import torch
+
+from ganloc.exceptions import ParameterError
+from ganloc.models.cyclegan import ResnetGenerator
+
+__all__ = ["DEFAULT_TAP", "PAPER_LAYERS", "TAPS", "Tap", "fuse", "fused_features", "layer_names",
+           "output_sizes", "tap_index"]
+
+Tap = Literal["conv", "norm", "relu"]
+TAPS: tuple[str, ...] = ("conv", "norm", "relu")
+DEFAULT_TAP: Tap = "relu"
+
+#: The paper's 15 layer names for the 9-block generator.
+PAPER_LAYERS: tuple[str, ...] = (
+    ("conv1", "conv2", "conv3") + tuple(f"res{i}" for i in range(1, 10)) + ("uconv1", "uconv2", "uconv3")
+)
+
+
+def layer_names(generator: ResnetGenerator) -> tuple[str, ...]:
+    """All named layers of ``generator``: conv1-3, res1..resB, uconv1-3 (15 for B = 9)."""
+    return tuple(generator.layers())
+
+
+def _check_tap(tap: str) -> None:
+    if tap not in TAPS:
+        raise ParameterError(f"tap: must be one of {TAPS}, got {tap!r}")
+
+
+def tap_index(generator: ResnetGenerator, layer: str, tap: str = DEFAULT_TAP) -> int:
+    """Index in ``generator.model`` after which ``layer`` is read at ``tap``.
+
+    Args:
+        generator: The generator.
+        layer: A name from :func:`layer_names`.
+        tap: ``"conv"``, ``"norm"`` or ``"relu"``.
+
+    Returns:
+        The module index.
+
+    Raises:
+        ParameterError: Unknown layer or tap.
+    """
+    _check_tap(tap)
+    layers = generator.layers()
+    if layer not in layers:
+        raise ParameterError(f"layers: unknown layer {layer!r}; this generator has {tuple(layers)}")
+    info = layers[layer]
+    if info.norm is None and info.act is None:  # residual block: its output
+        return info.conv
+    if tap == "conv":
+        return info.conv
+    if tap == "norm":
+        return info.norm if info.norm is not None else info.last
+    return info.last
+
+
+def fuse(x: torch.Tensor) -> torch.Tensor:
+    """Eq. 4: the sum over channels of an (N, C, h, w) tensor -> (N, h, w), in float32."""
+    return x.sum(dim=1, dtype=torch.float32)
+
+
+def fused_features(generator: ResnetGenerator, x: torch.Tensor, layers: Sequence[str],
+                   tap: str = DEFAULT_TAP) -> dict[str, torch.Tensor]:
+    """Run ``generator`` up to the deepest requested layer and fuse the tapped outputs.
+
+    Only the modules up to the last needed index run; each tapped activation is reduced to
+    its channel sum immediately (so in-place ReLUs cannot alter it and the full C x h x w
+    activations are not kept). Gradients flow when enabled by the caller.
+
+    Args:
+        generator: The generator (any ngf / n_blocks).
+        x: Images, (N, 3, H, W) in [-1, 1], on the generator's device.
+        layers: Layer names.
+        tap: Tap point, see the module docstring.
+
+    Returns:
+        Layer name -> (N, h, w) float32 fused map.
+
+    Raises:
+        ParameterError: Unknown layer/tap or empty ``layers``.
+    """
+    if isinstance(layers, str):
+        layers = (layers,)
+    if len(layers) == 0:
+        raise ParameterError("layers: at least one layer is needed")
+    wanted: dict[int, list[str]] = {}
+    for name in layers:
+        wanted.setdefault(tap_index(generator, name, tap), []).append(name)
+    last = max(wanted)
+    out: dict[str, torch.Tensor] = {}
+    h = x
+    for i, module in enumerate(generator.model):
+        h = module(h)
+        if i in wanted:
+            f = fuse(h)
+            for name in wanted[i]:
+                out[name] = f
+        if i == last:
+            break
+    return {name: out[name] for name in layers}
+
+
+def output_sizes(generator: ResnetGenerator, image_hw: tuple[int, int]) -> Mapping[str, tuple[int, int, int]]:
+    """(C, h, w) of every named layer for an input of ``image_hw`` = (H, W) (multiples of 4)."""
+    hgt, wid = image_hw
+    res: dict[str, tuple[int, int, int]] = {}
+    for name, info in generator.layers().items():
+        s = info.stride
+        res[name] = (info.channels, int(hgt / s), int(wid / s))
+    return res

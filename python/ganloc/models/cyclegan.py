@@ -1,0 +1,372 @@
+"""CycleGAN networks with the module layout of the official PyTorch implementation.
+
+:class:`ResnetGenerator` and :class:`NLayerDiscriminator` keep every layer in one
+``nn.Sequential`` attribute ``model`` with exactly the indices of junyanz/
+pytorch-CycleGAN-and-pix2pix (``--netG resnet_9blocks --norm instance --no_dropout`` and
+``--netD basic``), so the state_dict keys are identical (``model.1.weight``,
+``model.10.conv_block.5.bias``, ...) and a user's ``latest_net_G_A.pth`` loads with
+``strict=True`` (see :func:`load_generator`). The width (``ngf``/``ndf``) and the number of
+residual blocks / discriminator layers are configurable for small CPU runs.
+
+Generator layout for ``n_blocks = B`` (``B = 9``: 28 modules, indices 0-27)::
+
+    0 ReflectionPad2d(3)  1 Conv2d(3, ngf, 7)            2 IN  3 ReLU     conv1
+    4 Conv2d(ngf, 2ngf, 3, s2, p1)                       5 IN  6 ReLU     conv2
+    7 Conv2d(2ngf, 4ngf, 3, s2, p1)                      8 IN  9 ReLU     conv3
+    10 .. 9+B  ResnetBlock(4ngf)                                          res1 .. resB
+    10+B ConvTranspose2d(4ngf, 2ngf, 3, s2, p1, op1)  11+B IN 12+B ReLU    uconv1
+    13+B ConvTranspose2d(2ngf, ngf, 3, s2, p1, op1)   14+B IN 15+B ReLU    uconv2
+    16+B ReflectionPad2d(3)  17+B Conv2d(ngf, 3, 7)   18+B Tanh            uconv3
+
+The layer names on the right are the paper's 15 layers (Fig. 3, Table 1); the taps over
+them live in :mod:`ganloc.features`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Literal, Mapping, Optional, Union
+
+import torch
+from torch import nn
+
+from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.utils.checkpoint import CheckpointError, load_checkpoint
+
+__all__ = [
+    "GeneratorLayer",
+    "NLayerDiscriminator",
+    "ResnetBlock",
+    "ResnetGenerator",
+    "count_parameters",
+    "define_D",
+    "define_G",
+    "init_weights",
+    "load_generator",
+]
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ParameterError(f"{name}: must be >= {minimum}, got {value}")
+    return value
+
+
+class ResnetBlock(nn.Module):
+    """Residual block ``x + conv_block(x)`` with reflection padding and instance norm.
+
+    ``conv_block`` indices: 0 ReflectionPad2d(1), 1 Conv2d(dim, dim, 3), 2 IN, 3 ReLU,
+    [Dropout(0.5) when ``use_dropout``], ReflectionPad2d(1), Conv2d, IN. Without dropout (the
+    CycleGAN setting) the second conv is ``conv_block.5``; with it, ``conv_block.6``.
+
+    Args:
+        dim: Number of channels (input = output).
+        use_dropout: Insert Dropout(0.5) after the first ReLU (never used by CycleGAN).
+
+    Shape:
+        (N, dim, H, W) -> (N, dim, H, W).
+    """
+
+    def __init__(self, dim: int, use_dropout: bool = False) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [
+            nn.ReflectionPad2d(1),
+            nn.Conv2d(dim, dim, kernel_size=3, padding=0, bias=True),
+            nn.InstanceNorm2d(dim),
+            nn.ReLU(True),
+        ]
+        if use_dropout:
+            layers.append(nn.Dropout(0.5))
+        layers += [
+            nn.ReflectionPad2d(1),
+            nn.Conv2d(dim, dim, kernel_size=3, padding=0, bias=True),
+            nn.InstanceNorm2d(dim),
+        ]
+        self.conv_block = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply the block."""
+        return x + self.conv_block(x)
+
+
+@dataclass(frozen=True)
+class GeneratorLayer:
+    """Module indices in ``ResnetGenerator.model`` of one of the paper's named layers.
+
+    Attributes:
+        name: ``"conv1"`` ... ``"uconv3"``.
+        conv: Index of the convolution (for a residual block: the block itself).
+        norm: Index of the instance norm after it (``None`` for res blocks and uconv3).
+        act: Index of the activation after it (ReLU; Tanh for uconv3; ``None`` for res
+            blocks).
+        channels: Output channels of the layer.
+        stride: Spatial down-sampling factor of the layer's output w.r.t. the input image
+            (``1/2`` for ``uconv1`` is written as 0.5).
+    """
+
+    name: str
+    conv: int
+    norm: Optional[int]
+    act: Optional[int]
+    channels: int
+    stride: float
+
+    @property
+    def last(self) -> int:
+        """The last module index belonging to this layer."""
+        return self.act if self.act is not None else self.conv
+
+
+class ResnetGenerator(nn.Module):
+    """The CycleGAN ResNet generator (``resnet_9blocks`` for ``n_blocks=9``).
+
+    Instance norm without affine parameters (so every conv has a bias), reflection padding,
+    no dropout, two stride-2 down-samplings and two stride-2 transposed convolutions.
+
+    Args:
+        input_nc: Input channels.
+        output_nc: Output channels.
+        ngf: Filters of the first conv (64 in CycleGAN); later layers use 2 ngf and 4 ngf.
+        n_blocks: Number of residual blocks (9 in CycleGAN and the paper).
+        use_dropout: Dropout in the residual blocks (off in CycleGAN; shifts key indices).
+
+    Shape:
+        (N, input_nc, H, W) in [-1, 1] -> (N, output_nc, H, W) in [-1, 1]; H and W must be
+        multiples of 4 for the output to have the input's size.
+    """
+
+    def __init__(self, input_nc: int = 3, output_nc: int = 3, ngf: int = 64, n_blocks: int = 9,
+                 use_dropout: bool = False) -> None:
+        super().__init__()
+        _check_int("input_nc", input_nc, 1)
+        _check_int("output_nc", output_nc, 1)
+        _check_int("ngf", ngf, 1)
+        _check_int("n_blocks", n_blocks, 0)
+        self.input_nc, self.output_nc, self.ngf, self.n_blocks = input_nc, output_nc, ngf, n_blocks
+        self.use_dropout = bool(use_dropout)
+        layers: list[nn.Module] = [
+            nn.ReflectionPad2d(3),
+            nn.Conv2d(input_nc, ngf, kernel_size=7, padding=0, bias=True),
+            nn.InstanceNorm2d(ngf),
+            nn.ReLU(True),
+        ]
+        for i in range(2):  # down-sampling
+            mult = 2**i
+            layers += [
+                nn.Conv2d(ngf * mult, ngf * mult * 2, kernel_size=3, stride=2, padding=1, bias=True),
+                nn.InstanceNorm2d(ngf * mult * 2),
+                nn.ReLU(True),
+            ]
+        for _ in range(n_blocks):
+            layers.append(ResnetBlock(ngf * 4, use_dropout=use_dropout))
+        for i in range(2):  # up-sampling
+            mult = 2 ** (2 - i)
+            layers += [
+                nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, kernel_size=3, stride=2, padding=1,
+                                   output_padding=1, bias=True),
+                nn.InstanceNorm2d(ngf * mult // 2),
+                nn.ReLU(True),
+            ]
+        layers += [
+            nn.ReflectionPad2d(3),
+            nn.Conv2d(ngf, output_nc, kernel_size=7, padding=0),
+            nn.Tanh(),
+        ]
+        self.model = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Translate a batch of images in [-1, 1]."""
+        return self.model(x)
+
+    def layers(self) -> "OrderedDict[str, GeneratorLayer]":
+        """The paper's named layers (conv1-3, res1..resB, uconv1-3) and their module indices.
+
+        Returns:
+            Name -> :class:`GeneratorLayer`, in network order (3 + n_blocks + 3 entries).
+        """
+        ngf, b = self.ngf, self.n_blocks
+        out: OrderedDict[str, GeneratorLayer] = OrderedDict()
+        out["conv1"] = GeneratorLayer("conv1", 1, 2, 3, ngf, 1)
+        out["conv2"] = GeneratorLayer("conv2", 4, 5, 6, 2 * ngf, 2)
+        out["conv3"] = GeneratorLayer("conv3", 7, 8, 9, 4 * ngf, 4)
+        for k in range(b):
+            out[f"res{k + 1}"] = GeneratorLayer(f"res{k + 1}", 10 + k, None, None, 4 * ngf, 4)
+        out["uconv1"] = GeneratorLayer("uconv1", 10 + b, 11 + b, 12 + b, 2 * ngf, 2)
+        out["uconv2"] = GeneratorLayer("uconv2", 13 + b, 14 + b, 15 + b, ngf, 1)
+        out["uconv3"] = GeneratorLayer("uconv3", 17 + b, None, 18 + b, self.output_nc, 1)
+        return out
+
+
+class NLayerDiscriminator(nn.Module):
+    """The PatchGAN discriminator (``--netD basic`` = 70x70 PatchGAN for ``n_layers=3``).
+
+    Args:
+        input_nc: Input channels.
+        ndf: Filters of the first conv (64 in CycleGAN).
+        n_layers: Number of stride-2 conv layers after the first (3 in CycleGAN).
+
+    Shape:
+        (N, input_nc, H, W) -> (N, 1, H', W') patch logits (30 x 30 for 256 x 256 input and
+        ``n_layers=3``); no sigmoid.
+    """
+
+    def __init__(self, input_nc: int = 3, ndf: int = 64, n_layers: int = 3) -> None:
+        super().__init__()
+        _check_int("input_nc", input_nc, 1)
+        _check_int("ndf", ndf, 1)
+        _check_int("n_layers", n_layers, 1)
+        self.input_nc, self.ndf, self.n_layers = input_nc, ndf, n_layers
+        kw, padw = 4, 1
+        seq: list[nn.Module] = [nn.Conv2d(input_nc, ndf, kernel_size=kw, stride=2, padding=padw),
+                                nn.LeakyReLU(0.2, True)]
+        nf_mult = 1
+        for n in range(1, n_layers):
+            nf_prev, nf_mult = nf_mult, min(2**n, 8)
+            seq += [
+                nn.Conv2d(ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=2, padding=padw,
+                          bias=True),
+                nn.InstanceNorm2d(ndf * nf_mult),
+                nn.LeakyReLU(0.2, True),
+            ]
+        nf_prev, nf_mult = nf_mult, min(2**n_layers, 8)
+        seq += [
+            nn.Conv2d(ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=1, padding=padw, bias=True),
+            nn.InstanceNorm2d(ndf * nf_mult),
+            nn.LeakyReLU(0.2, True),
+            nn.Conv2d(ndf * nf_mult, 1, kernel_size=kw, stride=1, padding=padw),
+        ]
+        self.model = nn.Sequential(*seq)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Patch logits of a batch of images."""
+        return self.model(x)
+
+
+def init_weights(net: nn.Module, gain: float = 0.02) -> nn.Module:
+    """CycleGAN's ``normal`` init: conv/linear weights N(0, gain), biases 0.
+
+    BatchNorm weights (not used by these networks) get N(1, gain). Uses the global torch
+    RNG, so seed it first for reproducible weights.
+
+    Args:
+        net: The network, initialised in place.
+        gain: Standard deviation of the weights.
+
+    Returns:
+        ``net``.
+    """
+    for m in net.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            nn.init.normal_(m.weight, 0.0, gain)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.normal_(m.weight, 1.0, gain)
+            nn.init.zeros_(m.bias)
+    return net
+
+
+def define_G(ngf: int = 64, n_blocks: int = 9, input_nc: int = 3, output_nc: int = 3,
+             init_gain: float = 0.02) -> ResnetGenerator:
+    """A freshly initialised :class:`ResnetGenerator` (N(0, init_gain) weights)."""
+    return init_weights(ResnetGenerator(input_nc, output_nc, ngf, n_blocks), init_gain)  # type: ignore[return-value]
+
+
+def define_D(ndf: int = 64, n_layers: int = 3, input_nc: int = 3,
+             init_gain: float = 0.02) -> NLayerDiscriminator:
+    """A freshly initialised :class:`NLayerDiscriminator` (N(0, init_gain) weights)."""
+    return init_weights(NLayerDiscriminator(input_nc, ndf, n_layers), init_gain)  # type: ignore[return-value]
+
+
+def count_parameters(net: nn.Module) -> int:
+    """Number of parameters of ``net`` (11,378,179 for the 9-block G at ngf 64)."""
+    return sum(p.numel() for p in net.parameters())
+
+
+_RES_KEY = re.compile(r"^model\.(\d+)\.conv_block\.")
+
+
+def _clean_state_dict(sd: Mapping[str, Any]) -> "OrderedDict[str, torch.Tensor]":
+    """Strip a DataParallel ``module.`` prefix and pre-0.4 InstanceNorm running stats."""
+    out: OrderedDict[str, torch.Tensor] = OrderedDict()
+    for k, v in sd.items():
+        if not isinstance(v, torch.Tensor):
+            continue
+        if k.startswith("module."):
+            k = k[len("module."):]
+        if k.endswith(("running_mean", "running_var", "num_batches_tracked")):
+            continue  # InstanceNorm(track_running_stats=True) buffers of old checkpoints
+        out[k] = v
+    return out
+
+
+def _infer_generator_shape(sd: Mapping[str, torch.Tensor], where: str) -> tuple[int, int, int, int]:
+    """(input_nc, output_nc, ngf, n_blocks) of a generator state_dict."""
+    w1 = sd.get("model.1.weight")
+    if w1 is None or w1.ndim != 4:
+        raise CheckpointError(f"{where}: not a ResnetGenerator state_dict (no 4-D 'model.1.weight'; "
+                              f"keys start {list(sd)[:4]})")
+    ngf, input_nc = int(w1.shape[0]), int(w1.shape[1])
+    blocks = {int(m.group(1)) for k in sd if (m := _RES_KEY.match(k))}
+    n_blocks = len(blocks)
+    last = sd.get(f"model.{17 + n_blocks}.weight")
+    if last is None or last.ndim != 4:
+        raise CheckpointError(f"{where}: cannot find the output conv 'model.{17 + n_blocks}.weight' "
+                              f"for a {n_blocks}-block generator")
+    return input_nc, int(last.shape[0]), ngf, n_blocks
+
+
+def load_generator(source: Union[PathLike, Mapping[str, Any]], key: Literal["G_A", "G_B"] = "G_A",
+                   map_location: Union[str, torch.device] = "cpu") -> ResnetGenerator:
+    """Build a :class:`ResnetGenerator` from a checkpoint and load it with ``strict=True``.
+
+    Accepted sources: an official ``latest_net_G_A.pth`` / ``*_net_G_B.pth`` (a bare
+    state_dict; ``module.`` prefixes and pre-0.4 InstanceNorm running-stat buffers are
+    removed first), a ganloc CycleGAN training checkpoint (the generator under ``key``), or
+    an in-memory state_dict. Width, block count and channel numbers are read from the
+    weights. Files are read with ``torch.load(weights_only=True)``.
+
+    Args:
+        source: Path of the file, or a state_dict / checkpoint dict.
+        key: Which generator to take from a ganloc training checkpoint (``"G_A"`` = the
+            paper's G_AB).
+        map_location: Device for the loaded tensors.
+
+    Returns:
+        The generator in eval mode.
+
+    Raises:
+        FileNotFoundError: The file does not exist.
+        CheckpointError: Unreadable file, or the weights do not form a generator.
+    """
+    where = str(source) if not isinstance(source, Mapping) else "state_dict"
+    obj: Mapping[str, Any] = load_checkpoint(source, map_location) if not isinstance(source, Mapping) else source
+    if key in obj and isinstance(obj[key], Mapping):
+        obj = obj[key]
+    sd = _clean_state_dict(obj)
+    input_nc, output_nc, ngf, n_blocks = _infer_generator_shape(sd, where)
+    dropout = any(k.endswith("conv_block.6.weight") for k in sd)
+    g = ResnetGenerator(input_nc, output_nc, ngf, n_blocks, use_dropout=dropout)
+    try:
+        g.load_state_dict(sd, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{where}: weights do not match a ResnetGenerator(ngf={ngf}, "
+                              f"n_blocks={n_blocks}): {e}") from e
+    return g.to(map_location).eval()
+
+
+def check_image_batch(x: torch.Tensor, name: str = "x", channels: int = 3) -> None:
+    """Raise TypeError/ShapeError unless ``x`` is a floating (N, channels, H, W) tensor."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating tensor, got {x.dtype}")
+    if x.ndim != 4 or x.shape[1] != channels:
+        raise ShapeError(f"{name}: expected shape (N, {channels}, H, W), got {tuple(x.shape)}")
