@@ -216,7 +216,7 @@ impl Geom {
 /// What one map contributes, independent of the other map of a pair.
 struct MapStats {
     /// The (normalised) map minus its mean, row-major `h × w`.
-    centered: Vec<f32>,
+    centered: Vec<f64>,
     /// The mean subtracted.
     mean: f64,
     /// Local means over the valid region, `ho × wo`.
@@ -253,8 +253,8 @@ fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKerne
     if k.normalize {
         let (lo, hi) = x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         if hi > lo {
-            let s = 1.0 / (hi - lo);
-            x.iter_mut().for_each(|v| *v = (*v - lo) * s);
+            let span = hi - lo;
+            x.iter_mut().for_each(|v| *v = (*v - lo) / span);
         } else {
             x.iter_mut().for_each(|v| *v = 0.0);
         }
@@ -264,7 +264,8 @@ fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKerne
     let sq: Vec<f64> = x.iter().map(|v| v * v).collect();
     let exx = filter_valid(&sq, g, &k.w64);
     let var = exx.iter().zip(&mu).map(|(e, m)| k.cov_norm * (e - m * m)).collect();
-    MapStats { centered: x.iter().map(|v| (v - mean) as f32).collect(), mean, mu, var }
+    x.iter_mut().for_each(|v| *v -= mean);
+    MapStats { centered: x, mean, mu, var }
 }
 
 /// A query map, packed for the kernel: the centred map and per valid pixel
@@ -284,7 +285,7 @@ fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKern
             [(2.0 * m) as f32, (2.0 * k.cov_norm * (m - s.mean)) as f32, (m * m) as f32, v as f32]
         })
         .collect();
-    PackedQuery { a: s.centered, px }
+    PackedQuery { a: s.centered.iter().map(|&v| v as f32).collect(), px }
 }
 
 /// Up to [`LANES`] database maps, interleaved lane-wise: centred maps (`h·w` lanes), per valid
@@ -312,7 +313,7 @@ fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &
         let s = map_stats(map, g, k);
         grp.mean[l] = s.mean as f32;
         for (dst, &v) in grp.b.iter_mut().zip(&s.centered) {
-            dst[l] = v;
+            dst[l] = v as f32;
         }
         for ((dst, &m), &v) in grp.st.iter_mut().zip(&s.mu).zip(&s.var) {
             dst[0][l] = m as f32;
@@ -947,7 +948,7 @@ where
         .centered
         .iter()
         .zip(&sb.centered)
-        .map(|(&x, &y)| f64::from(x) * f64::from(y))
+        .map(|(&x, &y)| x * y)
         .collect();
     let exy = filter_valid(&prod, g, &k.w64);
     let mut total = 0.0;

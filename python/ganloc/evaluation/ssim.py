@@ -24,7 +24,7 @@ def _as_maps(x: Any, name: str, ndims: tuple[int, ...]) -> npt.NDArray[np.floati
     if x is None or isinstance(x, (str, bytes)):
         raise TypeError(f"{name}: expected a float32 or float64 array, got {type(x).__name__}")
     arr = np.asarray(x)
-    if arr.dtype not in (np.float32, np.float64):
+    if arr.dtype.kind != "f" or arr.dtype.itemsize not in (4, 8):
         raise TypeError(
             f"{name}: expected dtype float32 or float64, got {arr.dtype} "
             f"(convert with .astype(np.float32))"

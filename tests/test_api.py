@@ -1,0 +1,34 @@
+"""The public surface: exports, version, typing files."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import ganloc
+import ganloc._core as core
+
+
+def test_all_names_exist():
+    for name in ganloc.__all__:
+        assert hasattr(ganloc, name), name
+    assert {"score_matrix", "ssim", "__version__"} <= set(ganloc.__all__)
+
+
+def test_version_comes_from_cargo():
+    cargo = Path(__file__).resolve().parent.parent / "Cargo.toml"
+    if cargo.is_file():
+        m = re.search(r'^version = "([^"]+)"', cargo.read_text(), re.M)
+        assert m and ganloc.__version__ == m.group(1).replace("-alpha", "a").replace("-beta", "b")
+    assert ganloc.__version__ == core.__version__
+
+
+def test_typing_files_ship():
+    pkg = Path(ganloc.__file__).parent
+    assert (pkg / "py.typed").is_file()
+    assert (pkg / "_core.pyi").is_file()
+
+
+def test_kernel_and_threads_are_reported():
+    assert core.simd_kernel() in {"avx512", "avx2", "portable"}
+    assert core.default_threads() >= 1

@@ -1,0 +1,223 @@
+"""ganloc.score_matrix / ganloc.ssim against scikit-image, properties, and bad input."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.ndimage import gaussian_filter
+from skimage.metrics import structural_similarity
+
+import ganloc
+from ganloc import NonFiniteError, ParameterError, ShapeError
+
+from conftest import load_nordland
+
+TOL = 1e-5
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    x = x.astype(np.float64)
+    lo, hi = x.min(), x.max()
+    return (x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)
+
+
+def _skimage_matrix(q, db, window="gaussian", normalize=True, data_range=1.0):
+    prep = _norm if normalize else (lambda x: x.astype(np.float64))
+    kw = (dict(gaussian_weights=True, sigma=1.5, use_sample_covariance=False)
+          if window == "gaussian" else {})
+    return np.array([[structural_similarity(prep(a), prep(b), data_range=data_range, **kw)
+                      for b in db] for a in q])
+
+
+@pytest.mark.parametrize("window", ["gaussian", "uniform"])
+@pytest.mark.parametrize("shape", [(64, 64), (37, 53), (11, 30), (32, 64)])
+def test_random_maps_match_skimage(rng, window, shape):
+    q = rng.standard_normal((3, *shape)).astype(np.float32) * 40 + 7
+    db = rng.standard_normal((18, *shape)).astype(np.float32) * 40 + 7
+    got = ganloc.score_matrix(q, db, window=window)
+    assert got.shape == (3, 18) and got.dtype == np.float32
+    np.testing.assert_allclose(got, _skimage_matrix(q, db, window), atol=TOL, rtol=0)
+
+
+@pytest.mark.parametrize("window", ["gaussian", "uniform"])
+def test_smooth_and_correlated_maps_match_skimage(rng, window):
+    base = gaussian_filter(rng.standard_normal((6, 64, 64)), sigma=(0, 4, 4))
+    q = base + 0.05 * base.std() * rng.standard_normal(base.shape)  # near-duplicates
+    db = np.concatenate([base, gaussian_filter(rng.standard_normal((12, 64, 64)), (0, 3, 3))])
+    got = ganloc.score_matrix(q, db, window=window)  # float64 input
+    want = _skimage_matrix(q, db, window)
+    np.testing.assert_allclose(got, want, atol=TOL, rtol=0)
+    assert np.all(np.diag(got[:, :6]) > 0.9)
+
+
+def test_unnormalised_maps_use_data_range(rng):
+    q = rng.random((2, 40, 40)) * 2.0
+    db = rng.random((17, 40, 40)) * 2.0
+    got = ganloc.score_matrix(q, db, normalize=False, data_range=2.0)
+    np.testing.assert_allclose(got, _skimage_matrix(q, db, normalize=False, data_range=2.0),
+                               atol=TOL, rtol=0)
+
+
+def test_real_nordland_frames_match_skimage(nordland_root):
+    names = [f"images-{i:05d}.png" for i in range(100, 2100, 100)]
+    summer = load_nordland(nordland_root, "summer", names)
+    winter = load_nordland(nordland_root, "winter", names)
+    got = ganloc.score_matrix(winter, summer)
+    np.testing.assert_allclose(got, _skimage_matrix(winter, summer), atol=TOL, rtol=0)
+
+
+def test_single_maps_strides_and_dtypes(rng):
+    big = rng.random((8, 50, 90))
+    q = big[::2, :, ::2]  # non-contiguous float64
+    db = np.asfortranarray(big[1::2, :, 1::2].astype(np.float32))
+    want = _skimage_matrix(q, db)
+    np.testing.assert_allclose(ganloc.score_matrix(q, db), want, atol=TOL, rtol=0)
+    np.testing.assert_allclose(ganloc.score_matrix(q[1], db), want[1:2], atol=TOL, rtol=0)
+    np.testing.assert_allclose(ganloc.score_matrix(q, db[2]), want[:, 2:3], atol=TOL, rtol=0)
+    big_endian = db.astype(">f4")
+    np.testing.assert_allclose(ganloc.score_matrix(q, big_endian), want, atol=TOL, rtol=0)
+
+
+def test_many_queries_few_database_maps(rng):
+    # Internally the roles are swapped (the database runs along the SIMD lanes).
+    q = rng.random((40, 20, 20), dtype=np.float32)
+    db = rng.random((3, 20, 20), dtype=np.float32)
+    np.testing.assert_allclose(ganloc.score_matrix(q, db), _skimage_matrix(q, db), atol=TOL)
+
+
+def test_ssim_single_pair(rng):
+    a, b = rng.random((2, 33, 47))
+    want = structural_similarity(_norm(a), _norm(b), gaussian_weights=True, sigma=1.5,
+                                 use_sample_covariance=False, data_range=1.0)
+    assert ganloc.ssim(a, b) == pytest.approx(want, abs=1e-10)
+    assert ganloc.ssim(a, b) == pytest.approx(float(ganloc.score_matrix(a, b)[0, 0]), abs=1e-6)
+    u = structural_similarity(_norm(a), _norm(b), data_range=1.0)
+    assert ganloc.ssim(a, b, window="uniform") == pytest.approx(u, abs=1e-10)
+
+
+def test_constant_map_normalises_to_zeros():
+    c = np.full((1, 16, 16), 5.0, np.float32)
+    z = np.zeros((1, 16, 16), np.float32)
+    assert ganloc.score_matrix(c, z)[0, 0] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_thread_count_gives_identical_bits(rng):
+    q = rng.random((9, 30, 30), dtype=np.float32)
+    db = rng.random((37, 30, 30), dtype=np.float32)
+    ref = ganloc.score_matrix(q, db, threads=1)
+    for t in (2, 3, 8, None):
+        assert np.array_equal(ganloc.score_matrix(q, db, threads=t), ref)
+
+
+def test_out_fills_in_place_including_memmap(rng, tmp_path):
+    q = rng.random((5, 24, 24), dtype=np.float32)
+    db = rng.random((7, 24, 24), dtype=np.float32)
+    want = ganloc.score_matrix(q, db)
+    out = np.full((5, 7), -9, np.float32)
+    assert ganloc.score_matrix(q, db, out=out) is out
+    assert np.array_equal(out, want)
+    mm = np.lib.format.open_memmap(tmp_path / "s.npy", mode="w+", dtype=np.float32, shape=(5, 7))
+    ganloc.score_matrix(q, db, out=mm)
+    mm.flush()
+    assert np.array_equal(np.load(tmp_path / "s.npy"), want)
+    wide = np.zeros((5, 14), np.float32)
+    ganloc.score_matrix(q, db, out=wide[:, ::2])  # strided output view
+    assert np.array_equal(wide[:, ::2], want) and not wide[:, 1::2].any()
+
+
+def test_empty_inputs(rng):
+    db = rng.random((4, 16, 16), dtype=np.float32)
+    assert ganloc.score_matrix(np.zeros((0, 16, 16), np.float32), db).shape == (0, 4)
+    assert ganloc.score_matrix(db, np.zeros((0, 16, 16))).shape == (4, 0)
+
+
+def test_gil_is_released_during_the_work(rng):
+    q = rng.random((150, 64, 64), dtype=np.float32)
+    done = threading.Event()
+    worker = threading.Thread(target=lambda: (ganloc.score_matrix(q, q, threads=1), done.set()))
+    ticks = 0
+    worker.start()
+    time.sleep(0.01)
+    while not done.is_set():
+        ticks += 1
+    worker.join()
+    # With the GIL held this thread could not run until the call returned.
+    assert ticks > 1000
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "match"),
+    [
+        (dict(q=np.zeros((2, 16, 16), np.int32)), TypeError, "q: expected dtype float32"),
+        (dict(db=np.zeros((2, 16, 16), np.uint8)), TypeError, "db: expected dtype"),
+        (dict(q=np.zeros((1, 2, 16, 16), np.float32)), TypeError, "q: expected a 2-D or 3-D"),
+        (dict(q=np.zeros(16, np.float32)), TypeError, "q: expected a 2-D or 3-D"),
+        (dict(q="maps"), TypeError, "q: expected a float32"),
+        (dict(db=np.zeros((2, 16, 17), np.float32)), ShapeError, "same \\(H, W\\)"),
+        (dict(q=np.zeros((2, 8, 8), np.float32), db=np.zeros((2, 8, 8), np.float32)),
+         ShapeError, "smaller than the 11 x 11 window"),
+        (dict(window="box"), ParameterError, "window"),
+        (dict(win_size=4), ParameterError, "win_size"),
+        (dict(win_size=1), ParameterError, "win_size"),
+        (dict(win_size=-3), ParameterError, "win_size"),
+        (dict(data_range=0.0), ParameterError, "data_range"),
+        (dict(data_range=-1.0), ParameterError, "data_range"),
+        (dict(sigma=0.0), ParameterError, "sigma"),
+        (dict(k1=float("nan")), ParameterError, "k1"),
+        (dict(k2=-0.1), ParameterError, "k2"),
+        (dict(threads=0), ParameterError, "threads"),
+        (dict(threads=-2), ParameterError, "threads"),
+        (dict(out=np.zeros((3, 3), np.float32)), ShapeError, "out: must have shape \\(2, 3\\)"),
+        (dict(out=np.zeros((2, 3), np.float64)), ShapeError, "out: expected dtype float32"),
+        (dict(out=[[0.0] * 3] * 2), ShapeError, "out: expected a numpy array"),
+    ],
+)
+def test_bad_input_names_the_argument(kwargs, exc, match):
+    args = dict(q=np.random.default_rng(0).random((2, 16, 16), dtype=np.float32),
+                db=np.random.default_rng(1).random((3, 16, 16), dtype=np.float32))
+    args.update(kwargs)
+    with pytest.raises(exc, match=match):
+        ganloc.score_matrix(args.pop("q"), args.pop("db"), **args)
+
+
+def test_readonly_out_and_non_finite_values(rng):
+    q = rng.random((2, 16, 16), dtype=np.float32)
+    out = np.zeros((2, 2), np.float32)
+    out.flags.writeable = False
+    with pytest.raises(ShapeError, match="read-only"):
+        ganloc.score_matrix(q, q, out=out)
+    for bad in (np.nan, np.inf, -np.inf):
+        db = q.copy()
+        db[1, 4, 5] = bad
+        target = np.full((2, 2), 7.0, np.float32)
+        with pytest.raises(NonFiniteError, match=r"db: .*\[1, 4, 5\]"):
+            ganloc.score_matrix(q, db, out=target)
+        assert np.all(target == 7.0)  # nothing written before the error
+    with pytest.raises(NonFiniteError, match="a: "):
+        ganloc.ssim(np.full((16, 16), np.nan), q[0])
+    with pytest.raises(ShapeError, match="b: must have the shape"):
+        ganloc.ssim(q[0], q[0, :, :12])
+    assert issubclass(NonFiniteError, ValueError) and issubclass(ShapeError, ValueError)
+
+
+_maps = arrays(np.float32, st.tuples(st.integers(1, 4), st.integers(11, 20), st.integers(11, 20)),
+               elements=st.floats(-1e3, 1e3, width=32))
+
+
+@settings(max_examples=40, deadline=None)
+@given(_maps, st.integers(0, 2**32 - 1))
+def test_properties_symmetry_range_identity(maps, seed):
+    other = np.random.default_rng(seed).permutation(maps.reshape(-1)).reshape(maps.shape)
+    s_ab = ganloc.score_matrix(maps, other)
+    s_ba = ganloc.score_matrix(other, maps)
+    np.testing.assert_allclose(s_ab, s_ba.T, atol=2e-6)
+    assert np.all(s_ab <= 1 + 1e-6) and np.all(s_ab >= -1 - 1e-6)
+    s_aa = ganloc.score_matrix(maps, maps)
+    non_constant = np.ptp(maps.reshape(len(maps), -1), axis=1) > 0
+    np.testing.assert_allclose(np.diag(s_aa)[non_constant], 1.0, atol=1e-5)
