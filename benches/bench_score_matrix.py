@@ -21,11 +21,10 @@ import os
 import statistics
 import time
 
+import ganloc
 import numpy as np
 import torch
 import torch.nn.functional as F
-
-import ganloc
 
 
 def timeit(fn, repeat: int) -> float:
@@ -142,7 +141,7 @@ def main() -> None:
         sub = slice(0, 80)
         got = peer(q[sub], db)
         err = np.abs(got - ganloc.score_matrix(q[sub], db)).max()
-        peers[mode] = (timeit(lambda: peer(q, db), max(1, rep // 2)), err)
+        peers[mode] = (timeit(lambda p=peer: p(q, db), max(1, rep // 2)), err)
     best_mode = min(peers, key=lambda m: peers[m][0])
     t_peer = peers[best_mode][0]
     n_sk = 40

@@ -26,8 +26,16 @@ fn bench(c: &mut Criterion) {
             g.bench_function(BenchmarkId::from_parameter(label), |b| {
                 let mut out = Array2::<f32>::zeros((100, 400));
                 b.iter(|| {
-                    score_matrix_into_isa(black_box(q.view()), black_box(db.view()), &p, t, out.view_mut(), &mut || true, isa)
-                        .expect("valid input");
+                    score_matrix_into_isa(
+                        black_box(q.view()),
+                        black_box(db.view()),
+                        &p,
+                        t,
+                        out.view_mut(),
+                        &mut || true,
+                        isa,
+                    )
+                    .expect("valid input");
                 });
             });
         }

@@ -57,10 +57,7 @@ impl std::str::FromStr for Window {
         match s {
             "gaussian" => Ok(Self::Gaussian),
             "uniform" => Ok(Self::Uniform),
-            other => Err(GanlocError::parameter(
-                "window",
-                format!("must be 'gaussian' or 'uniform', got {other:?}"),
-            )),
+            other => Err(GanlocError::parameter("window", format!("must be 'gaussian' or 'uniform', got {other:?}"))),
         }
     }
 }
@@ -162,10 +159,7 @@ impl SsimParams {
             },
         };
         if win < 3 || win % 2 == 0 {
-            return Err(GanlocError::parameter(
-                "win_size",
-                format!("must be odd and at least 3, got {win}"),
-            ));
+            return Err(GanlocError::parameter("win_size", format!("must be odd and at least 3, got {win}")));
         }
         let w64: Vec<f64> = match self.window {
             Window::Gaussian => {
@@ -277,14 +271,11 @@ struct PackedQuery {
 
 fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
     let s = map_stats(map, g, k);
-    let px = s
-        .mu
-        .iter()
-        .zip(&s.var)
-        .map(|(&m, &v)| {
-            [(2.0 * m) as f32, (2.0 * k.cov_norm * (m - s.mean)) as f32, (m * m) as f32, v as f32]
-        })
-        .collect();
+    let px =
+        s.mu.iter()
+            .zip(&s.var)
+            .map(|(&m, &v)| [(2.0 * m) as f32, (2.0 * k.cov_norm * (m - s.mean)) as f32, (m * m) as f32, v as f32])
+            .collect();
     PackedQuery { a: s.centered.iter().map(|&v| v as f32).collect(), px }
 }
 
@@ -297,11 +288,8 @@ struct PackedGroup {
 }
 
 fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
-    let mut grp = PackedGroup {
-        b: vec![[0.0; LANES]; g.h * g.w],
-        st: vec![[[0.0; LANES]; 3]; g.ho * g.wo],
-        mean: [0.0; LANES],
-    };
+    let mut grp =
+        PackedGroup { b: vec![[0.0; LANES]; g.h * g.w], st: vec![[[0.0; LANES]; 3]; g.ho * g.wo], mean: [0.0; LANES] };
     // Padding lanes keep an all-zero map (μ = σ = 0): finite, and discarded.
     for l in 0..LANES {
         grp.st.iter_mut().for_each(|p| {
@@ -679,21 +667,45 @@ impl Isa {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn task_avx512<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
+fn task_avx512<const W: usize>(
+    qs: &[PackedQuery],
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    out: &mut Vec<Lane>,
+) {
     run_task::<W, x86::Avx512>(qs, grp, g, kc, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn task_avx2<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
+fn task_avx2<const W: usize>(
+    qs: &[PackedQuery],
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    out: &mut Vec<Lane>,
+) {
     run_task::<W, x86::Avx2>(qs, grp, g, kc, out);
 }
 
-fn task_portable<const W: usize>(qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>, out: &mut Vec<Lane>) {
+fn task_portable<const W: usize>(
+    qs: &[PackedQuery],
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    out: &mut Vec<Lane>,
+) {
     run_task::<W, Portable>(qs, grp, g, kc, out);
 }
 
-fn dispatch<const W: usize>(isa: Isa, qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>) -> Vec<Lane> {
+fn dispatch<const W: usize>(
+    isa: Isa,
+    qs: &[PackedQuery],
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+) -> Vec<Lane> {
     let mut out = Vec::with_capacity(qs.len());
     match isa {
         // SAFETY: `Isa::supported` checked these CPU features before `isa` was chosen.
@@ -721,15 +733,18 @@ fn first_non_finite<T: Copy + Into<f64> + Sync>(x: ArrayView3<'_, T>, arg: &'sta
     });
     match bad {
         None => Ok(()),
-        Some((n, r, c, v)) => Err(GanlocError::non_finite(
-            arg,
-            format!("contains non-finite values (first: {v} at [{n}, {r}, {c}])"),
-        )),
+        Some((n, r, c, v)) => {
+            Err(GanlocError::non_finite(arg, format!("contains non-finite values (first: {v} at [{n}, {r}, {c}])")))
+        }
     }
 }
 
 /// Validates the shapes of a score-matrix call and returns the resolved kernel and map size.
-fn check_inputs<TQ, TD>(q: &ArrayView3<'_, TQ>, db: &ArrayView3<'_, TD>, params: &SsimParams) -> Result<(SsimKernel, Geom)> {
+fn check_inputs<TQ, TD>(
+    q: &ArrayView3<'_, TQ>,
+    db: &ArrayView3<'_, TD>,
+    params: &SsimParams,
+) -> Result<(SsimKernel, Geom)> {
     let k = params.kernel()?;
     let (_, h, w) = q.dim();
     let (_, hd, wdb) = db.dim();
@@ -808,10 +823,7 @@ where
     let (k, g) = check_inputs(&q, &db, params)?;
     let (nq, nd) = (q.dim().0, db.dim().0);
     if out.dim() != (nq, nd) {
-        return Err(GanlocError::shape(
-            "out",
-            format!("must have shape ({nq}, {nd}), got {:?}", out.dim()),
-        ));
+        return Err(GanlocError::shape("out", format!("must have shape ({nq}, {nd}), got {:?}", out.dim())));
     }
     let pool = Threads::new(threads)?;
     pool.install(|| {
@@ -944,17 +956,12 @@ where
     first_non_finite(qb, "b")?;
     let sa = map_stats(a, g, &k);
     let sb = map_stats(b, g, &k);
-    let prod: Vec<f64> = sa
-        .centered
-        .iter()
-        .zip(&sb.centered)
-        .map(|(&x, &y)| x * y)
-        .collect();
+    let prod: Vec<f64> = sa.centered.iter().zip(&sb.centered).map(|(&x, &y)| x * y).collect();
     let exy = filter_valid(&prod, g, &k.w64);
     let mut total = 0.0;
-    for p in 0..g.ho * g.wo {
+    for (p, &e) in exy.iter().enumerate() {
         let (ma, mb) = (sa.mu[p], sb.mu[p]);
-        let vxy = k.cov_norm * (exy[p] - (ma - sa.mean) * (mb - sb.mean));
+        let vxy = k.cov_norm * (e - (ma - sa.mean) * (mb - sb.mean));
         total += ((2.0 * ma * mb + k.c1) * (2.0 * vxy + k.c2))
             / ((ma * ma + mb * mb + k.c1) * (sa.var[p] + sb.var[p] + k.c2));
     }
@@ -984,7 +991,11 @@ mod tests {
             let lo = x.iter().cloned().fold(f64::INFINITY, f64::min);
             let hi = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             if p.normalize {
-                if hi > lo { x.mapv(|v| (v - lo) / (hi - lo)) } else { x.mapv(|_| 0.0) }
+                if hi > lo {
+                    x.mapv(|v| (v - lo) / (hi - lo))
+                } else {
+                    x.mapv(|_| 0.0)
+                }
             } else {
                 x.clone()
             }
@@ -1009,8 +1020,8 @@ mod tests {
                 }
                 let n = k.cov_norm;
                 let (va, vb, vab) = (n * (saa - ma * ma), n * (sbb - mb * mb), n * (sab - ma * mb));
-                total += ((2.0 * ma * mb + k.c1) * (2.0 * vab + k.c2))
-                    / ((ma * ma + mb * mb + k.c1) * (va + vb + k.c2));
+                total +=
+                    ((2.0 * ma * mb + k.c1) * (2.0 * vab + k.c2)) / ((ma * ma + mb * mb + k.c1) * (va + vb + k.c2));
             }
         }
         total / ((h - win + 1) * (w - win + 1)) as f64
@@ -1063,7 +1074,8 @@ mod tests {
         let s = score_matrix(q.view(), db.view(), &p, None).expect("valid");
         for i in 0..2 {
             for j in 0..3 {
-                let want = naive(&q.index_axis(Axis(0), i).mapv(f64::from), &db.index_axis(Axis(0), j).mapv(f64::from), &p);
+                let want =
+                    naive(&q.index_axis(Axis(0), i).mapv(f64::from), &db.index_axis(Axis(0), j).mapv(f64::from), &p);
                 assert!((f64::from(s[[i, j]]) - want).abs() < 2e-6);
             }
         }
@@ -1141,7 +1153,10 @@ mod tests {
         ] {
             assert!(matches!(score_matrix(a.view(), a.view(), &bad, None), Err(GanlocError::Parameter { .. })));
         }
-        assert!(matches!(score_matrix(a.view(), a.view(), &p, Some(0)), Err(GanlocError::Parameter { arg: "threads", .. })));
+        assert!(matches!(
+            score_matrix(a.view(), a.view(), &p, Some(0)),
+            Err(GanlocError::Parameter { arg: "threads", .. })
+        ));
         let mut out = Array2::<f32>::zeros((3, 2));
         let e = score_matrix_into(a.view(), a.view(), &p, None, out.view_mut(), &mut || true).expect_err("shape");
         assert!(matches!(e, GanlocError::Shape { arg: "out", .. }));

@@ -144,7 +144,10 @@ def score_matrix(
         data_range=float(data_range), normalize=bool(normalize), k1=float(k1), k2=float(k2),
         out=out, threads=threads,
     )
-    return out if out is not None else res
+    if out is not None:
+        return out
+    assert res is not None  # the core returns a new array when no `out` is given
+    return res
 
 
 def ssim(

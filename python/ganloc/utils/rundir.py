@@ -14,7 +14,7 @@ from ganloc.exceptions import ParameterError
 __all__ = ["new_run_dir", "resolve_device"]
 
 
-def new_run_dir(root: Union[str, "os.PathLike[str]"], name: str) -> Path:
+def new_run_dir(root: Union[str, os.PathLike[str]], name: str) -> Path:
     """Create ``root/name/YYYY-mm-dd_HH-MM-SS[-k]/`` and return it.
 
     The directory is created with ``exist_ok=False``; when a run of the same second exists,

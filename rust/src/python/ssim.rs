@@ -21,7 +21,15 @@ enum Map2<'py> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn params(window: &str, win_size: Option<usize>, sigma: f64, data_range: f64, normalize: bool, k1: f64, k2: f64) -> PyResult<SsimParams> {
+fn params(
+    window: &str,
+    win_size: Option<usize>,
+    sigma: f64,
+    data_range: f64,
+    normalize: bool,
+    k1: f64,
+    k2: f64,
+) -> PyResult<SsimParams> {
     let window: Window = window.parse().map_err(to_py)?;
     Ok(SsimParams { window, win_size, sigma, data_range, normalize, k1, k2 })
 }
@@ -29,8 +37,14 @@ fn params(window: &str, win_size: Option<usize>, sigma: f64, data_range: f64, no
 macro_rules! with_maps {
     ($m:expr, |$v:ident| $body:expr) => {
         match $m {
-            Maps3::F32(a) => { let $v = a.as_array(); $body }
-            Maps3::F64(a) => { let $v = a.as_array(); $body }
+            Maps3::F32(a) => {
+                let $v = a.as_array();
+                $body
+            }
+            Maps3::F64(a) => {
+                let $v = a.as_array();
+                $body
+            }
         }
     };
 }
@@ -57,14 +71,18 @@ fn score_matrix<'py>(
     match out {
         Some(mut out) => {
             let o = out.as_array_mut();
-            with_maps!(&q, |qv| with_maps!(&db, |dv| run_detached(py, |kg| core_ssim::score_matrix_into(qv, dv, &p, threads, o, kg))))?;
+            with_maps!(&q, |qv| with_maps!(&db, |dv| run_detached(py, |kg| core_ssim::score_matrix_into(
+                qv, dv, &p, threads, o, kg
+            ))))?;
             Ok(None)
         }
         None => {
             let (nq, nd) = (with_maps!(&q, |v| v.dim().0), with_maps!(&db, |v| v.dim().0));
             let mut res = ndarray::Array2::<f32>::zeros((nq, nd));
             let o = res.view_mut();
-            with_maps!(&q, |qv| with_maps!(&db, |dv| run_detached(py, |kg| core_ssim::score_matrix_into(qv, dv, &p, threads, o, kg))))?;
+            with_maps!(&q, |qv| with_maps!(&db, |dv| run_detached(py, |kg| core_ssim::score_matrix_into(
+                qv, dv, &p, threads, o, kg
+            ))))?;
             Ok(Some(res.into_pyarray(py)))
         }
     }
@@ -88,10 +106,22 @@ fn ssim(
 ) -> PyResult<f64> {
     let p = params(window, win_size, sigma, data_range, normalize, k1, k2)?;
     let r = match (&a, &b) {
-        (Map2::F32(a), Map2::F32(b)) => { let (a, b) = (a.as_array(), b.as_array()); py.detach(|| core_ssim::ssim_f64(a, b, &p)) }
-        (Map2::F32(a), Map2::F64(b)) => { let (a, b) = (a.as_array(), b.as_array()); py.detach(|| core_ssim::ssim_f64(a, b, &p)) }
-        (Map2::F64(a), Map2::F32(b)) => { let (a, b) = (a.as_array(), b.as_array()); py.detach(|| core_ssim::ssim_f64(a, b, &p)) }
-        (Map2::F64(a), Map2::F64(b)) => { let (a, b) = (a.as_array(), b.as_array()); py.detach(|| core_ssim::ssim_f64(a, b, &p)) }
+        (Map2::F32(a), Map2::F32(b)) => {
+            let (a, b) = (a.as_array(), b.as_array());
+            py.detach(|| core_ssim::ssim_f64(a, b, &p))
+        }
+        (Map2::F32(a), Map2::F64(b)) => {
+            let (a, b) = (a.as_array(), b.as_array());
+            py.detach(|| core_ssim::ssim_f64(a, b, &p))
+        }
+        (Map2::F64(a), Map2::F32(b)) => {
+            let (a, b) = (a.as_array(), b.as_array());
+            py.detach(|| core_ssim::ssim_f64(a, b, &p))
+        }
+        (Map2::F64(a), Map2::F64(b)) => {
+            let (a, b) = (a.as_array(), b.as_array());
+            py.detach(|| core_ssim::ssim_f64(a, b, &p))
+        }
     };
     r.map_err(to_py)
 }
@@ -101,8 +131,6 @@ fn ssim(
 fn simd_kernel() -> &'static str {
     Isa::detect().name()
 }
-
-
 
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(score_matrix, m)?)?;
