@@ -1,0 +1,279 @@
+"""The ``ganloc`` command line (also ``python -m ganloc``).
+
+Pipeline commands (``demo``, ``experiment``, ``train-gan``, ``select-layer``, ``train-pose``)
+run the stages of :func:`ganloc.pipeline.run_pipeline` in a new timestamped run directory
+(or resume one with ``--resume``); utility commands (``synth``, ``extract``, ``match``,
+``evaluate``, ``eval-pose``) work on files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+__all__ = ["main"]
+
+_FMT = argparse.ArgumentDefaultsHelpFormatter
+
+
+def _pipeline_args(p: argparse.ArgumentParser, default_preset: Optional[str]) -> None:
+    p.add_argument("--config", type=Path, help="TOML configuration file "
+                   "(tables: data, synth, gan, features, experiment, pose)")
+    p.add_argument("--preset", default=default_preset, choices=["cpu-demo", "paper", "tiny"],
+                   help="named preset applied before the file (default: the file's, "
+                        "else cpu-demo)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE",
+                   help="override one setting (TOML value syntax), repeatable; e.g. "
+                        "--set gan.overrides.n_iters=1000 --set data.root=/data/nordland")
+    p.add_argument("--runs-root", type=Path, default=Path("runs"),
+                   help="parent folder of new run directories")
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                   help="continue this run directory: finished stages with the same "
+                        "configuration are reused")
+    p.add_argument("--device", help="auto, cpu, cuda or cuda:N (overrides the config)")
+
+
+def _resolve(args: argparse.Namespace) -> dict[str, Any]:
+    from ganloc.pipeline import load_config, parse_override
+
+    overrides = tuple(parse_override(o) for o in args.overrides)
+    if args.device:
+        overrides += ({"device": args.device},)
+    return load_config(args.config, preset=args.preset, overrides=overrides)
+
+
+def _run_dir(args: argparse.Namespace, name: str) -> Path:
+    from ganloc.utils import new_run_dir
+
+    if args.resume is not None:
+        if not args.resume.is_dir():
+            raise FileNotFoundError(f"--resume: run directory not found: {args.resume}")
+        return args.resume
+    return new_run_dir(args.runs_root, name)
+
+
+def _cmd_pipeline(args: argparse.Namespace) -> int:
+    from ganloc.pipeline import run_pipeline, write_report
+    from ganloc.utils import resolve_device
+
+    cfg = _resolve(args)
+    resolve_device(cfg["device"])  # fail before creating anything
+    run_dir = _run_dir(args, args.run_name)
+    print(f"run directory: {run_dir}", file=sys.stderr)
+    summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)
+    if args.stop_after is None:
+        md, html = write_report(summary, run_dir)
+        from ganloc.pipeline.report import f1_table
+
+        header, rows = f1_table(summary)
+        if rows:
+            print("F1 (max over thresholds, protocol single):")
+            print("  " + " | ".join(header))
+            for r in rows:
+                print("  " + " | ".join(c.replace("**", "") for c in r))
+        print(f"report: {html}")
+    print(run_dir)
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from ganloc.data import generate_synthetic_route
+
+    route = generate_synthetic_route(args.out_dir, n_frames=args.frames, size=args.size,
+                                     conditions=args.conditions, seed=args.seed,
+                                     jitter=args.jitter)
+    print(route.describe())
+    return 0
+
+
+def _load_images(folder: Path) -> Any:
+    from ganloc.data import load_folder
+
+    route = load_folder(folder.parent, [folder.name])
+    return route.load_images(folder.name)
+
+
+def _cmd_extract(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ganloc.features import FeatureExtractor
+    from ganloc.models.cyclegan import load_generator
+
+    if not args.images.is_dir():
+        raise FileNotFoundError(f"--images: folder not found: {args.images}")
+    gen = load_generator(args.checkpoint)
+    fx = FeatureExtractor(gen, layers=(args.layer,), tap=args.tap, out_size=args.out_size,
+                          image_size=args.image_size, device=args.device, progress=True)
+    maps = fx.extract(_load_images(args.images))[args.layer]
+    np.save(args.out, maps)
+    print(f"{args.out}: {maps.shape[0]} fused {args.layer} maps of {maps.shape[1:]}")
+    return 0
+
+
+def _load_npy(path: Path, what: str) -> Any:
+    import numpy as np
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: file not found: {path}")
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        raise ValueError(f"{what}: {path} is not a NumPy .npy file: {e}") from e
+
+
+def _cmd_match(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    import ganloc
+
+    q = _load_npy(args.queries, "queries")
+    db = _load_npy(args.database, "database")
+    s = ganloc.score_matrix(q, db, window=args.window, threads=args.threads)
+    np.save(args.out, s)
+    print(f"{args.out}: ({s.shape[0]}, {s.shape[1]}) SSIM score matrix")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from ganloc.evaluation import metrics
+
+    s = _load_npy(args.scores, "scores")
+    if s.ndim != 2:
+        raise ValueError(f"scores: expected a (Q, D) matrix, got shape {s.shape}")
+    gt = metrics.gt_from_tolerance(s.shape[0], s.shape[1], args.tolerance)
+    r = metrics.evaluate(s, gt, higher_is_better=not args.lower_is_better,
+                         protocol=args.protocol, ks=tuple(args.k))
+    print(f"protocol {r.protocol}, tolerance ±{args.tolerance} frames, {r.n_queries} queries")
+    print(f"max F1 {r.max_f1:.4f} (threshold {r.f1_threshold:.4g}), AUC-PR {r.auc_pr:.4f}, "
+          f"AP {r.average_precision:.4f}, R@100P {r.recall_at_100_precision:.4f}")
+    print("  ".join(f"R@{k} {v:.4f}" for k, v in r.recall_at_k.items()))
+    return 0
+
+
+def _cmd_eval_pose(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ganloc.data.folder import read_poses_csv
+    from ganloc.evaluation.pose import evaluate_poses
+
+    pred = read_poses_csv(args.predicted)
+    gt = read_poses_csv(args.ground_truth)
+    missing = sorted(set(gt) - set(pred))
+    if missing:
+        raise ValueError(f"{args.predicted}: no pose for {len(missing)} ground-truth images, "
+                         f"e.g. {missing[0]!r}")
+    names = sorted(gt)
+    err = evaluate_poses(np.stack([pred[n] for n in names]), np.stack([gt[n] for n in names]))
+    print(err)
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    from ganloc import __version__
+
+    p = argparse.ArgumentParser(prog="ganloc", description=__doc__, formatter_class=_FMT)
+    p.add_argument("--version", action="version", version=f"ganloc {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    pipe = [
+        ("demo", "the whole protocol on ganloc's synthetic route, with a report "
+                 "(no arguments needed)", "cpu-demo", None),
+        ("experiment", "the whole protocol on a dataset, with a report", None, None),
+        ("train-gan", "data + multi-condition CycleGAN training only", None, "train-gan"),
+        ("select-layer", "... + layer selection by F1 (Fig. 5)", None, "select-layer"),
+        ("train-pose", "... + place recognition + PoseNet training and evaluation", None,
+         None),
+    ]
+    for name, help_, preset, stop in pipe:
+        sp = sub.add_parser(name, help=help_, description=help_, formatter_class=_FMT)
+        _pipeline_args(sp, preset)
+        sp.set_defaults(func=_cmd_pipeline, stop_after=stop, run_name=name)
+
+    sp = sub.add_parser("synth", help="render the synthetic multi-condition route",
+                        formatter_class=_FMT)
+    sp.add_argument("out_dir", type=Path, help="output folder (must not exist)")
+    sp.add_argument("--frames", type=int, default=400, help="frames per condition")
+    sp.add_argument("--size", type=int, default=256, help="image side in pixels")
+    sp.add_argument("--conditions", nargs="+",
+                    default=["summer", "fall", "winter", "spring", "rain", "fog", "night"],
+                    help="conditions to render")
+    sp.add_argument("--seed", type=int, default=0, help="scene seed")
+    sp.add_argument("--jitter", type=float, default=1.0, help="traversal pose jitter scale")
+    sp.set_defaults(func=_cmd_synth)
+
+    sp = sub.add_parser("extract", help="fused feature maps of a folder of images",
+                        formatter_class=_FMT)
+    sp.add_argument("--checkpoint", type=Path, required=True,
+                    help="ganloc CycleGAN checkpoint or official latest_net_G_A.pth")
+    sp.add_argument("--images", type=Path, required=True, help="folder of images")
+    sp.add_argument("--out", type=Path, required=True, help="output .npy, (N, h, w) float32")
+    sp.add_argument("--layer", default="conv3", help="layer to tap (conv1..uconv3)")
+    sp.add_argument("--tap", default="relu", choices=["relu", "norm", "conv"], help="tap point")
+    sp.add_argument("--out-size", type=int, default=64, help="fused map side")
+    sp.add_argument("--image-size", type=int, default=256, help="network input side")
+    sp.add_argument("--device", default=None, help="auto, cpu, cuda")
+    sp.set_defaults(func=_cmd_extract)
+
+    sp = sub.add_parser("match", help="SSIM score matrix of two .npy stacks of maps",
+                        formatter_class=_FMT)
+    sp.add_argument("queries", type=Path, help="(Q, H, W) .npy")
+    sp.add_argument("database", type=Path, help="(D, H, W) .npy")
+    sp.add_argument("--out", type=Path, required=True, help="output (Q, D) .npy")
+    sp.add_argument("--window", default="gaussian", choices=["gaussian", "uniform"],
+                    help="SSIM window")
+    sp.add_argument("--threads", type=int, default=None, help="worker threads (default all)")
+    sp.set_defaults(func=_cmd_match)
+
+    sp = sub.add_parser("evaluate", help="PR/F1/recall@K of a score matrix of aligned "
+                                         "sequences", formatter_class=_FMT)
+    sp.add_argument("scores", type=Path, help="(Q, D) .npy score matrix")
+    sp.add_argument("--tolerance", type=int, default=2,
+                    help="query i matches database j when |i - j| <= tolerance")
+    sp.add_argument("--protocol", default="single", choices=["single", "vprbench", "multi"],
+                    help="PR protocol")
+    sp.add_argument("--lower-is-better", action="store_true",
+                    help="scores are distances (e.g. SeqSLAM differences)")
+    sp.add_argument("-k", type=int, nargs="+", default=[1, 5, 10], help="recall@K values")
+    sp.set_defaults(func=_cmd_evaluate)
+
+    sp = sub.add_parser("eval-pose", help="translation/rotation errors of a poses.csv",
+                        formatter_class=_FMT)
+    sp.add_argument("predicted", type=Path, help="poses.csv: name,x,y,z,qw,qx,qy,qz")
+    sp.add_argument("ground_truth", type=Path, help="poses.csv of the same images")
+    sp.set_defaults(func=_cmd_eval_pose)
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the ``ganloc`` command line.
+
+    Mistakes a user can make (missing files, bad configuration, unknown conditions, a GPU
+    asked for but absent) print one ``ganloc: error: ...`` line and exit with status 2.
+
+    Args:
+        argv: Arguments without the program name; ``None`` reads ``sys.argv``.
+
+    Returns:
+        The process exit status.
+    """
+    args = _parser().parse_args(argv)
+    from ganloc._logging import setup_logging
+
+    setup_logging(logging.DEBUG if args.verbose else logging.INFO)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("ganloc: interrupted (finished stages are kept; rerun with --resume RUN_DIR)",
+              file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as e:
+        if args.verbose:
+            raise
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"ganloc: error: {msg}", file=sys.stderr)
+        return 2

@@ -1,0 +1,193 @@
+"""The run report: ``report.md`` (figures linked) and a self-contained ``report.html``
+(figures embedded), written from a pipeline summary."""
+
+from __future__ import annotations
+
+import base64
+import html
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence, Union
+
+from ganloc.pipeline.experiment import METHOD_LABELS
+
+__all__ = ["f1_table", "write_report"]
+
+Block = tuple[Any, ...]
+
+
+def f1_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Table 2's layout: one row per (query, database) pair, one F1 column per method."""
+    pr = summary.get("place_recognition") or {"pairs": []}
+    methods: list[str] = []
+    for p in pr["pairs"]:
+        methods += [m for m in p["results"] if m not in methods]
+    header = ["query vs database", *[METHOD_LABELS.get(m, m) for m in methods]]
+    rows = []
+    for p in pr["pairs"]:
+        cells = [f"{p['query']} vs {p['database']}"]
+        best = max(r["max_f1"] for r in p["results"].values())
+        for m in methods:
+            r = p["results"].get(m)
+            v = "" if r is None else f"{r['max_f1']:.3f}"
+            cells.append(f"**{v}**" if r is not None and r["max_f1"] == best else v)
+        rows.append(cells)
+    return header, rows
+
+
+def _metric_rows(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    pr = summary.get("place_recognition") or {"pairs": []}
+    ks = sorted({k for p in pr["pairs"] for r in p["results"].values() for k in r["recall_at_k"]},
+                key=int)
+    header = ["pair", "method", "max F1", "AUC-PR", "R@100P", *[f"R@{k}" for k in ks]]
+    rows = []
+    for p in pr["pairs"]:
+        for m, r in p["results"].items():
+            rows.append([f"{p['query']} vs {p['database']}", METHOD_LABELS.get(m, m),
+                         f"{r['max_f1']:.3f}", f"{r['auc_pr']:.3f}",
+                         f"{r['recall_at_100_precision']:.3f}",
+                         *[f"{r['recall_at_k'][k]:.3f}" if k in r["recall_at_k"] else "–"
+                           for k in ks]])
+    return header, rows
+
+
+def _blocks(summary: Mapping[str, Any]) -> list[Block]:
+    b: list[Block] = [("h1", "ganloc run report")]
+    b.append(("p", f"Run directory `{summary['run_dir']}` · preset `{summary['preset']}` · "
+                   f"device `{summary['device']}` · total "
+                   f"{summary.get('total_seconds', 0.0):.0f} s"))
+    b.append(("pre", summary.get("dataset", "")))
+    gan = summary.get("gan")
+    if gan:
+        b.append(("h2", "1. Multi-condition CycleGAN"))
+        gd = Path(gan["run_dir"])
+        b.append(("img", gd / "loss_curve.png", "Training losses (cf. Fig. 4)"))
+        b.append(("img", gd / "translations.png", "G_AB / G_BA translations (cf. Fig. 3)"))
+    layer = summary.get("layer")
+    if layer:
+        b.append(("h2", "2. Layer selection"))
+        if layer.get("selected"):
+            b.append(("p", f"Best layer by max F1 on the paired set: **{layer['best_layer']}** "
+                           f"(tap `{layer['tap']}`, {layer['n_places']} places)."))
+            b.append(("table", ["layer", "max F1", "R@1"],
+                      [[k, f"{v:.3f}", f"{layer['recall_at_1'][k]:.3f}"]
+                       for k, v in layer["f1"].items()]))
+            files = layer.get("files", {})
+            if "bar_chart" in files:
+                b.append(("img", Path(files["bar_chart"]), "Max F1 per layer (cf. Fig. 5)"))
+            if "overview" in files:
+                b.append(("img", Path(files["overview"]), "Fused maps per layer (cf. Fig. 3)"))
+        else:
+            b.append(("p", f"Layer fixed by the configuration: **{layer['best_layer']}**."))
+    pr = summary.get("place_recognition")
+    if pr:
+        tol, unit = pr["tolerance"]
+        b.append(("h2", "3. Place recognition"))
+        b.append(("p", "F1 = maximum F1 over the threshold sweep of each query's best match "
+                       "(protocol \"single\": recall over queries with a ground-truth match); "
+                       f"a match is correct within {tol:g} {unit} of the query's place."))
+        b.append(("table", *f1_table(summary)))
+        b.append(("table", *_metric_rows(summary)))
+        for p in pr["pairs"]:
+            b.append(("img", Path(p["figure"]),
+                      f"PR curves, query {p['query']} vs database {p['database']} (cf. Fig. 6)"))
+    pose = summary.get("pose")
+    if pose:
+        b.append(("h2", "4. 6-DoF pose regression"))
+        trained = ", ".join(f"{m}: {'+'.join(c)}" for m, c in pose["train_conditions"].items())
+        b.append(("p", "Mean translation (m) and rotation (°) error on held-out conditions "
+                       f"(Table 3's layout). Trained on {trained}."))
+        b.append(("md", pose["table"]))
+        for t, fig in pose["figures"].items():
+            b.append(("img", Path(fig), f"Top-down trajectories, test on {t} (cf. Fig. 8)"))
+    if summary.get("stage_seconds"):
+        b.append(("h2", "Stage timings"))
+        b.append(("table", ["stage", "seconds"],
+                  [[k, "reused" if k in summary.get("reused_stages", []) else f"{v:.1f}"]
+                   for k, v in summary["stage_seconds"].items()]))
+    return b
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _inline(text: str) -> str:
+    import re
+
+    t = html.escape(text)
+    t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
+    return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
+
+
+def _md_to_html_table(md: str) -> str:
+    lines = [ln.strip() for ln in md.strip().splitlines() if ln.strip().startswith("|")]
+    if len(lines) < 2:
+        return f"<pre>{html.escape(md)}</pre>"
+    cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+    return _html_table(cells[0], cells[2:])
+
+
+def _html_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    h = "".join(f"<th>{_inline(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{h}</tr>{body}</table>"
+
+
+_CSS = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
+        "padding:.25em .6em;text-align:left}img{max-width:100%}figure{margin:1em 0}"
+        "figcaption{font-size:.9em;color:#444}pre{background:#f4f4f4;padding:.5em}")
+
+
+def write_report(summary: Mapping[str, Any], run_dir: Union[str, "os.PathLike[str]"]
+                 ) -> tuple[Path, Path]:
+    """Write ``report.md`` and a self-contained ``report.html`` into ``run_dir``.
+
+    Args:
+        summary: The dict returned by :func:`ganloc.pipeline.experiment.run_pipeline`.
+        run_dir: The run directory.
+
+    Returns:
+        The paths of the Markdown and the HTML report.
+    """
+    d = Path(run_dir)
+    md: list[str] = []
+    out: list[str] = []
+    for blk in _blocks(summary):
+        kind = blk[0]
+        if kind in ("h1", "h2"):
+            level = 1 if kind == "h1" else 2
+            md.append("#" * level + " " + blk[1])
+            out.append(f"<{kind}>{_inline(blk[1])}</{kind}>")
+        elif kind == "p":
+            md.append(blk[1])
+            out.append(f"<p>{_inline(blk[1])}</p>")
+        elif kind == "pre":
+            md.append("```\n" + blk[1] + "\n```")
+            out.append(f"<pre>{html.escape(blk[1])}</pre>")
+        elif kind == "table":
+            md.append(_md_table(blk[1], blk[2]))
+            out.append(_html_table(blk[1], blk[2]))
+        elif kind == "md":
+            md.append(blk[1])
+            out.append(_md_to_html_table(blk[1]))
+        elif kind == "img":
+            path, caption = Path(blk[1]), blk[2]
+            if not path.is_file():
+                continue
+            rel = os.path.relpath(path, d)
+            md.append(f"![{caption}]({rel})\n\n*{caption}*")
+            data = base64.b64encode(path.read_bytes()).decode()
+            out.append(f'<figure><img alt="{html.escape(caption)}" '
+                       f'src="data:image/png;base64,{data}"><figcaption>'
+                       f"{html.escape(caption)}</figcaption></figure>")
+    md_path = d / "report.md"
+    html_path = d / "report.html"
+    md_path.write_text("\n\n".join(md) + "\n")
+    html_path.write_text("<!doctype html><html><head><meta charset='utf-8'><title>ganloc "
+                         f"report</title><style>{_CSS}</style></head><body>"
+                         + "\n".join(out) + "</body></html>\n")
+    return md_path, html_path
