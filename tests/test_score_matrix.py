@@ -5,18 +5,16 @@ from __future__ import annotations
 import threading
 import time
 
+import ganloc
 import numpy as np
 import pytest
+from conftest import load_nordland
+from ganloc import NonFiniteError, ParameterError, ShapeError
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.ndimage import gaussian_filter
 from skimage.metrics import structural_similarity
-
-import ganloc
-from ganloc import NonFiniteError, ParameterError, ShapeError
-
-from conftest import load_nordland
 
 TOL = 1e-5
 
@@ -221,3 +219,21 @@ def test_properties_symmetry_range_identity(maps, seed):
     s_aa = ganloc.score_matrix(maps, maps)
     non_constant = np.ptp(maps.reshape(len(maps), -1), axis=1) > 0
     np.testing.assert_allclose(np.diag(s_aa)[non_constant], 1.0, atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore:.*fork.*:DeprecationWarning")
+def test_forked_child_does_not_hang(rng):
+    """A fork (e.g. a DataLoader worker) of a process that used the thread pools."""
+    import multiprocessing as mp
+
+    q = rng.random((20, 24, 24), dtype=np.float32)
+    want = ganloc.score_matrix(q, q)  # the parent's thread pools now exist
+    ganloc.score_matrix(q, q, threads=2)
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        got = pool.apply_async(_child_scores, (q,)).get(timeout=60)
+    assert np.array_equal(got[0], want) and np.array_equal(got[1], want)
+
+
+def _child_scores(q):
+    return ganloc.score_matrix(q, q), ganloc.score_matrix(q, q, threads=2)

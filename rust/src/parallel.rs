@@ -16,6 +16,10 @@ impl Threads {
     /// [`GanlocError::Parameter`] when `threads` is `Some(0)` or the pool cannot be built.
     pub fn new(threads: Option<usize>) -> Result<Self> {
         match threads {
+            // In a process forked from one that already used rayon's global pool (e.g. a
+            // PyTorch DataLoader worker), that pool's threads do not exist: work sent to it
+            // would never run. Such a child gets a pool of its own.
+            None if forked_after_global_use() => Ok(Self(Some(pool(rayon::current_num_threads())?))),
             None => Ok(Self(None)),
             Some(0) => Err(GanlocError::parameter("threads", "must be at least 1 (or None for all cores), got 0")),
             Some(n) => Ok(Self(Some(pool(n)?))),
@@ -44,12 +48,22 @@ where
     Ok(Threads::new(threads)?.install(f))
 }
 
+/// Whether this process is a fork of the process that first used rayon's global pool.
+fn forked_after_global_use() -> bool {
+    static FIRST_PID: OnceLock<u32> = OnceLock::new();
+    *FIRST_PID.get_or_init(std::process::id) != std::process::id()
+}
+
+/// Pools are cached per process id and size: a forked child never reuses its parent's
+/// pools, whose threads it does not have.
 fn pool(n: usize) -> Result<Arc<rayon::ThreadPool>> {
-    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
+    type Pools = HashMap<(u32, usize), Arc<rayon::ThreadPool>>;
+    static POOLS: OnceLock<Mutex<Pools>> = OnceLock::new();
     let pools = POOLS.get_or_init(|| Mutex::new(HashMap::new()));
     // A poisoned lock only means another thread panicked while inserting; the map is still valid.
     let mut map = pools.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-    if let Some(p) = map.get(&n) {
+    let key = (std::process::id(), n);
+    if let Some(p) = map.get(&key) {
         return Ok(Arc::clone(p));
     }
     let p = rayon::ThreadPoolBuilder::new()
@@ -58,7 +72,7 @@ fn pool(n: usize) -> Result<Arc<rayon::ThreadPool>> {
         .build()
         .map_err(|e| GanlocError::parameter("threads", format!("cannot start {n} threads: {e}")))?;
     let p = Arc::new(p);
-    map.insert(n, Arc::clone(&p));
+    map.insert(key, Arc::clone(&p));
     Ok(p)
 }
 
