@@ -58,6 +58,11 @@ DEFAULTS: dict[str, Any] = {
         "max_frames": 0,
         "dark_threshold": 5.0,
         "tolerance": -1.0,  # < 0: the dataset's own tolerance
+        # Fractions [start, stop) of the (aligned) route used to train the networks
+        # (CycleGAN, layer selection, PoseNet) and to evaluate; disjoint ranges keep the
+        # evaluation places unseen (e.g. train [0, 0.5], eval [0.5, 1]).
+        "train_range": [0.0, 1.0],
+        "eval_range": [0.0, 1.0],
     },
     "synth": {
         "n_frames": 120,
@@ -144,12 +149,21 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bo
             base[key].update(copy.deepcopy(dict(val)))
         else:
             want = type(DEFAULTS_FLAT.get(path, base[key]))
+            if path in _SIZE_KEYS and isinstance(val, list):
+                if len(val) != 2 or not all(isinstance(v, int) and v > 0 for v in val):
+                    raise ParameterError(f"config: {path!r} must be an int or [height, width]")
+                base[key] = list(val)
+                continue
             if want is float and isinstance(val, int) and not isinstance(val, bool):
                 val = float(val)
             if not isinstance(val, want) or (want is int and isinstance(val, bool)):
                 raise ParameterError(f"config: {path!r} must be {want.__name__}, "
                                      f"got {type(val).__name__} {val!r}")
             base[key] = copy.deepcopy(val)
+
+
+#: Keys that take an int (square) or [height, width].
+_SIZE_KEYS = {"synth.size", "features.image_size", "features.out_size", "pose.image_size"}
 
 
 def _flatten(d: Mapping[str, Any], where: str = "") -> dict[str, Any]:

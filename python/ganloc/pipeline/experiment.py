@@ -76,6 +76,23 @@ def _load_route(cfg: Mapping[str, Any], runner: StageRunner) -> Any:
     return route
 
 
+def _split(route: Any, rng: list[float], what: str) -> Any:
+    """The frames of an aligned route in the fraction range ``rng = [start, stop)``."""
+    lo, hi = float(rng[0]), float(rng[1])
+    if not 0.0 <= lo < hi <= 1.0:
+        raise ParameterError(f"{what}: expected 0 <= start < stop <= 1, got {rng}")
+    if (lo, hi) == (0.0, 1.0):
+        return route
+    if not route.aligned:
+        raise ParameterError(f"{what}: only aligned routes (same frame count per condition) "
+                             "can be split by frame range")
+    n = route.n_images(route.conditions[0])
+    idx = np.arange(int(round(lo * n)), int(round(hi * n)))
+    if len(idx) < 2:
+        raise ParameterError(f"{what}: {rng} keeps fewer than 2 of {n} frames")
+    return route.subset(idx)
+
+
 def _check_conditions(route: Any, names: list[str], what: str) -> None:
     for c in names:
         if c not in route.conditions:
@@ -148,8 +165,10 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
     summary: dict[str, Any] = {"run_dir": str(run_dir), "preset": cfg["preset"],
                                "device": device}
-    route = _load_route(cfg, runner)
-    summary["dataset"] = route.describe()
+    full = _load_route(cfg, runner)
+    summary["dataset"] = full.describe()
+    route = _split(full, cfg["data"]["train_range"], "data.train_range")
+    eval_route = _split(full, cfg["data"]["eval_range"], "data.eval_range")
     g = cfg["gan"]
     _check_conditions(route, [*g["domain_a"], g["domain_b"]], "gan.domain_a/domain_b")
     if stop_after == "synth":
@@ -200,13 +219,13 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     # --- fused features --------------------------------------------------------------
     e = cfg["experiment"]
     pairs = _pairs(cfg)
-    _check_conditions(route, sorted({c for p in pairs for c in p}), "experiment pairs")
+    _check_conditions(eval_route, sorted({c for p in pairs for c in p}), "experiment pairs")
     needed = sorted({c for p in pairs for c in p})
 
     def extract(stage: Path) -> dict[str, Any]:
         files = {}
         for c in needed:
-            maps = extractor.extract(route.load_images(c))[layer]
+            maps = extractor.extract(eval_route.load_images(c))[layer]
             np.save(stage / f"{c}.npy", maps)
             files[c] = str(stage / f"{c}.npy")
         return {"files": files, "layer": layer}
@@ -228,13 +247,13 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
         ks = tuple(int(k) for k in e["ks"])
         out: dict[str, Any] = {"pairs": [], "tolerance": None}
         for dbc, qc in pairs:
-            lists = route.ground_truth(qc, dbc, None if tol < 0 else tol)
-            gt = metrics.gt_from_lists(lists, route.n_images(dbc))
+            lists = eval_route.ground_truth(qc, dbc, None if tol < 0 else tol)
+            gt = metrics.gt_from_lists(lists, eval_route.n_images(dbc))
             res: dict[str, Any] = {}
             raw_q = raw_db = None
             if {"ssim", "seqslam", "flow"} & set(e["methods"]):
-                raw_q = _gray(route.load_images(qc), hw)
-                raw_db = _gray(route.load_images(dbc), hw)
+                raw_q = _gray(eval_route.load_images(qc), hw)
+                raw_db = _gray(eval_route.load_images(dbc), hw)
             for m in e["methods"]:
                 t0 = time.perf_counter()
                 if m == "ours":
@@ -255,7 +274,7 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
             fig = _plot_pr(res, f"query {qc} vs database {dbc}", stage / f"pr_{dbc}_{qc}.png")
             out["pairs"].append({"database": dbc, "query": qc, "figure": str(fig),
                                  "results": {m: _eval_summary(r) for m, r in res.items()}})
-        out["tolerance"] = (route.tolerance if tol < 0 else tol, route.tolerance_unit)
+        out["tolerance"] = (eval_route.tolerance if tol < 0 else tol, eval_route.tolerance_unit)
         return out
 
     summary["place_recognition"] = runner.run(
@@ -265,8 +284,8 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
 
     # --- 6-DoF pose ------------------------------------------------------------------
     p = cfg["pose"]
-    if p["enabled"] and route.has_poses:
-        _check_conditions(route, [*p["train_conditions"], *p["test_conditions"]],
+    if p["enabled"] and full.has_poses:
+        _check_conditions(full, [*p["train_conditions"], *p["test_conditions"]],
                           "pose conditions")
 
         def pose(stage: Path) -> dict[str, Any]:
@@ -279,14 +298,14 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
 
             conf = PoseTrainConfig.preset(p["preset"], **{"seed": cfg["seed"], "device": device,
                                                           **p["overrides"]})
-            cmp = compare_on_route(route, p["train_conditions"], p["test_conditions"],
+            cmp = compare_on_route(full, p["train_conditions"], p["test_conditions"],
                                    features=fused_feature_fn(extractor, layer), config=conf,
                                    methods=p["methods"], image_size=p["image_size"],
                                    run_dir=stage)
             table = pose_table(cmp.errors)
             figs = {t: str(plot_trajectories(cmp.gt[t], cmp.predictions[t],
                                              stage / f"trajectories_{t}.png",
-                                             title=f"{route.name}: test on {t}"))
+                                             title=f"{full.name}: test on {t}"))
                     for t in cmp.gt}
             return {"table": table, "figures": figs,
                     "errors": {t: {m: er.summary() for m, er in per.items()}
