@@ -4,4 +4,5 @@ import sys
 
 from ganloc.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # guarded: spawned worker processes re-import this module
+    sys.exit(main())

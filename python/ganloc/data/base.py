@@ -56,7 +56,7 @@ __all__ = [
 
 PathLike = Union[str, "os.PathLike[str]"]
 Size = Union[int, tuple[int, int], None]
-GT_MODES = ("place", "position", "explicit")
+GT_MODES = ("place", "position", "explicit", "none")
 
 
 class DatasetError(GanlocValueError):
@@ -201,15 +201,18 @@ class Route:
             Quaternions are normalised and put on ``w >= 0``.
         timestamps: Condition name -> ``(N,)`` int64 timestamps (e.g. RobotCar microseconds).
         gt_mode: ``"place"`` (|place difference| <= tolerance frames), ``"position"``
-            (distance <= tolerance metres) or ``"explicit"`` (lists in ``explicit_gt``).
-            Default: ``"explicit"`` if given, else ``"place"`` if place ids exist, else
-            ``"position"``.
+            (distance <= tolerance metres), ``"explicit"`` (lists in ``explicit_gt``) or
+            ``"none"`` (no ground truth, e.g. unpaired training images). Default:
+            ``"explicit"`` if given, else ``"place"`` if place ids exist, else ``"position"``
+            if positions exist, else ``"none"``.
         tolerance: Default ground-truth tolerance (frames or metres, see ``gt_mode``).
         roles: Suggested evaluation roles, e.g. ``{"database": "summer", "query": "winter"}``.
         reader: Function path -> ``(H, W, 3)`` uint8 RGB (default :func:`read_rgb`; RobotCar
             passes a demosaicing reader).
         meta: Free-form provenance (source, filtering applied, generator parameters).
         explicit_gt: ``(query_condition, db_condition)`` -> per-query positive db index arrays.
+        index_places: With ``places=None`` and equal counts, use the frame index as place id
+            (time-synchronised data). Pass False for independent traversals (RobotCar runs).
 
     Raises:
         DatasetError: If lengths disagree, poses are malformed or a condition is empty.
@@ -230,6 +233,7 @@ class Route:
         reader: Callable[[Path], np.ndarray] | None = None,
         meta: Mapping[str, Any] | None = None,
         explicit_gt: Mapping[tuple[str, str], Sequence[np.ndarray]] | None = None,
+        index_places: bool = True,
     ) -> None:
         if not isinstance(name, str):
             raise TypeError(f"name: expected str, got {type(name).__name__}")
@@ -248,7 +252,8 @@ class Route:
         self.roles: dict[str, str] = dict(roles or {})
         for role, cond in self.roles.items():
             if cond not in self.images:
-                raise DatasetError(f"route {name!r}: role {role!r} names unknown condition {cond!r}")
+                raise DatasetError(f"route {name!r}: role {role!r} names unknown condition "
+                                   f"{cond!r}")
         self.meta: dict[str, Any] = dict(meta or {})
 
         def per_cond(arg: Mapping[str, np.ndarray] | None, what: str,
@@ -286,7 +291,7 @@ class Route:
             for c, p in self._positions.items():
                 if not np.all(np.isfinite(p)):
                     raise DatasetError(f"route {name!r}: positions[{c!r}] contain NaN or Inf")
-        if places is None and len(set(n.values())) == 1 and explicit_gt is None:
+        if places is None and index_places and len(set(n.values())) == 1 and explicit_gt is None:
             places = {c: np.arange(n[c]) for c in self.conditions}
         self._places = per_cond(places, "places", (), np.int64)
         self._timestamps = per_cond(timestamps, "timestamps", (), np.int64)
@@ -308,7 +313,8 @@ class Route:
             self._explicit[(qc, dc)] = conv
         if gt_mode is None:
             gt_mode = ("explicit" if self._explicit else
-                       "place" if self._places is not None else "position")
+                       "place" if self._places is not None else
+                       "position" if self._positions is not None else "none")
         if gt_mode not in GT_MODES:
             raise GanlocValueError(f"gt_mode: expected one of {GT_MODES}, got {gt_mode!r}")
         if gt_mode == "place" and self._places is None:
@@ -325,7 +331,12 @@ class Route:
     @property
     def tolerance_unit(self) -> str:
         """``"frames"`` (place mode), ``"m"`` (position mode) or ``"n/a"`` (explicit lists)."""
-        return {"place": "frames", "position": "m", "explicit": "n/a"}[self.gt_mode]
+        return {"place": "frames", "position": "m", "explicit": "n/a", "none": "n/a"}[self.gt_mode]
+
+    @property
+    def reader(self) -> Callable[[Path], np.ndarray]:
+        """The image reader, path -> ``(H, W, 3)`` uint8 RGB (picklable; demosaics RobotCar)."""
+        return self._reader
 
     @property
     def has_poses(self) -> bool:
@@ -441,7 +452,7 @@ class Route:
         hw = _size_hw(size)
         it: Any = idx
         if progress:
-            from tqdm.auto import tqdm
+            from tqdm.auto import tqdm  # type: ignore[import-untyped]
             it = tqdm(idx, desc=f"{self.name}/{condition}", unit="img", leave=False)
         out: np.ndarray | None = None
         for k, i in enumerate(it):
@@ -488,6 +499,9 @@ class Route:
         tol = self.tolerance if tolerance is None else float(tolerance)
         if not np.isfinite(tol) or tol < 0:
             raise GanlocValueError(f"tolerance: must be finite and >= 0, got {tolerance}")
+        if self.gt_mode == "none":
+            raise DatasetError(f"route {self.name!r} has no ground truth (no place ids, "
+                               "positions or explicit lists)")
         if self.gt_mode == "explicit":
             if tolerance is not None:
                 raise GanlocValueError("tolerance: this route's ground truth is an explicit "
@@ -521,6 +535,24 @@ class Route:
             for row in d2:
                 res.append(np.flatnonzero(row <= tol * tol).astype(np.int64))
         return res
+
+    def metrics_gt(self, query_condition: str, db_condition: str,
+                   tolerance: float | None = None, *, query_indices: Any = None,
+                   db_indices: Any = None, soft_tolerance: float | None = None) -> Any:
+        """Ground truth as a ``ganloc.evaluation.metrics.GroundTruth`` (for ``pr_curve``).
+
+        Same arguments as :meth:`ground_truth`; ``soft_tolerance`` (>= ``tolerance``) marks the
+        pairs between the two tolerances as soft (ignored by the metrics).
+        """
+        from ganloc.evaluation.metrics import gt_from_lists
+
+        kw = {"query_indices": query_indices, "db_indices": db_indices}
+        hard = self.ground_truth(query_condition, db_condition, tolerance, **kw)
+        n_db = _as_index_array(db_indices, self.n_images(db_condition), "db_indices").size
+        soft = None
+        if soft_tolerance is not None:
+            soft = self.ground_truth(query_condition, db_condition, soft_tolerance, **kw)
+        return gt_from_lists(hard, n_db, soft)
 
     def ground_truth_matrix(self, query_condition: str, db_condition: str,
                             tolerance: float | None = None, *, query_indices: Any = None,
@@ -560,7 +592,7 @@ class Route:
                      poses=sub(self._poses), timestamps=sub(self._timestamps),
                      gt_mode=self.gt_mode if (self.gt_mode != "explicit" or explicit) else None,
                      tolerance=self.tolerance, roles=roles, reader=self._reader, meta=meta,
-                     explicit_gt=explicit or None)
+                     explicit_gt=explicit or None, index_places=False)
 
     def select(self, conditions: Sequence[str]) -> Route:
         """A route restricted to ``conditions`` (in that order)."""
@@ -661,8 +693,9 @@ class Route:
         """One-line human-readable summary (used in logs and reports)."""
         counts = ", ".join(f"{c}: {self.n_images(c)}" for c in self.conditions)
         tol = (f"tolerance {self.tolerance:g} {self.tolerance_unit}"
-               if self.gt_mode != "explicit" else "explicit ground-truth lists")
-        roles = (" roles " + ", ".join(f"{k}={v}" for k, v in self.roles.items())
+               if self.gt_mode in ("place", "position") else
+               "explicit ground-truth lists" if self.gt_mode == "explicit" else "none")
+        roles = ("; roles " + ", ".join(f"{k}={v}" for k, v in self.roles.items())
                  if self.roles else "")
         return (f"{self.name}: {counts}; ground truth by {self.gt_mode}, {tol}"
                 f"{'; poses' if self.has_poses else ''}{roles}")

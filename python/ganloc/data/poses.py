@@ -58,7 +58,8 @@ def normalize_quat(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n < 1e-12):
         raise ParameterError("q: zero-norm quaternion")
-    return q / n
+    out: np.ndarray = q / n
+    return out
 
 
 def canonical_quat(q: np.ndarray) -> np.ndarray:
@@ -282,7 +283,8 @@ def rotation_error_deg(q_true: np.ndarray, q_est: np.ndarray) -> np.ndarray:
     a = normalize_quat(q_true)
     b = normalize_quat(q_est)
     d = np.clip(np.abs(np.sum(a * b, axis=-1)), 0.0, 1.0)
-    return np.degrees(2.0 * np.arccos(d))
+    out: np.ndarray = np.degrees(2.0 * np.arccos(d))
+    return out
 
 
 def interpolate_poses(query_times: np.ndarray, pose_times: np.ndarray,
