@@ -213,7 +213,8 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--images", type=Path, required=True, help="folder of images")
     sp.add_argument("--out", type=Path, required=True, help="output .npy, (N, h, w) float32")
     sp.add_argument("--layer", default="conv3", help="layer to tap (conv1..uconv3)")
-    sp.add_argument("--tap", default="relu", choices=["relu", "norm", "conv"], help="tap point")
+    sp.add_argument("--tap", default="conv", choices=["relu", "norm", "conv"],
+                    help="tap point (conv = before instance norm, the default)")
     sp.add_argument("--out-size", type=int, default=64, help="fused map side")
     sp.add_argument("--image-size", type=int, default=256, help="network input side")
     sp.add_argument("--device", default=None, help="auto, cpu, cuda")

@@ -2,7 +2,7 @@
 
 Main entry point: :class:`FeatureExtractor`, e.g. the paper's conv3 maps at 64 x 64::
 
-    fx = FeatureExtractor(generator, layers=("conv3",))      # tap="relu", out_size=64
+    fx = FeatureExtractor(generator, layers=("conv3",))      # tap="conv" (pre-norm), out_size=64
     maps = fx.extract(images_uint8)["conv3"]                  # (N, 64, 64) float32
 
 :func:`select_layer` (in :mod:`ganloc.features.layer_selection`) ranks the layers by the

@@ -16,7 +16,7 @@ __all__ = ["ImageLike", "as_rgb_uint8", "read_rgb", "to_network_input"]
 ImageLike = Union[np.ndarray, str, "os.PathLike[str]"]
 
 
-def read_rgb(path: Union[str, "os.PathLike[str]"]) -> np.ndarray:
+def read_rgb(path: Union[str, os.PathLike[str]]) -> np.ndarray:
     """Read an image file as an (H, W, 3) uint8 RGB array.
 
     Raises:
@@ -44,8 +44,9 @@ def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
     if isinstance(img, (str, os.PathLike)):
         return read_rgb(img)
     if not isinstance(img, np.ndarray):
-        raise TypeError(f"{name}: expected an (H, W, 3) uint8 array or an image path, "
-                        f"got {type(img).__name__}")
+        raise TypeError(
+            f"{name}: expected an (H, W, 3) uint8 array or an image path, got {type(img).__name__}"
+        )
     if img.dtype != np.uint8:
         raise TypeError(f"{name}: expected dtype uint8, got {img.dtype}")
     if img.ndim == 2:
@@ -54,7 +55,8 @@ def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
         raise ShapeError(f"{name}: expected shape (H, W, 3), got {img.shape}")
     if img.shape[2] == 1:
         img = np.repeat(img, 3, axis=2)
-    return img
+    out: np.ndarray = img
+    return out
 
 
 def to_network_input(batch: np.ndarray, device: torch.device) -> torch.Tensor:

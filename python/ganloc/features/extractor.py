@@ -30,8 +30,11 @@ def _size(value: SizeLike, name: str) -> Optional[tuple[int, int]]:
         raise TypeError(f"{name}: expected an int, (h, w) or None, got bool")
     if isinstance(value, (int, np.integer)):
         value = (int(value), int(value))
-    if (not isinstance(value, (tuple, list)) or len(value) != 2
-            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value)):
+    if (
+        not isinstance(value, (tuple, list))
+        or len(value) != 2
+        or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value)
+    ):
         raise TypeError(f"{name}: expected an int, (h, w) or None, got {value!r}")
     h, w = int(value[0]), int(value[1])
     if h < 1 or w < 1:
@@ -54,8 +57,9 @@ class FeatureExtractor:
         generator: A :class:`~ganloc.models.ResnetGenerator` (normally G_AB = ``G_A``).
         layers: Layer names (``"conv1"`` ... ``"uconv3"``, see
             :data:`ganloc.features.PAPER_LAYERS`); the paper's choice is ``("conv3",)``.
-        tap: Where each layer is read: ``"relu"`` (default, the layer's activated output),
-            ``"norm"`` or ``"conv"``; see :mod:`ganloc.features.fusion` for why.
+        tap: Where each layer is read: ``"conv"`` (default: before instance norm),
+            ``"norm"`` (after it) or ``"relu"`` (after the ReLU); see
+            :mod:`ganloc.features.fusion` for the measurements behind the default.
         out_size: Size of the returned maps, an int (square), (h, w), or ``None`` for each
             layer's native size. Default 64: the paper's 64 x 64 conv3 map, and the same
             size for every layer so their SSIM scores compare.
@@ -63,9 +67,16 @@ class FeatureExtractor:
             images as they are. Default 256 as in the paper.
         device: ``None``/``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``...
         batch_size: Images per forward pass.
-        channels_last: Run the network in channels-last memory format (faster CPU
-            convolutions with oneDNN; results equal up to float rounding).
+        channels_last: Run the network in channels-last memory format (results equal up
+            to float rounding).
+        amp: ``"none"`` (float32, default) or ``"bf16"``: bfloat16 autocast of the
+            convolutions (faster on CPUs with AMX / AVX-512 BF16 and on GPUs; fused maps
+            then differ from float32 by about 1 %, see benches/README.md). The fused sums
+            and the resizing are always float32.
         progress: Show a tqdm bar over batches.
+
+    The default call ``FeatureExtractor(G_AB)`` gives the paper's feature: conv3, fused,
+    64 x 64, from 256 x 256 inputs.
 
     Example:
         >>> from ganloc.models import define_G
@@ -78,12 +89,23 @@ class FeatureExtractor:
         ((2, 8, 8), dtype('float32'))
     """
 
-    def __init__(self, generator: ResnetGenerator, layers: Sequence[str] = ("conv3",),
-                 tap: str = DEFAULT_TAP, out_size: SizeLike = 64, image_size: SizeLike = 256,
-                 device: Optional[Union[str, torch.device]] = None, batch_size: int = 8,
-                 channels_last: bool = False, progress: bool = False) -> None:
+    def __init__(
+        self,
+        generator: ResnetGenerator,
+        layers: Sequence[str] = ("conv3",),
+        tap: str = DEFAULT_TAP,
+        out_size: SizeLike = 64,
+        image_size: SizeLike = 256,
+        device: Optional[Union[str, torch.device]] = None,
+        batch_size: int = 8,
+        channels_last: bool = False,
+        amp: str = "none",
+        progress: bool = False,
+    ) -> None:
         if not isinstance(generator, ResnetGenerator):
-            raise TypeError(f"generator: expected a ResnetGenerator, got {type(generator).__name__}")
+            raise TypeError(
+                f"generator: expected a ResnetGenerator, got {type(generator).__name__}"
+            )
         if isinstance(layers, str):
             layers = (layers,)
         layers = tuple(layers)
@@ -94,7 +116,11 @@ class FeatureExtractor:
         _check_tap(tap)
         for name in layers:
             tap_index(generator, name, tap)  # validates the name
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        if (
+            isinstance(batch_size, bool)
+            or not isinstance(batch_size, (int, np.integer))
+            or batch_size < 1
+        ):
             raise ParameterError(f"batch_size: must be an integer >= 1, got {batch_size!r}")
         self.layers: tuple[str, ...] = layers
         self.tap = tap
@@ -102,9 +128,14 @@ class FeatureExtractor:
         self.image_size = _size(image_size, "image_size")
         if self.image_size is not None and (self.image_size[0] % 4 or self.image_size[1] % 4):
             raise ParameterError(f"image_size: must be multiples of 4, got {self.image_size}")
-        self.device = resolve_device(device if not isinstance(device, torch.device) else str(device))
+        self.device = resolve_device(
+            device if not isinstance(device, torch.device) else str(device)
+        )
         self.batch_size = int(batch_size)
         self.channels_last = bool(channels_last)
+        if amp not in ("none", "bf16"):
+            raise ParameterError(f"amp: must be 'none' or 'bf16', got {amp!r}")
+        self.amp = amp
         self.progress = bool(progress)
         g = copy.deepcopy(generator).to(self.device).eval()
         g.requires_grad_(False)
@@ -113,8 +144,9 @@ class FeatureExtractor:
         self.generator = g
 
     @classmethod
-    def from_checkpoint(cls, path: Union[str, "os.PathLike[str]"], key: str = "G_A",
-                        **kwargs: Any) -> "FeatureExtractor":
+    def from_checkpoint(
+        cls, path: Union[str, os.PathLike[str]], key: str = "G_A", **kwargs: Any
+    ) -> FeatureExtractor:
         """Build from an official ``*_net_G_A.pth`` or a ganloc training checkpoint.
 
         Args:
@@ -136,27 +168,41 @@ class FeatureExtractor:
             Layer -> (N, h, w) float32 tensor on ``self.device`` (``out_size`` when set).
         """
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-            raise TypeError(f"x: expected a floating torch.Tensor, got {type(x).__name__}"
-                            + (f" of {x.dtype}" if isinstance(x, torch.Tensor) else ""))
+            raise TypeError(
+                f"x: expected a floating torch.Tensor, got {type(x).__name__}"
+                + (f" of {x.dtype}" if isinstance(x, torch.Tensor) else "")
+            )
         if x.ndim != 4 or x.shape[1] != 3:
             raise ShapeError(f"x: expected shape (N, 3, H, W), got {tuple(x.shape)}")
         x = x.to(self.device, torch.float32)
         if self.image_size is not None and tuple(x.shape[-2:]) != self.image_size:
-            x = F.interpolate(x, size=self.image_size, mode="bicubic", align_corners=False,
-                              antialias=True).clamp_(-1.0, 1.0)
+            x = F.interpolate(
+                x, size=self.image_size, mode="bicubic", align_corners=False, antialias=True
+            ).clamp_(-1.0, 1.0)
         if self.image_size is None and (x.shape[-2] % 4 or x.shape[-1] % 4):
-            raise ShapeError(f"x: image height and width must be multiples of 4 when "
-                             f"image_size=None, got {tuple(x.shape[-2:])}")
+            raise ShapeError(
+                f"x: image height and width must be multiples of 4 when "
+                f"image_size=None, got {tuple(x.shape[-2:])}"
+            )
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            maps = fused_features(self.generator, x, self.layers, self.tap)
+            if self.amp == "bf16":
+                with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16):
+                    maps = fused_features(self.generator, x, self.layers, self.tap)
+            else:
+                maps = fused_features(self.generator, x, self.layers, self.tap)
             if self.out_size is not None:
                 for k, m in maps.items():
                     if tuple(m.shape[-2:]) != self.out_size:
                         shrink = m.shape[-2] > self.out_size[0] or m.shape[-1] > self.out_size[1]
-                        maps[k] = F.interpolate(m[:, None], size=self.out_size, mode="bilinear",
-                                                align_corners=False, antialias=shrink)[:, 0]
+                        maps[k] = F.interpolate(
+                            m[:, None],
+                            size=self.out_size,
+                            mode="bilinear",
+                            align_corners=False,
+                            antialias=shrink,
+                        )[:, 0]
         return maps
 
     # ------------------------------------------------------------------ arrays
@@ -165,14 +211,25 @@ class FeatureExtractor:
         if len(shapes) == 1:
             return to_network_input(np.stack(imgs), self.device)
         if self.image_size is None:
-            raise ShapeError(f"images: differently sized images {sorted(shapes)[:3]} need an "
-                             f"image_size to be resized to")
-        parts = [F.interpolate(to_network_input(im[None], self.device), size=self.image_size,
-                               mode="bicubic", align_corners=False, antialias=True)
-                 for im in imgs]
+            raise ShapeError(
+                f"images: differently sized images {sorted(shapes)[:3]} need an "
+                f"image_size to be resized to"
+            )
+        parts = [
+            F.interpolate(
+                to_network_input(im[None], self.device),
+                size=self.image_size,
+                mode="bicubic",
+                align_corners=False,
+                antialias=True,
+            )
+            for im in imgs
+        ]
         return torch.cat(parts).clamp_(-1.0, 1.0)
 
-    def extract(self, images: Union[np.ndarray, Sequence[Any], torch.Tensor]) -> dict[str, np.ndarray]:
+    def extract(
+        self, images: Union[np.ndarray, Sequence[Any], torch.Tensor]
+    ) -> dict[str, np.ndarray]:
         """Fused maps of a set of images.
 
         Args:
@@ -190,9 +247,12 @@ class FeatureExtractor:
         """
         if isinstance(images, torch.Tensor):
             if images.ndim != 4 or images.shape[0] == 0:
-                raise ShapeError(f"images: expected a non-empty (N, 3, H, W) tensor, "
-                                 f"got {tuple(images.shape)}")
-            chunks = [images[i:i + self.batch_size] for i in range(0, images.shape[0], self.batch_size)]
+                raise ShapeError(
+                    f"images: expected a non-empty (N, 3, H, W) tensor, got {tuple(images.shape)}"
+                )
+            chunks: list[Any] = [
+                images[i : i + self.batch_size] for i in range(0, images.shape[0], self.batch_size)
+            ]
             n = images.shape[0]
             get = None
         else:
@@ -202,30 +262,39 @@ class FeatureExtractor:
                 if images.ndim != 4:
                     raise ShapeError(f"images: expected (N, H, W, 3), got {images.shape}")
             elif isinstance(images, (str, os.PathLike)) or not isinstance(images, Sequence):
-                raise TypeError(f"images: expected an array, a sequence of arrays/paths or a "
-                                f"tensor, got {type(images).__name__}")
+                raise TypeError(
+                    f"images: expected an array, a sequence of arrays/paths or a "
+                    f"tensor, got {type(images).__name__}"
+                )
             n = len(images)
-            chunks = [images[i:i + self.batch_size] for i in range(0, n, self.batch_size)]
+            chunks = [images[i : i + self.batch_size] for i in range(0, n, self.batch_size)]
             get = True
         if n == 0:
             raise ShapeError("images: no images given")
         outs: dict[str, list[np.ndarray]] = {k: [] for k in self.layers}
-        for ci, chunk in enumerate(tqdm(chunks, desc="features", unit="batch",
-                                        disable=not self.progress)):
+        for ci, chunk in enumerate(
+            tqdm(chunks, desc="features", unit="batch", disable=not self.progress)
+        ):
             if get is None:
                 x = chunk
             else:
-                imgs = [as_rgb_uint8(im, f"images[{ci * self.batch_size + j}]")
-                        for j, im in enumerate(chunk)]
+                imgs = [
+                    as_rgb_uint8(im, f"images[{ci * self.batch_size + j}]")
+                    for j, im in enumerate(chunk)
+                ]
                 x = self._batch_tensor(imgs)
             for k, m in self.extract_tensor(x).items():
                 outs[k].append(m.float().cpu().numpy())
-        res = {k: np.ascontiguousarray(np.concatenate(v), dtype=np.float32) for k, v in outs.items()}
+        res = {
+            k: np.ascontiguousarray(np.concatenate(v), dtype=np.float32) for k, v in outs.items()
+        }
         logger.debug("extracted %s for %d images", {k: v.shape for k, v in res.items()}, n)
         return res
 
     def __repr__(self) -> str:
         g = self.generator
-        return (f"FeatureExtractor(layers={self.layers}, tap={self.tap!r}, out_size={self.out_size}, "
-                f"image_size={self.image_size}, device={self.device}, ngf={g.ngf}, "
-                f"n_blocks={g.n_blocks})")
+        return (
+            f"FeatureExtractor(layers={self.layers}, tap={self.tap!r}, out_size={self.out_size}, "
+            f"image_size={self.image_size}, device={self.device}, ngf={g.ngf}, "
+            f"n_blocks={g.n_blocks})"
+        )

@@ -20,20 +20,27 @@ and the output convolution (Table 1's Uconv3 size matches the last one).
 
 Tap points (``tap``):
 
-* ``"conv"``: the raw convolution output, before instance norm.
-* ``"norm"``: after instance norm (affine-free). Every channel then has zero spatial mean
-  and unit variance *per image*, so the Eq. 4 channel sum has exactly zero spatial mean and
-  each channel contributes with the same energy however informative it is; positive and
-  negative responses of different channels cancel. This is the tap that makes the fused
-  map ≈ 0 (up to the cancellations) and is kept only for experiments.
-* ``"relu"`` (**default**): after the ReLU, i.e. the layer's output as the paper describes
-  it ("instance normalization after convolution operation ... Relu is used to activate
-  these layers"), and what a TensorFlow layer ``relu(instance_norm(conv(x)))`` returns.
-  The sum then counts where channels fire and how strongly, is non-negative and keeps
-  structure (edges, geometry) rather than absolute brightness, which instance norm has
-  removed. The pre-norm ``"conv"`` map, in contrast, still carries the image's global
-  brightness and contrast through the conv's linear response: exactly the appearance
-  changes the features should be invariant to.
+* ``"conv"`` (**default**): the convolution output, before instance norm.
+* ``"norm"``: after the affine-free instance norm. Every channel then has zero spatial mean
+  and unit variance *per image*, so the Eq. 4 sum has exactly zero spatial mean (the
+  "≈ 0" map): each channel is rescaled by its own image-dependent 1/std, channels of
+  opposite sign cancel, and the map's overall level carries no information.
+* ``"relu"``: after the ReLU, the activated layer output ``relu(IN(conv(x)))``.
+
+Why ``"conv"``: measured, not assumed. ``benches/bench_cyclegan.py layers`` trains a small
+CycleGAN (``cpu`` preset) on real Nordland summer -> winter frames and ranks the layers per
+tap by the max F1 of SSIM place matching on 400 held-out place pairs (tolerance 1). In two
+runs (seed 0 / 1500 iterations, seed 1 / 3000 iterations) conv3 scored F1 0.153 / 0.450
+pre-norm, 0.140 / 0.399 post-norm and only 0.068 / 0.111 post-ReLU; pre- and post-norm
+were close at every layer (pre-norm ahead at conv3, the paper's layer, in both runs), while
+the post-ReLU sums (non-negative, dominated by whichever channels fire strongly, e.g.
+bright sky) were far behind at conv1-conv3. The
+pre-norm map keeps each channel's own gain, which instance norm would equalise, and its
+sum equals one convolution (the summed kernel) of the previous layer's non-linear
+activations, so it is a learned, smooth structure map; SSIM's per-map min-max
+normalisation removes the global brightness/contrast offsets it still carries. The numbers
+are in benches/README.md; rerun :func:`ganloc.features.select_layer` with ``tap=...`` to
+check on your own data.
 
 Residual blocks have no norm/ReLU after their sum ``x + conv_block(x)``; for them every tap
 is the block output. For ``uconv3`` (the output conv, no norm) ``"conv"`` is the pre-Tanh
@@ -51,16 +58,27 @@ import torch
 from ganloc.exceptions import ParameterError
 from ganloc.models.cyclegan import ResnetGenerator
 
-__all__ = ["DEFAULT_TAP", "PAPER_LAYERS", "TAPS", "Tap", "fuse", "fused_features", "layer_names",
-           "output_sizes", "tap_index"]
+__all__ = [
+    "DEFAULT_TAP",
+    "PAPER_LAYERS",
+    "TAPS",
+    "Tap",
+    "fuse",
+    "fused_features",
+    "layer_names",
+    "output_sizes",
+    "tap_index",
+]
 
 Tap = Literal["conv", "norm", "relu"]
 TAPS: tuple[str, ...] = ("conv", "norm", "relu")
-DEFAULT_TAP: Tap = "relu"
+DEFAULT_TAP: Tap = "conv"
 
 #: The paper's 15 layer names for the 9-block generator.
 PAPER_LAYERS: tuple[str, ...] = (
-    ("conv1", "conv2", "conv3") + tuple(f"res{i}" for i in range(1, 10)) + ("uconv1", "uconv2", "uconv3")
+    ("conv1", "conv2", "conv3")
+    + tuple(f"res{i}" for i in range(1, 10))
+    + ("uconv1", "uconv2", "uconv3")
 )
 
 
@@ -107,8 +125,9 @@ def fuse(x: torch.Tensor) -> torch.Tensor:
     return x.sum(dim=1, dtype=torch.float32)
 
 
-def fused_features(generator: ResnetGenerator, x: torch.Tensor, layers: Sequence[str],
-                   tap: str = DEFAULT_TAP) -> dict[str, torch.Tensor]:
+def fused_features(
+    generator: ResnetGenerator, x: torch.Tensor, layers: Sequence[str], tap: str = DEFAULT_TAP
+) -> dict[str, torch.Tensor]:
     """Run ``generator`` up to the deepest requested layer and fuse the tapped outputs.
 
     Only the modules up to the last needed index run; each tapped activation is reduced to
@@ -148,7 +167,9 @@ def fused_features(generator: ResnetGenerator, x: torch.Tensor, layers: Sequence
     return {name: out[name] for name in layers}
 
 
-def output_sizes(generator: ResnetGenerator, image_hw: tuple[int, int]) -> Mapping[str, tuple[int, int, int]]:
+def output_sizes(
+    generator: ResnetGenerator, image_hw: tuple[int, int]
+) -> Mapping[str, tuple[int, int, int]]:
     """(C, h, w) of every named layer for an input of ``image_hw`` = (H, W) (multiples of 4)."""
     hgt, wid = image_hw
     res: dict[str, tuple[int, int, int]] = {}

@@ -93,7 +93,8 @@ class ResnetBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Apply the block."""
-        return x + self.conv_block(x)
+        out: torch.Tensor = x + self.conv_block(x)
+        return out
 
 
 @dataclass(frozen=True)
@@ -142,8 +143,14 @@ class ResnetGenerator(nn.Module):
         multiples of 4 for the output to have the input's size.
     """
 
-    def __init__(self, input_nc: int = 3, output_nc: int = 3, ngf: int = 64, n_blocks: int = 9,
-                 use_dropout: bool = False) -> None:
+    def __init__(
+        self,
+        input_nc: int = 3,
+        output_nc: int = 3,
+        ngf: int = 64,
+        n_blocks: int = 9,
+        use_dropout: bool = False,
+    ) -> None:
         super().__init__()
         _check_int("input_nc", input_nc, 1)
         _check_int("output_nc", output_nc, 1)
@@ -160,7 +167,9 @@ class ResnetGenerator(nn.Module):
         for i in range(2):  # down-sampling
             mult = 2**i
             layers += [
-                nn.Conv2d(ngf * mult, ngf * mult * 2, kernel_size=3, stride=2, padding=1, bias=True),
+                nn.Conv2d(
+                    ngf * mult, ngf * mult * 2, kernel_size=3, stride=2, padding=1, bias=True
+                ),
                 nn.InstanceNorm2d(ngf * mult * 2),
                 nn.ReLU(True),
             ]
@@ -169,8 +178,15 @@ class ResnetGenerator(nn.Module):
         for i in range(2):  # up-sampling
             mult = 2 ** (2 - i)
             layers += [
-                nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, kernel_size=3, stride=2, padding=1,
-                                   output_padding=1, bias=True),
+                nn.ConvTranspose2d(
+                    ngf * mult,
+                    ngf * mult // 2,
+                    kernel_size=3,
+                    stride=2,
+                    padding=1,
+                    output_padding=1,
+                    bias=True,
+                ),
                 nn.InstanceNorm2d(ngf * mult // 2),
                 nn.ReLU(True),
             ]
@@ -183,9 +199,10 @@ class ResnetGenerator(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Translate a batch of images in [-1, 1]."""
-        return self.model(x)
+        out: torch.Tensor = self.model(x)
+        return out
 
-    def layers(self) -> "OrderedDict[str, GeneratorLayer]":
+    def layers(self) -> OrderedDict[str, GeneratorLayer]:
         """The paper's named layers (conv1-3, res1..resB, uconv1-3) and their module indices.
 
         Returns:
@@ -224,20 +241,25 @@ class NLayerDiscriminator(nn.Module):
         _check_int("n_layers", n_layers, 1)
         self.input_nc, self.ndf, self.n_layers = input_nc, ndf, n_layers
         kw, padw = 4, 1
-        seq: list[nn.Module] = [nn.Conv2d(input_nc, ndf, kernel_size=kw, stride=2, padding=padw),
-                                nn.LeakyReLU(0.2, True)]
+        seq: list[nn.Module] = [
+            nn.Conv2d(input_nc, ndf, kernel_size=kw, stride=2, padding=padw),
+            nn.LeakyReLU(0.2, True),
+        ]
         nf_mult = 1
         for n in range(1, n_layers):
             nf_prev, nf_mult = nf_mult, min(2**n, 8)
             seq += [
-                nn.Conv2d(ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=2, padding=padw,
-                          bias=True),
+                nn.Conv2d(
+                    ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=2, padding=padw, bias=True
+                ),
                 nn.InstanceNorm2d(ndf * nf_mult),
                 nn.LeakyReLU(0.2, True),
             ]
         nf_prev, nf_mult = nf_mult, min(2**n_layers, 8)
         seq += [
-            nn.Conv2d(ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=1, padding=padw, bias=True),
+            nn.Conv2d(
+                ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=1, padding=padw, bias=True
+            ),
             nn.InstanceNorm2d(ndf * nf_mult),
             nn.LeakyReLU(0.2, True),
             nn.Conv2d(ndf * nf_mult, 1, kernel_size=kw, stride=1, padding=padw),
@@ -246,7 +268,8 @@ class NLayerDiscriminator(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Patch logits of a batch of images."""
-        return self.model(x)
+        out: torch.Tensor = self.model(x)
+        return out
 
 
 def init_weights(net: nn.Module, gain: float = 0.02) -> nn.Module:
@@ -273,14 +296,16 @@ def init_weights(net: nn.Module, gain: float = 0.02) -> nn.Module:
     return net
 
 
-def define_G(ngf: int = 64, n_blocks: int = 9, input_nc: int = 3, output_nc: int = 3,
-             init_gain: float = 0.02) -> ResnetGenerator:
+def define_G(
+    ngf: int = 64, n_blocks: int = 9, input_nc: int = 3, output_nc: int = 3, init_gain: float = 0.02
+) -> ResnetGenerator:
     """A freshly initialised :class:`ResnetGenerator` (N(0, init_gain) weights)."""
     return init_weights(ResnetGenerator(input_nc, output_nc, ngf, n_blocks), init_gain)  # type: ignore[return-value]
 
 
-def define_D(ndf: int = 64, n_layers: int = 3, input_nc: int = 3,
-             init_gain: float = 0.02) -> NLayerDiscriminator:
+def define_D(
+    ndf: int = 64, n_layers: int = 3, input_nc: int = 3, init_gain: float = 0.02
+) -> NLayerDiscriminator:
     """A freshly initialised :class:`NLayerDiscriminator` (N(0, init_gain) weights)."""
     return init_weights(NLayerDiscriminator(input_nc, ndf, n_layers), init_gain)  # type: ignore[return-value]
 
@@ -293,14 +318,14 @@ def count_parameters(net: nn.Module) -> int:
 _RES_KEY = re.compile(r"^model\.(\d+)\.conv_block\.")
 
 
-def _clean_state_dict(sd: Mapping[str, Any]) -> "OrderedDict[str, torch.Tensor]":
+def _clean_state_dict(sd: Mapping[str, Any]) -> OrderedDict[str, torch.Tensor]:
     """Strip a DataParallel ``module.`` prefix and pre-0.4 InstanceNorm running stats."""
     out: OrderedDict[str, torch.Tensor] = OrderedDict()
     for k, v in sd.items():
         if not isinstance(v, torch.Tensor):
             continue
         if k.startswith("module."):
-            k = k[len("module."):]
+            k = k[len("module.") :]
         if k.endswith(("running_mean", "running_var", "num_batches_tracked")):
             continue  # InstanceNorm(track_running_stats=True) buffers of old checkpoints
         out[k] = v
@@ -311,20 +336,27 @@ def _infer_generator_shape(sd: Mapping[str, torch.Tensor], where: str) -> tuple[
     """(input_nc, output_nc, ngf, n_blocks) of a generator state_dict."""
     w1 = sd.get("model.1.weight")
     if w1 is None or w1.ndim != 4:
-        raise CheckpointError(f"{where}: not a ResnetGenerator state_dict (no 4-D 'model.1.weight'; "
-                              f"keys start {list(sd)[:4]})")
+        raise CheckpointError(
+            f"{where}: not a ResnetGenerator state_dict (no 4-D 'model.1.weight'; "
+            f"keys start {list(sd)[:4]})"
+        )
     ngf, input_nc = int(w1.shape[0]), int(w1.shape[1])
     blocks = {int(m.group(1)) for k in sd if (m := _RES_KEY.match(k))}
     n_blocks = len(blocks)
     last = sd.get(f"model.{17 + n_blocks}.weight")
     if last is None or last.ndim != 4:
-        raise CheckpointError(f"{where}: cannot find the output conv 'model.{17 + n_blocks}.weight' "
-                              f"for a {n_blocks}-block generator")
+        raise CheckpointError(
+            f"{where}: cannot find the output conv 'model.{17 + n_blocks}.weight' "
+            f"for a {n_blocks}-block generator"
+        )
     return input_nc, int(last.shape[0]), ngf, n_blocks
 
 
-def load_generator(source: Union[PathLike, Mapping[str, Any]], key: Literal["G_A", "G_B"] = "G_A",
-                   map_location: Union[str, torch.device] = "cpu") -> ResnetGenerator:
+def load_generator(
+    source: Union[PathLike, Mapping[str, Any]],
+    key: Literal["G_A", "G_B"] = "G_A",
+    map_location: Union[str, torch.device] = "cpu",
+) -> ResnetGenerator:
     """Build a :class:`ResnetGenerator` from a checkpoint and load it with ``strict=True``.
 
     Accepted sources: an official ``latest_net_G_A.pth`` / ``*_net_G_B.pth`` (a bare
@@ -347,7 +379,9 @@ def load_generator(source: Union[PathLike, Mapping[str, Any]], key: Literal["G_A
         CheckpointError: Unreadable file, or the weights do not form a generator.
     """
     where = str(source) if not isinstance(source, Mapping) else "state_dict"
-    obj: Mapping[str, Any] = load_checkpoint(source, map_location) if not isinstance(source, Mapping) else source
+    obj: Mapping[str, Any] = (
+        load_checkpoint(source, map_location) if not isinstance(source, Mapping) else source
+    )
     if key in obj and isinstance(obj[key], Mapping):
         obj = obj[key]
     sd = _clean_state_dict(obj)
@@ -357,8 +391,9 @@ def load_generator(source: Union[PathLike, Mapping[str, Any]], key: Literal["G_A
     try:
         g.load_state_dict(sd, strict=True)
     except RuntimeError as e:
-        raise CheckpointError(f"{where}: weights do not match a ResnetGenerator(ngf={ngf}, "
-                              f"n_blocks={n_blocks}): {e}") from e
+        raise CheckpointError(
+            f"{where}: weights do not match a ResnetGenerator(ngf={ngf}, n_blocks={n_blocks}): {e}"
+        ) from e
     return g.to(map_location).eval()
 
 

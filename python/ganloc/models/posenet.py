@@ -76,6 +76,10 @@ class PoseNetSpec:
             PoseNet), multiplied by ``width``.
         input_size: Inputs are resized (bilinear) to ``input_size x input_size`` inside
             the model (the paper: 64x64 fused maps → 256x256); None keeps their size.
+        input_norm: ``"dataset"`` (subtract/divide the training set's per-channel mean and
+            std, stored in the model) or ``"per_image"`` (standardise every image and
+            channel on its own: invariant to a global gain/offset change of the input,
+            e.g. a condition-dependent activation scale of fused maps).
     """
 
     in_channels: int = 1
@@ -86,6 +90,7 @@ class PoseNetSpec:
     aux_dropout: float = 0.7
     fc_dim: int = 2048
     input_size: Optional[int] = None
+    input_norm: Literal["dataset", "per_image"] = "dataset"
 
     def __post_init__(self) -> None:
         if not isinstance(self.in_channels, int) or self.in_channels < 1:
@@ -105,6 +110,9 @@ class PoseNetSpec:
                                             or self.input_size < 16):
             raise ParameterError(f"input_size: expected None or an int >= 16, "
                                  f"got {self.input_size!r}")
+        if self.input_norm not in ("dataset", "per_image"):
+            raise ParameterError(f"input_norm: expected 'dataset' or 'per_image', "
+                                 f"got {self.input_norm!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as a plain dict (checkpoint-safe)."""
@@ -197,8 +205,9 @@ class PoseNet(nn.Module):
 
     Shape:
         Input ``(N, C, H, W)`` float32 with ``C = spec.in_channels`` and ``H, W >= 16``
-        (the paper uses 256x256; with ``spec.input_size`` set, any size is resized to it). :meth:`forward` returns ``(N, 7)`` normalised
-        regressions ``[x_n, y_n, z_n, qw, qx, qy, qz]`` (quaternion not unit-normalised).
+        (the paper uses 256x256; with ``spec.input_size`` set, any size is resized to
+        it). :meth:`forward` returns ``(N, 7)`` normalised regressions
+        ``[x_n, y_n, z_n, qw, qx, qy, qz]`` (quaternion not unit-normalised).
 
     Example:
         >>> net = PoseNet(in_channels=1, width=0.125, aux_heads=False)
@@ -238,7 +247,8 @@ class PoseNet(nn.Module):
         blocks: dict[str, Inception] = {}
         cin = c192
         for name, chans in _INCEPTION.items():
-            blocks[name] = Inception(cin, *(_ch(c, w) for c in chans), batch_norm=bn)
+            c1, c3r, c3, c5r, c5, cp = (_ch(c, w) for c in chans)
+            blocks[name] = Inception(cin, c1, c3r, c3, c5r, c5, cp, batch_norm=bn)
             cin = blocks[name].out_channels
         self.inc3 = nn.Sequential(blocks["3a"], blocks["3b"], nn.MaxPool2d(3, 2, ceil_mode=True))
         self.inc4a = blocks["4a"]
@@ -338,6 +348,9 @@ class PoseNet(nn.Module):
         s = self.spec.input_size
         if s is not None and tuple(x.shape[2:]) != (s, s):
             x = F.interpolate(x, size=(s, s), mode="bilinear", align_corners=False)
+        if self.spec.input_norm == "per_image":
+            mu = x.mean(dim=(2, 3), keepdim=True)
+            x = (x - mu) / x.std(dim=(2, 3), keepdim=True).clamp_min(1e-6)
         return (x - self.input_mean.view(1, -1, 1, 1)) / self.input_std.view(1, -1, 1, 1)
 
     def forward_all(self, x: torch.Tensor) -> list[torch.Tensor]:

@@ -80,7 +80,7 @@ DEFAULTS: dict[str, Any] = {
     },
     "features": {
         "layer": "auto",          # "auto" = select by F1 on the paired set below
-        "tap": "relu",
+        "tap": "conv",            # ganloc.features.DEFAULT_TAP: before instance norm
         "out_size": 64,
         "image_size": 128,
         "select_database": "summer",

@@ -1,5 +1,32 @@
-"""Training loops."""
+"""Training loops: multi-condition CycleGAN (paper section III-A)."""
 
-from ganloc.training.posenet import PoseTrainConfig, predict_poses, train_posenet
+from ganloc.training.config import PRESETS, CycleGANConfig
+from ganloc.training.cyclegan import LOSS_COLUMNS, CycleGANTrainer, train_cyclegan
+from ganloc.training.image_pool import ImagePool
+from ganloc.training.losses import GANLoss
+from ganloc.training.posenet import (
+    FeatureCache,
+    PoseTrainConfig,
+    compare_on_route,
+    load_posenet,
+    predict_poses,
+    train_posenet,
+)
+from ganloc.training.sampling import UnpairedSampler
 
-__all__ = ["PoseTrainConfig", "predict_poses", "train_posenet"]
+__all__ = [
+    "LOSS_COLUMNS",
+    "PRESETS",
+    "CycleGANConfig",
+    "CycleGANTrainer",
+    "FeatureCache",
+    "GANLoss",
+    "ImagePool",
+    "PoseTrainConfig",
+    "UnpairedSampler",
+    "compare_on_route",
+    "load_posenet",
+    "predict_poses",
+    "train_cyclegan",
+    "train_posenet",
+]

@@ -1,0 +1,303 @@
+"""Layer selection: which fused map is the most appearance-invariant (section III-B, Fig. 5).
+
+For two image sets of the same places under two conditions (``images_a[i]`` and
+``images_b[i]`` show place ``i``), every layer's fused maps of both sets are compared by
+SSIM (the Rust score-matrix core: queries = ``images_b``, database = ``images_a``), and the
+score matrix is scored with the max F1 of the metrics core
+(:func:`ganloc.evaluation.metrics.evaluate`) under the ``"single"`` protocol (each query's
+best match is a positive when it passes the threshold; a true positive when it lies within
+``tolerance`` places of the query). The layer with the
+highest F1 wins; ties go to the earlier layer.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence, Union
+
+import numpy as np
+
+from ganloc._logging import logger
+from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.features.extractor import FeatureExtractor, SizeLike
+from ganloc.features.fusion import DEFAULT_TAP, layer_names
+from ganloc.models.cyclegan import ResnetGenerator
+
+__all__ = ["LayerSelection", "select_layer"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+@dataclass
+class LayerSelection:
+    """Result of :func:`select_layer`.
+
+    Attributes:
+        best_layer: Name of the layer with the highest max F1.
+        f1: Layer -> max F1, in network order.
+        thresholds: Layer -> SSIM threshold at the max F1.
+        recall_at_1: Layer -> recall@1 (fraction of queries whose best match is correct).
+        tap: The tap point used.
+        n_places: Number of image pairs.
+        out_dir: Where the figures went (``None``: not written).
+        files: Written files by role (``"bar_chart"``, ``"overview"``, ``"grid:<layer>"``,
+            ``"json"``).
+    """
+
+    best_layer: str
+    f1: dict[str, float]
+    thresholds: dict[str, float]
+    recall_at_1: dict[str, float]
+    tap: str
+    n_places: int
+    out_dir: Optional[Path] = None
+    files: dict[str, Path] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict."""
+        return {
+            "best_layer": self.best_layer,
+            "f1": self.f1,
+            "thresholds": self.thresholds,
+            "recall_at_1": self.recall_at_1,
+            "tap": self.tap,
+            "n_places": self.n_places,
+            "files": {k: str(v) for k, v in self.files.items()},
+        }
+
+
+def _evaluate(scores: np.ndarray, tolerance: int) -> tuple[float, float, float]:
+    """(max F1, its threshold, recall@1) of a (Q, D) score matrix, diagonal ground truth."""
+    from ganloc.evaluation import metrics
+
+    gt = metrics.gt_from_tolerance(scores.shape[0], scores.shape[1], tolerance)
+    r = metrics.evaluate(scores, gt, protocol="single", ks=(1,))
+    return float(r.max_f1), float(r.f1_threshold), float(r.recall_at_k[1])
+
+
+def select_layer(
+    generator: ResnetGenerator,
+    images_a: Any,
+    images_b: Any,
+    *,
+    layers: Optional[Sequence[str]] = None,
+    tap: str = DEFAULT_TAP,
+    tolerance: int = 0,
+    out_size: SizeLike = 64,
+    image_size: SizeLike = 256,
+    labels: tuple[str, str] = ("A", "B"),
+    out_dir: Optional[PathLike] = None,
+    n_grid: int = 4,
+    device: Optional[str] = None,
+    batch_size: int = 8,
+    progress: bool = True,
+) -> LayerSelection:
+    """Rank the generator's layers by the max F1 of SSIM place matching (Fig. 5).
+
+    Args:
+        generator: G_AB (any ngf / n_blocks).
+        images_a: Images of condition A (database), one per place: (N, H, W, 3) uint8 or a
+            sequence of arrays / paths.
+        images_b: The same N places under condition B (queries), same forms.
+        layers: Layers to compare (default all: conv1-3, res1..resB, uconv1-3).
+        tap: Tap point (``"conv"`` default, ``"norm"``, ``"relu"``).
+        tolerance: A match within this many places of the true one counts as correct.
+        out_size: Size the fused maps are compared at (64: the paper's conv3 size for every
+            layer; ``None``: native sizes, slow for conv1 at 256 x 256).
+        image_size: Network input size (256 as in the paper; ``None`` = as given).
+        labels: Names of the two conditions for the figures.
+        out_dir: Write ``layer_f1.png`` (Fig. 5 bar chart), ``fused_overview.png``
+            (Fig. 3-like: images and every layer's fused map), ``fused_<layer>.png`` per
+            layer and ``layer_selection.json`` there. ``None``: no files.
+        n_grid: Places shown in the grids.
+        device: Torch device (``None`` = auto).
+        batch_size: Images per forward pass.
+        progress: tqdm bars.
+
+    Returns:
+        A :class:`LayerSelection` with ``best_layer`` and the per-layer F1.
+
+    Raises:
+        ShapeError: The sets differ in length or are empty.
+        ParameterError: Unknown layer / tap, negative tolerance.
+    """
+    names = tuple(layers) if layers is not None else layer_names(generator)
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, np.integer)) or tolerance < 0:
+        raise ParameterError(f"tolerance: must be an integer >= 0, got {tolerance!r}")
+    n_a, n_b = len(images_a), len(images_b)
+    if n_a == 0 or n_b == 0:
+        raise ShapeError("images_a, images_b: both sets need images")
+    if n_a != n_b:
+        raise ShapeError(f"images_b: must pair images_a one to one ({n_a} images), got {n_b}")
+    if n_a < 2:
+        raise ShapeError("images_a: at least 2 places are needed to rank layers")
+    fx = FeatureExtractor(
+        generator,
+        layers=names,
+        tap=tap,
+        out_size=out_size,
+        image_size=image_size,
+        device=device,
+        batch_size=batch_size,
+        progress=progress,
+    )
+    maps_a = fx.extract(images_a)
+    maps_b = fx.extract(images_b)
+    from ganloc.evaluation.ssim import score_matrix
+
+    f1: dict[str, float] = {}
+    thr: dict[str, float] = {}
+    r1: dict[str, float] = {}
+    for name in names:
+        s = score_matrix(maps_b[name], maps_a[name])
+        f1[name], thr[name], r1[name] = _evaluate(s, int(tolerance))
+        logger.info("layer %-7s max F1 %.4f  recall@1 %.4f", name, f1[name], r1[name])
+    best = max(names, key=lambda k: (f1[k], -names.index(k)))
+    res = LayerSelection(best, f1, thr, r1, tap, n_a)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        res.out_dir = out
+        res.files["bar_chart"] = _bar_chart(res, out / "layer_f1.png", labels)
+        k = min(n_grid, n_a)
+        idx = np.linspace(0, n_a - 1, k).round().astype(int) if k > 1 else np.array([0])
+        img_a = [_show_image(images_a[i]) for i in idx]
+        img_b = [_show_image(images_b[i]) for i in idx]
+        res.files["overview"] = _overview(
+            names, maps_a, maps_b, img_a, img_b, idx, labels, out / "fused_overview.png"
+        )
+        for name in names:
+            res.files[f"grid:{name}"] = _layer_grid(
+                name,
+                maps_a[name][idx],
+                maps_b[name][idx],
+                img_a,
+                img_b,
+                idx,
+                labels,
+                f1[name],
+                out / f"fused_{name}.png",
+            )
+        jp = out / "layer_selection.json"
+        res.files["json"] = jp
+        jp.write_text(json.dumps(res.to_dict(), indent=2))
+    logger.info("best layer: %s (F1 %.4f)", best, f1[best])
+    return res
+
+
+# ---------------------------------------------------------------------- figures
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _show_image(item: Any) -> np.ndarray:
+    from ganloc.features._images import as_rgb_uint8
+
+    if hasattr(item, "detach"):  # a (3, H, W) tensor in [-1, 1]
+        t = (item.detach().float().cpu().clamp(-1, 1) + 1) * 127.5
+        arr: np.ndarray = t.byte().permute(1, 2, 0).numpy()
+        return arr
+    return as_rgb_uint8(item)
+
+
+def _bar_chart(res: LayerSelection, path: Path, labels: tuple[str, str]) -> Path:
+    plt = _plt()
+    names = list(res.f1)
+    vals = [res.f1[n] for n in names]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(names)), 3.6))
+    colors = ["tab:red" if n == res.best_layer else "tab:blue" for n in names]
+    ax.bar(range(len(names)), vals, color=colors)
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=45, ha="right")
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("max F1")
+    ax.set_title(f"F1 per layer, {labels[0]} vs {labels[1]} ({res.n_places} places, tap={res.tap})")
+    for i, v in enumerate(vals):
+        ax.text(i, v + 0.01, f"{v:.2f}", ha="center", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _overview(
+    names: Sequence[str],
+    maps_a: dict[str, np.ndarray],
+    maps_b: dict[str, np.ndarray],
+    img_a: list[np.ndarray],
+    img_b: list[np.ndarray],
+    idx: np.ndarray,
+    labels: tuple[str, str],
+    path: Path,
+) -> Path:
+    plt = _plt()
+    rows = []
+    for j, i in enumerate(idx[:2]):
+        rows.append((f"{labels[0]} #{i}", img_a[j], {n: maps_a[n][i] for n in names}))
+        rows.append((f"{labels[1]} #{i}", img_b[j], {n: maps_b[n][i] for n in names}))
+    fig, axes = plt.subplots(
+        len(rows), len(names) + 1, figsize=(1.3 * (len(names) + 1), 1.4 * len(rows)), squeeze=False
+    )
+    for r, (lab, img, maps) in enumerate(rows):
+        axes[r][0].imshow(img)
+        axes[r][0].set_ylabel(lab, fontsize=7)
+        for k, n in enumerate(names):
+            axes[r][k + 1].imshow(maps[n], cmap="gray")
+            if r == 0:
+                axes[r][k + 1].set_title(n, fontsize=7)
+        for ax in axes[r]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    axes[0][0].set_title("input", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _layer_grid(
+    name: str,
+    fa: np.ndarray,
+    fb: np.ndarray,
+    img_a: list[np.ndarray],
+    img_b: list[np.ndarray],
+    idx: np.ndarray,
+    labels: tuple[str, str],
+    f1: float,
+    path: Path,
+) -> Path:
+    plt = _plt()
+    k = len(idx)
+    fig, axes = plt.subplots(4, k, figsize=(1.8 * k, 7.0), squeeze=False)
+    rows = (
+        (f"{labels[0]}", img_a, None),
+        (f"{labels[0]} fused", None, fa),
+        (f"{labels[1]}", img_b, None),
+        (f"{labels[1]} fused", None, fb),
+    )
+    for r, (lab, imgs, maps) in enumerate(rows):
+        for j in range(k):
+            ax = axes[r][j]
+            if imgs is not None:
+                ax.imshow(imgs[j])
+            elif maps is not None:
+                ax.imshow(maps[j], cmap="gray")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"place {idx[j]}", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(lab, fontsize=8)
+    fig.suptitle(f"{name}: max F1 {f1:.3f}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,867 @@
+"""Multi-condition CycleGAN training (paper section III-A, Eq. 1-3) with exact resume.
+
+Domain A is the union of M conditions sampled in balance, domain B one condition. The
+training step is the official one (pytorch-CycleGAN-and-pix2pix ``CycleGANModel``):
+``G_A`` (= the paper's G_AB) and ``G_B`` (= G_BA) are updated together by one Adam
+optimiser on
+
+    L_G = L_GAN(G_A, D_A) + L_GAN(G_B, D_B) + omega (|G_B(G_A(a)) - a|_1 + |G_A(G_B(b)) - b|_1)
+          [+ lambda_id (|G_A(b) - b|_1 + |G_B(a) - a|_1)]
+
+with the discriminators frozen, then ``D_A`` (judges B) and ``D_B`` (judges A) by a second
+Adam on ``0.5 (L(D(real), 1) + L(D(pool(fake)), 0))`` each.
+
+A run directory holds::
+
+    config.json           resolved configuration (+ conditions and sizes)
+    losses.csv            one row per iteration
+    loss_curve.png        Fig. 4: L_G (Eq. 3) and the discriminator losses vs iteration
+    translations.png      Fig. 3-like grid of G_AB / G_BA translations (also samples/)
+    checkpoints/latest.pt full training state, written atomically (+ iter_<n>.pt)
+    latest_net_G_A.pth .. latest_net_D_B.pth   bare state_dicts in the official layout
+
+Checkpoints hold only tensors, numbers, strings and containers, so they load with
+``torch.load(weights_only=True)``. All randomness of the data pipeline and the image pools
+comes from counter-based streams keyed by (seed, iteration), so a resumed CPU run
+reproduces the loss sequence of an uninterrupted one bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import itertools
+import json
+import os
+import random
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from ganloc._logging import logger
+from ganloc.exceptions import ParameterError
+from ganloc.features._images import as_rgb_uint8, to_network_input
+from ganloc.models.cyclegan import NLayerDiscriminator, ResnetGenerator, define_D, define_G
+from ganloc.training.config import CycleGANConfig
+from ganloc.training.image_pool import ImagePool
+from ganloc.training.losses import GANLoss
+from ganloc.training.sampling import UnpairedSampler, center_view
+from ganloc.utils.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ganloc.utils.rundir import new_run_dir, resolve_device
+
+__all__ = ["LOSS_COLUMNS", "CycleGANTrainer", "train_cyclegan"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+CHECKPOINT_FORMAT = "ganloc.cyclegan"
+CHECKPOINT_VERSION = 1
+_STREAM_POOL = 15
+
+#: Columns of ``losses.csv`` after ``iteration``: the generator objective of Eq. 3 (``G``),
+#: its parts, the discriminator losses, the learning rate and the step time.
+LOSS_COLUMNS: tuple[str, ...] = (
+    "G",
+    "G_A",
+    "G_B",
+    "cycle_A",
+    "cycle_B",
+    "idt_A",
+    "idt_B",
+    "D_A",
+    "D_B",
+)
+
+
+def _set_requires_grad(nets: Sequence[nn.Module], flag: bool) -> None:
+    for net in nets:
+        for p in net.parameters():
+            p.requires_grad_(flag)
+
+
+def _rng_state() -> dict[str, Any]:
+    """Torch / CUDA / NumPy (legacy) / Python RNG states as tensors, numbers and lists."""
+    np_state: tuple[Any, ...] = tuple(np.random.get_state(legacy=True))
+    py_state = random.getstate()
+    st: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": {
+            "version": int(py_state[0]),
+            "state": torch.tensor(py_state[1], dtype=torch.int64),
+        },
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # type: ignore[no-untyped-call]
+        st["cuda"] = [s.cpu() for s in torch.cuda.get_rng_state_all()]
+    return st
+
+
+def _set_rng_state(st: Mapping[str, Any]) -> None:
+    torch.set_rng_state(st["torch"].cpu())
+    n = st["numpy"]
+    np.random.set_state(
+        (
+            "MT19937",
+            n["keys"].numpy().astype(np.uint32),
+            n["pos"],
+            n["has_gauss"],
+            n["cached_gaussian"],
+        )
+    )
+    p = st["python"]
+    random.setstate((p["version"], tuple(int(v) for v in p["state"].tolist()), None))
+    if "cuda" in st and torch.cuda.is_available() and len(st["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def _digest(obj: Any, h: Optional[Any] = None) -> str:
+    """BLAKE2b digest of a nested state (tensor bytes, dtypes, shapes, keys and scalars).
+
+    The zip container of ``torch.save`` does not verify tensor payloads when loading, so
+    flipped bytes inside a tensor would load silently; the digest catches them.
+    """
+    top = h is None
+    if h is None:
+        h = hashlib.blake2b(digest_size=16)
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, Mapping):
+        h.update(b"{")
+        for k, v in obj.items():
+            h.update(repr(k).encode())
+            _digest(v, h)
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[")
+        for v in obj:
+            _digest(v, h)
+        h.update(b"]")
+    else:
+        h.update(repr(obj).encode())
+    return h.hexdigest() if top else ""
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU has AMX or AVX-512 BF16 instructions (oneDNN's fast bf16 paths)."""
+    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        fn = getattr(torch.cpu, name, None)
+        try:
+            if fn is not None and fn():
+                return True
+        except RuntimeError:  # pragma: no cover - very old builds
+            pass
+    return False
+
+
+def resolve_amp(amp: str, device: torch.device) -> str:
+    """``"none"`` or ``"bf16"``: the autocast mode a config's ``amp`` means on ``device``."""
+    if amp == "auto":
+        return "bf16" if device.type == "cpu" and cpu_has_native_bf16() else "none"
+    return amp
+
+
+def _cpu_state_dict(net: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+
+
+class CycleGANTrainer:
+    """Trains G_AB / G_BA and D_A / D_B on a multi-condition domain A and a domain B.
+
+    Args:
+        config: The configuration (e.g. ``CycleGANConfig.from_preset("paper")``).
+        domain_a: Condition name -> images of that condition: (H, W, 3) uint8 RGB arrays or
+            image paths, or one (N, H, W, 3) uint8 array. M >= 1 conditions.
+        domain_b: Images of domain B, in the same forms.
+        run_dir: Directory of this run (created; an existing one is reused, as on resume).
+            ``None``: a new timestamped directory under ``runs_root/name``, made when
+            training starts.
+        runs_root: Parent of new run directories.
+        name: Run family name.
+        reader: Optional function path -> (H, W, 3) uint8 RGB for path inputs (default
+            OpenCV decoding).
+
+    Attributes:
+        G_A, G_B: :class:`~ganloc.models.ResnetGenerator` (A->B = G_AB, B->A = G_BA).
+        D_A, D_B: :class:`~ganloc.models.NLayerDiscriminator` (D_A judges B, D_B judges A).
+        iteration: Number of completed iterations.
+        history: Per-iteration loss rows (dicts) of this run, including resumed parts.
+
+    Example:
+        >>> import numpy as np
+        >>> from ganloc.training import CycleGANConfig, CycleGANTrainer
+        >>> rng = np.random.default_rng(0)
+        >>> imgs = lambda n: list(rng.integers(0, 255, (n, 40, 40, 3), dtype=np.uint8))
+        >>> cfg = CycleGANConfig.from_preset("tiny", n_iters=2)
+        >>> t = CycleGANTrainer(cfg, {"summer": imgs(3), "fall": imgs(2)}, imgs(3),
+        ...                     run_dir=tmp_dir)                      # doctest: +SKIP
+        >>> run = t.train(progress=False)                             # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        config: CycleGANConfig,
+        domain_a: Mapping[str, Any],
+        domain_b: Any,
+        *,
+        run_dir: Optional[PathLike] = None,
+        runs_root: PathLike = "runs",
+        name: str = "cyclegan",
+        reader: Optional[Callable[[Any], np.ndarray]] = None,
+    ) -> None:
+        if not isinstance(config, CycleGANConfig):
+            raise TypeError(f"config: expected a CycleGANConfig, got {type(config).__name__}")
+        config.validate()
+        self.config = config
+        self.device = resolve_device(config.device)
+        if config.threads is not None and self.device.type == "cpu":
+            torch.set_num_threads(config.threads)
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True  # fixed input sizes: as upstream
+        self.amp = resolve_amp(config.amp, self.device)
+        self.sampler = UnpairedSampler(
+            domain_a, domain_b, seed=config.seed, balanced=config.balanced, reader=reader
+        )
+        c = config
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(c.seed)
+            self.G_A: ResnetGenerator = define_G(c.ngf, c.n_blocks, init_gain=c.init_gain)
+            self.G_B: ResnetGenerator = define_G(c.ngf, c.n_blocks, init_gain=c.init_gain)
+            self.D_A: NLayerDiscriminator = define_D(c.ndf, c.n_layers_D, init_gain=c.init_gain)
+            self.D_B: NLayerDiscriminator = define_D(c.ndf, c.n_layers_D, init_gain=c.init_gain)
+        self._memory_format = torch.channels_last if c.channels_last else torch.contiguous_format
+        for net in self.nets.values():
+            net.to(self.device).to(memory_format=self._memory_format).train()
+        self.opt_G = torch.optim.Adam(
+            itertools.chain(self.G_A.parameters(), self.G_B.parameters()),
+            lr=c.lr,
+            betas=(c.beta1, c.beta2),
+            eps=c.eps,
+        )
+        self.opt_D = torch.optim.Adam(
+            itertools.chain(self.D_A.parameters(), self.D_B.parameters()),
+            lr=c.lr,
+            betas=(c.beta1, c.beta2),
+            eps=c.eps,
+        )
+        self.sched_G = torch.optim.lr_scheduler.LambdaLR(self.opt_G, lambda t: c.lr_multiplier(t))
+        self.sched_D = torch.optim.lr_scheduler.LambdaLR(self.opt_D, lambda t: c.lr_multiplier(t))
+        self.pool_A = ImagePool(c.pool_size)  # fakes of A (G_B outputs), seen by D_B
+        self.pool_B = ImagePool(c.pool_size)  # fakes of B (G_A outputs), seen by D_A
+        self.gan_loss = GANLoss(c.gan_mode)
+        self.iteration = 0
+        self.history: list[dict[str, float]] = []
+        self._run_dir: Optional[Path] = Path(run_dir) if run_dir is not None else None
+        self._runs_root, self._name = Path(runs_root), name
+        self._samples: Optional[tuple[torch.Tensor, torch.Tensor, list[str]]] = None
+
+    @classmethod
+    def from_route(
+        cls,
+        config: CycleGANConfig,
+        route: Any,
+        domain_a: Sequence[str],
+        domain_b: str,
+        **kwargs: Any,
+    ) -> CycleGANTrainer:
+        """Build from a :class:`ganloc.data.Route` (its image paths and its reader).
+
+        Args:
+            config: The configuration.
+            route: A route with ``images`` (condition -> paths) and ``load_image``.
+            domain_a: The M conditions of domain A (paper: e.g. summer, fall, winter).
+            domain_b: The condition of domain B (paper: spring).
+            **kwargs: ``run_dir``, ``runs_root``, ``name``.
+        """
+        for c in [*domain_a, domain_b]:
+            if c not in route.images:
+                raise ParameterError(
+                    f"condition {c!r} is not in the route (it has {list(route.images)})"
+                )
+        reader = getattr(route, "reader", None) or getattr(route, "_reader", None)
+        return cls(
+            config,
+            {c: list(route.images[c]) for c in domain_a},
+            list(route.images[domain_b]),
+            reader=reader,
+            **kwargs,
+        )
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def nets(self) -> dict[str, nn.Module]:
+        """The four networks by their official names."""
+        return {"G_A": self.G_A, "G_B": self.G_B, "D_A": self.D_A, "D_B": self.D_B}
+
+    @property
+    def run_dir(self) -> Path:
+        """The run directory (created on first access)."""
+        if self._run_dir is None:
+            self._run_dir = new_run_dir(self._runs_root, self._name)
+        self._run_dir.mkdir(parents=True, exist_ok=True)
+        return self._run_dir
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if self.amp == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _to_input(self, batch: np.ndarray) -> torch.Tensor:
+        return to_network_input(batch, self.device).contiguous(memory_format=self._memory_format)
+
+    # ------------------------------------------------------------------ the step
+    def train_step(
+        self, real_a: torch.Tensor, real_b: torch.Tensor, rng: Optional[np.random.Generator] = None
+    ) -> dict[str, float]:
+        """One optimisation step of both generators and both discriminators.
+
+        Does not advance :attr:`iteration` or the schedulers (:meth:`train` does).
+
+        Args:
+            real_a: (N, 3, S, S) domain-A images in [-1, 1] on the trainer's device.
+            real_b: (N, 3, S, S) domain-B images in [-1, 1].
+            rng: Source of the image pools' random choices (default: the stream of the
+                current iteration).
+
+        Returns:
+            The losses (keys :data:`LOSS_COLUMNS`).
+        """
+        c = self.config
+        if rng is None:
+            rng = np.random.default_rng([c.seed, _STREAM_POOL, self.iteration])
+        gan = self.gan_loss
+        lam, lam_id = c.lambda_cycle, c.lambda_identity
+        # --- generators (discriminators frozen, as upstream)
+        _set_requires_grad([self.D_A, self.D_B], False)
+        self.opt_G.zero_grad(set_to_none=True)
+        with self._autocast():
+            fake_b = self.G_A(real_a)
+            rec_a = self.G_B(fake_b)
+            fake_a = self.G_B(real_b)
+            rec_b = self.G_A(fake_a)
+            loss_g_a = gan(self.D_A(fake_b), True)
+            loss_g_b = gan(self.D_B(fake_a), True)
+            if lam_id > 0:
+                loss_idt_a = F.l1_loss(self.G_A(real_b).float(), real_b) * lam_id
+                loss_idt_b = F.l1_loss(self.G_B(real_a).float(), real_a) * lam_id
+            else:
+                loss_idt_a = loss_idt_b = torch.zeros((), device=real_a.device)
+        loss_cyc_a = F.l1_loss(rec_a.float(), real_a) * lam
+        loss_cyc_b = F.l1_loss(rec_b.float(), real_b) * lam
+        loss_g = loss_g_a + loss_g_b + loss_cyc_a + loss_cyc_b + loss_idt_a + loss_idt_b
+        loss_g.backward()
+        self.opt_G.step()
+        # --- discriminators
+        _set_requires_grad([self.D_A, self.D_B], True)
+        self.opt_D.zero_grad(set_to_none=True)
+        pool_b = self.pool_B.query(fake_b.float(), rng).contiguous(
+            memory_format=self._memory_format
+        )
+        pool_a = self.pool_A.query(fake_a.float(), rng).contiguous(
+            memory_format=self._memory_format
+        )
+        with self._autocast():
+            loss_d_a = 0.5 * (gan(self.D_A(real_b), True) + gan(self.D_A(pool_b), False))
+        loss_d_a.backward()
+        with self._autocast():
+            loss_d_b = 0.5 * (gan(self.D_B(real_a), True) + gan(self.D_B(pool_a), False))
+        loss_d_b.backward()
+        self.opt_D.step()
+        vals = (
+            torch.stack(
+                [
+                    loss_g,
+                    loss_g_a,
+                    loss_g_b,
+                    loss_cyc_a,
+                    loss_cyc_b,
+                    loss_idt_a,
+                    loss_idt_b,
+                    loss_d_a,
+                    loss_d_b,
+                ]
+            )
+            .detach()
+            .float()
+            .cpu()
+            .tolist()
+        )
+        return dict(zip(LOSS_COLUMNS, vals))
+
+    def next_batch(self) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+        """The augmented A and B batches of the current iteration, on the device."""
+        c = self.config
+        a, b, conds = self.sampler.batch(
+            self.iteration, c.batch_size, c.preprocess, c.image_size, c.load_size, c.flip
+        )
+        return self._to_input(a), self._to_input(b), conds
+
+    # ------------------------------------------------------------------ the loop
+    def train(self, until: Optional[int] = None, progress: bool = True) -> Path:
+        """Train until ``until`` completed iterations (default ``config.total_iters``).
+
+        Writes losses, plots, samples and checkpoints into :attr:`run_dir` as configured;
+        on KeyboardInterrupt the state is checkpointed before re-raising.
+
+        Args:
+            until: Absolute iteration count to stop at.
+            progress: Show a tqdm bar.
+
+        Returns:
+            The run directory.
+        """
+        c = self.config
+        end = c.total_iters if until is None else int(until)
+        if end < self.iteration:
+            raise ParameterError(f"until: {end} is before the current iteration {self.iteration}")
+        run = self.run_dir
+        self._write_config()
+        csv_path = run / "losses.csv"
+        self._truncate_csv(csv_path)
+        new_file = not csv_path.exists()
+        logger.info(
+            "CycleGAN training in %s: iterations %d -> %d on %s (%s)",
+            run,
+            self.iteration,
+            end,
+            self.device,
+            ", ".join(f"{k}={v}" for k, v in self.sampler.sizes.items()),
+        )
+        with open(csv_path, "a", newline="") as fh:
+            writer = csv.writer(fh)
+            if new_file:
+                writer.writerow(("iteration", *LOSS_COLUMNS, "lr", "seconds", "condition"))
+            bar = tqdm(
+                total=end,
+                initial=self.iteration,
+                desc="cyclegan",
+                unit="it",
+                disable=not progress,
+                dynamic_ncols=True,
+            )
+            consistent = True  # False while an iteration is half done
+            try:
+                while self.iteration < end:
+                    t0 = time.perf_counter()
+                    real_a, real_b, conds = self.next_batch()
+                    lr = self.opt_G.param_groups[0]["lr"]
+                    consistent = False
+                    losses = self.train_step(real_a, real_b)
+                    self.sched_G.step()
+                    self.sched_D.step()
+                    self.iteration += 1
+                    consistent = True
+                    dt = time.perf_counter() - t0
+                    row = {"iteration": float(self.iteration), **losses, "lr": lr, "seconds": dt}
+                    self.history.append(row)
+                    writer.writerow(
+                        (
+                            self.iteration,
+                            *(repr(losses[k]) for k in LOSS_COLUMNS),
+                            repr(lr),
+                            f"{dt:.4f}",
+                            "|".join(conds),
+                        )
+                    )
+                    fh.flush()
+                    bar.update(1)
+                    if self.iteration % 10 == 0 or self.iteration == end:
+                        bar.set_postfix(
+                            G=f"{losses['G']:.3f}",
+                            D_A=f"{losses['D_A']:.3f}",
+                            D_B=f"{losses['D_B']:.3f}",
+                        )
+                    self._periodic(end)
+            except KeyboardInterrupt:
+                if consistent:
+                    logger.warning(
+                        "interrupted at iteration %d; saving a checkpoint", self.iteration
+                    )
+                    self.save()
+                else:  # G already stepped, D not: such a state would not resume exactly
+                    logger.warning(
+                        "interrupted inside iteration %d; keeping the last periodic checkpoint",
+                        self.iteration + 1,
+                    )
+                raise
+            finally:
+                bar.close()
+        self.save()
+        self.export_official(run)
+        self.plot_losses()
+        self.save_translations()
+        logger.info("CycleGAN training done: %s", run)
+        return run
+
+    def _periodic(self, end: int) -> None:
+        c, it = self.config, self.iteration
+        if it == end:
+            return  # the end-of-training outputs are written by train()
+        if c.checkpoint_every and it % c.checkpoint_every == 0:
+            self.save()
+        if c.keep_every and it % c.keep_every == 0:
+            self.save(self.run_dir / "checkpoints" / f"iter_{it:07d}.pt")
+        if c.plot_every and it % c.plot_every == 0:
+            self.plot_losses()
+        if c.sample_every and it % c.sample_every == 0:
+            self.save_translations()
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """The full training state (weights-only loadable)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "iteration": self.iteration,
+            "config": self.config.to_dict(),
+            "conditions": list(self.sampler.conditions),
+            **{k: _cpu_state_dict(v) for k, v in self.nets.items()},
+            "opt_G": self.opt_G.state_dict(),
+            "opt_D": self.opt_D.state_dict(),
+            "sched_G": self.sched_G.state_dict(),
+            "sched_D": self.sched_D.state_dict(),
+            "pool_A": self.pool_A.state_dict(),
+            "pool_B": self.pool_B.state_dict(),
+            "rng": _rng_state(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any], where: str = "checkpoint") -> None:
+        """Restore :meth:`state_dict` output (networks, optimisers, schedulers, pools, RNGs).
+
+        Raises:
+            CheckpointError: Not a ganloc CycleGAN checkpoint, or it does not fit this
+                trainer's networks.
+        """
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(
+                f"{where}: not a ganloc CycleGAN training checkpoint "
+                f"(format={state.get('format')!r}); for bare generator weights "
+                f"use ganloc.models.load_generator"
+            )
+        if (
+            "digest" in state
+            and _digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]
+        ):
+            raise CheckpointError(f"{where}: checksum mismatch, the checkpoint is corrupted")
+        if int(state.get("version", -1)) > CHECKPOINT_VERSION:
+            raise CheckpointError(
+                f"{where}: checkpoint version {state.get('version')} is newer "
+                f"than this ganloc ({CHECKPOINT_VERSION})"
+            )
+        try:
+            for k, net in self.nets.items():
+                net.load_state_dict(state[k], strict=True)
+            self.opt_G.load_state_dict(state["opt_G"])
+            self.opt_D.load_state_dict(state["opt_D"])
+            self.sched_G.load_state_dict(state["sched_G"])
+            self.sched_D.load_state_dict(state["sched_D"])
+            self.pool_A.load_state_dict(state["pool_A"], self.device)
+            self.pool_B.load_state_dict(state["pool_B"], self.device)
+            self.iteration = int(state["iteration"])
+            _set_rng_state(state["rng"])
+        except CheckpointError:
+            raise
+        except (KeyError, RuntimeError, ValueError, TypeError) as e:
+            raise CheckpointError(f"{where}: incomplete or mismatched training state: {e}") from e
+        # optimisers restore the lr of the saved param groups; the schedulers own it
+        for opt, sched in ((self.opt_G, self.sched_G), (self.opt_D, self.sched_D)):
+            for group, lr in zip(opt.param_groups, sched.get_last_lr()):
+                group["lr"] = lr
+        saved = list(state.get("conditions", []))
+        if saved != list(self.sampler.conditions):
+            logger.warning(
+                "%s: conditions %s differ from this run's %s; sampling changes",
+                where,
+                saved,
+                list(self.sampler.conditions),
+            )
+
+    def save(self, path: Optional[PathLike] = None) -> Path:
+        """Write the full state atomically (default ``run_dir/checkpoints/latest.pt``)."""
+        dest = Path(path) if path is not None else self.run_dir / "checkpoints" / "latest.pt"
+        state = self.state_dict()
+        state["digest"] = _digest(state)
+        save_checkpoint(dest, state)
+        logger.debug("checkpoint %s (iteration %d)", dest, self.iteration)
+        return dest
+
+    def export_official(self, directory: PathLike, prefix: str = "latest") -> list[Path]:
+        """Write ``<prefix>_net_{G_A,G_B,D_A,D_B}.pth`` bare state_dicts (official layout)."""
+        out = []
+        for k, net in self.nets.items():
+            out.append(
+                save_checkpoint(Path(directory) / f"{prefix}_net_{k}.pth", _cpu_state_dict(net))
+            )
+        return out
+
+    @classmethod
+    def resume(
+        cls,
+        checkpoint: PathLike,
+        domain_a: Mapping[str, Any],
+        domain_b: Any,
+        *,
+        run_dir: Optional[PathLike] = None,
+        reader: Optional[Callable[[Any], np.ndarray]] = None,
+        **overrides: Any,
+    ) -> CycleGANTrainer:
+        """Rebuild a trainer from a checkpoint and continue where it stopped.
+
+        Args:
+            checkpoint: A ``checkpoints/*.pt`` file written by :meth:`save`.
+            domain_a: The same images as the original run.
+            domain_b: Idem.
+            run_dir: Where to continue; default: the run directory the checkpoint lies in
+                (``<run>/checkpoints/x.pt``), whose ``losses.csv`` is continued.
+            reader: Optional path -> image function, as for the constructor.
+            **overrides: Config fields to change, e.g. ``n_iters`` to train longer or
+                ``device``; architecture changes are rejected.
+
+        Returns:
+            The trainer at the checkpoint's iteration.
+
+        Raises:
+            FileNotFoundError: No such file.
+            CheckpointError: Truncated/corrupted/foreign file or mismatched state.
+        """
+        path = Path(checkpoint)
+        state = load_checkpoint(path)
+        if state.get("format") != CHECKPOINT_FORMAT or not isinstance(state.get("config"), Mapping):
+            raise CheckpointError(f"{path}: not a ganloc CycleGAN training checkpoint")
+        arch = ("ngf", "ndf", "n_blocks", "n_layers_D", "pool_size")
+        bad = [k for k in overrides if k in arch and overrides[k] != state["config"].get(k)]
+        if bad:
+            raise ParameterError(f"cannot change {bad} when resuming (architecture / pool size)")
+        config = CycleGANConfig.from_dict({**state["config"], **overrides})
+        if run_dir is None and path.parent.name == "checkpoints":
+            run_dir = path.parent.parent
+        trainer = cls(config, domain_a, domain_b, run_dir=run_dir, reader=reader)
+        trainer.load_state_dict(state, where=str(path))
+        trainer._load_history()
+        logger.info("resumed %s at iteration %d", path, trainer.iteration)
+        return trainer
+
+    # ------------------------------------------------------------------ outputs
+    def _write_config(self) -> None:
+        info = {
+            "config": self.config.to_dict(),
+            "conditions": list(self.sampler.conditions),
+            "sizes": self.sampler.sizes,
+            "device": str(self.device),
+            "amp": self.amp,
+            "torch": torch.__version__,
+        }
+        tmp = self.run_dir / ".config.json.tmp"
+        tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
+        os.replace(tmp, self.run_dir / "config.json")
+
+    def _truncate_csv(self, path: Path) -> None:
+        """Drop rows past the current iteration (left by a run that died after its checkpoint)."""
+        if not path.exists():
+            return
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+        if not rows:
+            path.unlink()
+            return
+        keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= self.iteration]
+        if len(keep) != len(rows):
+            tmp = path.with_suffix(".csv.tmp")
+            with open(tmp, "w", newline="") as fh:
+                csv.writer(fh).writerows(keep)
+            os.replace(tmp, path)
+
+    def _load_history(self) -> None:
+        path = self.run_dir / "losses.csv"
+        self.history = []
+        if not path.exists():
+            return
+        with open(path, newline="") as fh:
+            for r in csv.DictReader(fh):
+                if int(r["iteration"]) <= self.iteration:
+                    self.history.append(
+                        {k: float(r[k]) for k in ("iteration", *LOSS_COLUMNS, "lr", "seconds")}
+                    )
+
+    def plot_losses(self, path: Optional[PathLike] = None) -> Optional[Path]:
+        """Fig. 4: the Eq. 3 generator loss and the discriminator losses vs iteration."""
+        if not self.history:
+            return None
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        dest = Path(path) if path is not None else self.run_dir / "loss_curve.png"
+        it = np.array([h["iteration"] for h in self.history])
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+        win = max(1, len(it) // 50)
+        kernel = np.ones(win) / win
+
+        def smooth(v: np.ndarray) -> np.ndarray:
+            return np.convolve(v, kernel, mode="valid") if len(v) >= win else v
+
+        g = np.array([h["G"] for h in self.history])
+        axes[0].plot(it, g, color="tab:blue", alpha=0.3, lw=0.8, label="per iteration")
+        axes[0].plot(it[win - 1 :], smooth(g), color="tab:blue", lw=1.6, label=f"mean of {win}")
+        axes[0].set(xlabel="iteration", ylabel="loss", title="generator loss (Eq. 3)")
+        axes[0].legend(fontsize=8)
+        for key, col in (
+            ("D_A", "tab:red"),
+            ("D_B", "tab:green"),
+            ("cycle_A", "tab:purple"),
+            ("cycle_B", "tab:orange"),
+        ):
+            v = np.array([h[key] for h in self.history])
+            axes[1].plot(it[win - 1 :], smooth(v), color=col, lw=1.2, label=key)
+        axes[1].set(xlabel="iteration", ylabel="loss", title="parts (moving mean)")
+        axes[1].legend(fontsize=8)
+        fig.tight_layout()
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(dest, dpi=110)
+        plt.close(fig)
+        return dest
+
+    def _sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+        if self._samples is None:
+            c, s = self.config, self.sampler
+            a_imgs, labels = [], []
+            for ci, cond in enumerate(s.conditions):
+                for j in range(min(c.n_samples, len(s.a[ci]))):
+                    a_imgs.append(center_view(s.image("A", ci, j), c.image_size, c.preprocess))
+                    labels.append(cond)
+            b_imgs = [
+                center_view(s.image("B", 0, j), c.image_size, c.preprocess)
+                for j in range(min(c.n_samples, len(s.b)))
+            ]
+            self._samples = (
+                to_network_input(np.stack(a_imgs), self.device),
+                to_network_input(np.stack(b_imgs), self.device),
+                labels,
+            )
+        return self._samples
+
+    @torch.no_grad()
+    def translate(
+        self, images: Union[np.ndarray, Sequence[Any]], direction: str = "AB"
+    ) -> np.ndarray:
+        """Translate RGB uint8 images with G_AB (``"AB"``) or G_BA (``"BA"``).
+
+        Args:
+            images: (N, H, W, 3) uint8 array or a sequence of (H, W, 3) arrays / paths of
+                one size (sides multiples of 4).
+            direction: ``"AB"`` or ``"BA"``.
+
+        Returns:
+            (N, H, W, 3) uint8 translations.
+        """
+        if direction not in ("AB", "BA"):
+            raise ParameterError(f"direction: must be 'AB' or 'BA', got {direction!r}")
+        arr = np.stack([as_rgb_uint8(im, f"images[{i}]") for i, im in enumerate(images)])
+        g = self.G_A if direction == "AB" else self.G_B
+        out = g(self._to_input(arr)).float()
+        res: np.ndarray = (
+            ((out.clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+        )
+        return res
+
+    @torch.no_grad()
+    def save_translations(self, path: Optional[PathLike] = None) -> Path:
+        """Fig. 3-like grid: A images -> G_AB -> G_BA(G_AB) and B -> G_BA -> G_AB(G_BA)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        real_a, real_b, labels = self._sample_batch()
+        rows: list[tuple[str, list[torch.Tensor]]] = []
+        for g in (self.G_A, self.G_B):
+            g.eval()
+        try:
+            fa = self.G_A(real_a.contiguous(memory_format=self._memory_format))
+            ra = self.G_B(fa)
+            fb = self.G_B(real_b.contiguous(memory_format=self._memory_format))
+            rb = self.G_A(fb)
+        finally:
+            for g in (self.G_A, self.G_B):
+                g.train()
+        for i, lab in enumerate(labels):
+            rows.append((f"A: {lab}", [real_a[i], fa[i], ra[i]]))
+        for i in range(real_b.shape[0]):
+            rows.append(("B", [real_b[i], fb[i], rb[i]]))
+        fig, axes = plt.subplots(len(rows), 3, figsize=(6.0, 2.0 * len(rows)), squeeze=False)
+        titles = ("input", "G_AB(a) / G_BA(b)", "reconstruction")
+        for r, (lab, ims) in enumerate(rows):
+            for k, im in enumerate(ims):
+                ax = axes[r][k]
+                ax.imshow(((im.float().clamp(-1, 1) + 1) / 2).permute(1, 2, 0).cpu().numpy())
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if r == 0:
+                    ax.set_title(titles[k], fontsize=8)
+                if k == 0:
+                    ax.set_ylabel(lab, fontsize=8)
+        fig.suptitle(f"iteration {self.iteration}", fontsize=9)
+        fig.tight_layout()
+        dest = Path(path) if path is not None else self.run_dir / "translations.png"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(dest, dpi=100)
+        if path is None:
+            (self.run_dir / "samples").mkdir(exist_ok=True)
+            fig.savefig(self.run_dir / "samples" / f"iter_{self.iteration:07d}.png", dpi=100)
+        plt.close(fig)
+        return dest
+
+
+def train_cyclegan(
+    config: CycleGANConfig,
+    domain_a: Mapping[str, Any],
+    domain_b: Any,
+    *,
+    runs_root: PathLike = "runs",
+    name: str = "cyclegan",
+    resume: Optional[PathLike] = None,
+    progress: bool = True,
+    reader: Optional[Callable[[Any], np.ndarray]] = None,
+) -> Path:
+    """Train (or resume) a multi-condition CycleGAN and return its run directory.
+
+    Args:
+        config: Configuration (ignored for the architecture when resuming; its
+            ``n_iters``/``n_iters_decay`` extend the run).
+        domain_a: Condition name -> images.
+        domain_b: Images of domain B.
+        runs_root: Parent of the new run directory.
+        name: Run family name.
+        resume: A checkpoint to continue from (in its own run directory).
+        progress: tqdm bar.
+        reader: Optional function path -> (H, W, 3) uint8 RGB for path inputs.
+
+    Returns:
+        The run directory.
+    """
+    if resume is not None:
+        trainer = CycleGANTrainer.resume(
+            resume,
+            domain_a,
+            domain_b,
+            reader=reader,
+            n_iters=config.n_iters,
+            n_iters_decay=config.n_iters_decay,
+        )
+    else:
+        trainer = CycleGANTrainer(
+            config, domain_a, domain_b, runs_root=runs_root, name=name, reader=reader
+        )
+    return trainer.train(progress=progress)
