@@ -203,7 +203,7 @@ def pose_table(results: Mapping[str, Mapping[str, PoseErrors]],
         stat: Cell statistic, ``"mean"`` (the paper) or ``"median"``.
         fmt: ``"markdown"``, ``"text"`` (aligned plain text) or ``"latex"`` (tabular).
         average: Append an "Average" row (mean over datasets of each method's statistic;
-            only over datasets where the method has a result).
+            "–" for a method missing a dataset).
         digits: Decimals for metres and degrees.
 
     Returns:
@@ -240,9 +240,10 @@ def pose_table(results: Mapping[str, Mapping[str, PoseErrors]],
     if average and len(rows) > 1:
         avg: list[Optional[tuple[float, float]]] = []
         for j in range(len(methods)):
-            vals = [r[1][j] for r in rows if r[1][j] is not None]
-            avg.append(None if not vals else (float(np.mean([v[0] for v in vals])),
-                                              float(np.mean([v[1] for v in vals]))))
+            vals = [r[1][j] for r in rows]
+            done = [v for v in vals if v is not None]
+            avg.append(None if len(done) < len(vals) else (
+                float(np.mean([v[0] for v in done])), float(np.mean([v[1] for v in done]))))
         rows.append(("Average", avg))
 
     dt, dr = digits
@@ -301,7 +302,7 @@ def _plane_axes(gt: np.ndarray, plane: str) -> tuple[int, int]:
 
 
 def plot_trajectories(gt: Any, predictions: Mapping[str, Any],
-                      path: Union[str, "os.PathLike[str]"], *, plane: str = "auto",
+                      path: Union[str, os.PathLike[str]], *, plane: str = "auto",
                       title: Optional[str] = None, dpi: int = 120) -> Path:
     """Top-down plot of the ground-truth trajectory and each method's estimates (Fig. 8).
 

@@ -50,13 +50,16 @@ from ganloc.models.posenet import PoseNet, PoseNetSpec
 from ganloc.utils import CheckpointError, load_checkpoint, resolve_device, save_checkpoint
 
 __all__ = [
+    "METHODS",
     "PRESETS",
     "FeatureCache",
+    "PoseComparison",
     "PoseLoss",
     "PoseTrainConfig",
     "PoseTrainResult",
     "align_quaternions",
     "as_network_input",
+    "compare_on_route",
     "evaluate_model",
     "fused_feature_fn",
     "load_posenet",
@@ -93,6 +96,8 @@ class PoseTrainConfig:
         norm: ``"lrn"``, ``"batch"`` or ``"none"`` (see :class:`PoseNetSpec`).
         dropout: Dropout before the final regressors.
         input_size: Model input size (inputs resized inside the model; paper: 256).
+        input_norm: ``"dataset"`` (training-set channel statistics, the default) or
+            ``"per_image"`` (see :class:`PoseNetSpec`).
         checkpoint_every: Write ``last.pt`` every this many steps (and at the end).
         log_every: Loss-log row every this many steps.
         val_every: Validation every this many steps when validation data is given
@@ -116,6 +121,7 @@ class PoseTrainConfig:
     norm: Literal["lrn", "batch", "none"] = "lrn"
     dropout: float = 0.5
     input_size: Optional[int] = 256
+    input_norm: Literal["dataset", "per_image"] = "dataset"
     checkpoint_every: int = 1000
     log_every: int = 10
     val_every: int = 500
@@ -147,7 +153,8 @@ class PoseTrainConfig:
     def spec(self, in_channels: int) -> PoseNetSpec:
         """The network architecture this config trains for ``in_channels`` inputs."""
         return PoseNetSpec(in_channels=in_channels, width=self.width, aux_heads=self.aux_heads,
-                           norm=self.norm, dropout=self.dropout, input_size=self.input_size)
+                           norm=self.norm, dropout=self.dropout, input_size=self.input_size,
+                           input_norm=self.input_norm)
 
     def to_dict(self) -> dict[str, Any]:
         """The config as a plain dict (checkpoint-safe)."""
@@ -182,10 +189,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # outdoor value.)
     "paper": {},
     # A tiny network for CPU demos and the synthetic-route benchmark: width 1/8, 64x64
-    # inputs, batch norm (trains from scratch in a few hundred steps), no aux heads,
-    # lr 1e-3 (10x the paper's, to converge within the short budget).
+    # inputs, no aux heads, lr 1e-3 (10x the paper's, to converge within the short
+    # budget). (Batch norm trained markedly slower than LRN at this size.)
     "cpu-demo": {"iterations": 400, "batch_size": 32, "lr": 1e-3, "width": 0.125,
-                 "aux_heads": False, "norm": "batch", "input_size": 64,
+                 "aux_heads": False, "norm": "lrn", "input_size": 64,
                  "checkpoint_every": 100, "log_every": 10, "val_every": 100},
 }
 
@@ -346,7 +353,7 @@ class FeatureCache:
             return self._memory[digest]
         path = self.cache_dir / f"{self.key}-{digest}.npy" if self.cache_dir else None
         if path is not None and path.is_file():
-            maps = np.load(path)
+            maps: np.ndarray = np.load(path)
             if maps.shape[0] == images.shape[0]:
                 logger.info("features: loaded %d cached maps from %s", maps.shape[0], path)
                 self._memory[digest] = maps
@@ -431,7 +438,8 @@ class PoseLoss(nn.Module):
         return torch.sqrt((d * d).sum(dim=1) + 1e-12)
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # noqa: D102
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(loss, L_x, L_q)`` of a batch (see the class docstring)."""
         lx = self._norm(pred[:, :3] - target[:, :3]).mean()
         lq = self._norm(pred[:, 3:] - target[:, 3:]).mean()
         if self.kind == "fixed":
@@ -567,6 +575,11 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
             longer). With ``resume=False`` an existing checkpoint is an error.
         val: Optional ``(inputs, poses)`` evaluated every ``config.val_every`` steps.
 
+    Note:
+        ``torch.manual_seed(config.seed)`` is called (dropout uses torch's global RNG);
+        batch sampling uses a private generator. Both states are checkpointed, so a
+        resumed run continues exactly as an uninterrupted one would (on the same device).
+
     Returns:
         The trained model and its log.
 
@@ -600,13 +613,19 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
     targets = _targets(p, stats)
     n = x.shape[0]
     bs = min(cfg.batch_size, n)
+    if cfg.norm == "batch" and bs < 2:
+        raise ParameterError(f"batch_size: norm='batch' needs at least 2 images per batch "
+                             f"(training set has {n})")
 
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     model = PoseNet(cfg.spec(in_channels=int(x.shape[1])))
     model.reset_parameters(generator=gen)
-    ch_mean = x.mean(dim=(0, 2, 3)).double().numpy()
-    ch_std = x.std(dim=(0, 2, 3)).double().clamp_min(1e-6).numpy()
+    if cfg.input_norm == "per_image":  # the model standardises each image itself
+        ch_mean, ch_std = np.zeros(x.shape[1]), np.ones(x.shape[1])
+    else:
+        ch_mean = x.mean(dim=(0, 2, 3)).double().numpy()
+        ch_std = x.std(dim=(0, 2, 3)).double().clamp_min(1e-6).numpy()
     model.set_statistics(input_mean=ch_mean, input_std=ch_std, pos_mean=stats["pos_mean"],
                          pos_scale=stats["pos_scale"], q_ref=stats["q_ref"])
     with torch.no_grad():  # start every quaternion regressor at the mean rotation
@@ -694,18 +713,18 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
             raise NonFiniteError(f"posenet: loss became non-finite at iteration {it + 1} "
                                  f"(lr {cfg.lr} too high?)")
         opt.zero_grad(set_to_none=True)
-        total.backward()
+        total.backward()  # type: ignore[no-untyped-call]
         opt.step()
-        acc["loss"] += float(total)
-        acc["loss_x"] += float(lx) * float(stats["pos_scale"])  # main head, metres
-        acc["loss_q"] += float(lq)
+        acc["loss"] += total.detach().item()
+        acc["loss_x"] += lx.detach().item() * float(stats["pos_scale"])  # main head, metres
+        acc["loss_q"] += lq.detach().item()
         acc["k"] += 1
         done = it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
-            k = acc["k"]
-            row = {"iteration": float(done), "loss": acc["loss"] / k,
-                   "loss_x": acc["loss_x"] / k, "loss_q": acc["loss_q"] / k,
-                   "s_x": float(crit.s_x), "s_q": float(crit.s_q), "lr": cfg.lr,
+            cnt = acc["k"]
+            row = {"iteration": float(done), "loss": acc["loss"] / cnt,
+                   "loss_x": acc["loss_x"] / cnt, "loss_q": acc["loss_q"] / cnt,
+                   "s_x": crit.s_x.detach().item(), "s_q": crit.s_q.detach().item(), "lr": cfg.lr,
                    "elapsed_s": time.perf_counter() - t0,
                    "val_mean_t": math.nan, "val_median_t": math.nan,
                    "val_mean_r": math.nan, "val_median_r": math.nan}
@@ -737,3 +756,133 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
 def evaluate_model(model: PoseNet, inputs: Any, poses: Any, **kwargs: Any) -> PoseErrors:
     """Predict ``inputs`` and compare with ``poses`` (see :func:`predict_poses`)."""
     return evaluate_poses(predict_poses(model, inputs, **kwargs), poses)
+
+
+# ---------------------------------------------------------------------------- comparison
+METHODS = ("PoseNet", "PoseNet++", "Ours")
+
+
+@dataclass
+class PoseComparison:
+    """Result of :func:`compare_on_route`.
+
+    Attributes:
+        gt: Test condition -> (N, 7) ground-truth poses.
+        predictions: Test condition -> method -> (N, 7) predicted poses.
+        errors: Test condition -> method -> errors against ``gt`` (the input format of
+            :func:`ganloc.evaluation.pose.pose_table`).
+        train_conditions: Method -> conditions it was trained on.
+        train_seconds: Method -> training wall time.
+        iterations_per_second: Method -> training speed.
+    """
+
+    gt: dict[str, np.ndarray] = field(default_factory=dict)
+    predictions: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    errors: dict[str, dict[str, PoseErrors]] = field(default_factory=dict)
+    train_conditions: dict[str, list[str]] = field(default_factory=dict)
+    train_seconds: dict[str, float] = field(default_factory=dict)
+    iterations_per_second: dict[str, float] = field(default_factory=dict)
+
+
+def compare_on_route(route: Any, train_conditions: Sequence[str],
+                     test_conditions: Union[str, Sequence[str]], *,
+                     features: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                     config: Optional[PoseTrainConfig] = None,
+                     methods: Sequence[str] = METHODS,
+                     ours_conditions: Optional[Sequence[str]] = None,
+                     image_size: Optional[Union[int, tuple[int, int]]] = None,
+                     run_dir: Optional[PathLike] = None) -> PoseComparison:
+    """Train PoseNet, PoseNet++ and "ours" on a route and test on unseen conditions.
+
+    * ``"PoseNet"``: RGB, trained on ``train_conditions[0]`` only;
+    * ``"PoseNet++"``: RGB, trained on all ``train_conditions``;
+    * ``"Ours"``: the frozen extractor's fused maps (``features``), trained on
+      ``ours_conditions`` (default ``train_conditions[:1]``, the paper's "train on
+      overcast, test on morning"); pass all training conditions for an "Ours++".
+
+    Every method uses the same config (architecture, iterations, seed); each trained
+    model is tested on every test condition.
+
+    Args:
+        route: A :class:`ganloc.data.Route` with poses.
+        train_conditions: Conditions with pose labels used for training.
+        test_conditions: One or more unseen test conditions.
+        features: ``images (n, H, W, 3) uint8 -> maps (n, h, w)`` (e.g.
+            ``fused_feature_fn(FeatureExtractor(G_AB))``), wrapped in a
+            :class:`FeatureCache` unless it already is one. Needed for "Ours".
+        config: Training config (default: the "cpu-demo" preset).
+        methods: Which of :data:`METHODS` to run.
+        ours_conditions: Training conditions of "Ours".
+        image_size: Resize images on loading (int or (h, w)); None keeps them.
+        run_dir: Optional parent directory; each method writes ``run_dir/<method>/``.
+
+    Returns:
+        Predictions and errors per test condition and method.
+
+    Raises:
+        ParameterError: Unknown method, no training or test condition, a test condition
+            among the training conditions, or "Ours" without ``features``.
+        GanlocValueError: A condition that the route does not have.
+        DatasetError: The route has no poses.
+    """
+    from ganloc.exceptions import GanlocValueError
+
+    cfg = config if config is not None else PoseTrainConfig.preset("cpu-demo")
+    train_conditions = list(train_conditions)
+    tests = [test_conditions] if isinstance(test_conditions, str) else list(test_conditions)
+    if not train_conditions:
+        raise ParameterError("train_conditions: at least one training condition is needed")
+    if not tests:
+        raise ParameterError("test_conditions: at least one test condition is needed")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ParameterError(f"methods: unknown {unknown}; choose from {list(METHODS)}")
+    ours = list(ours_conditions) if ours_conditions is not None else train_conditions[:1]
+    conds = list(dict.fromkeys(train_conditions + tests + ours))
+    have = tuple(getattr(route, "conditions", ()))
+    missing = [c for c in conds if c not in have]
+    if missing:
+        raise GanlocValueError(f"route {getattr(route, 'name', '?')!r} has no condition(s) "
+                               f"{missing}; it has {list(have)}")
+    leak = [t for t in tests if t in train_conditions or t in ours]
+    if leak:
+        raise ParameterError(f"test_conditions: {leak} also used as training condition(s)")
+    if "Ours" in methods and features is None:
+        raise ParameterError("features: 'Ours' needs a feature function (fused maps)")
+    poses = {c: route.poses(c) for c in conds}  # DatasetError when the route has no poses
+    images: dict[str, np.ndarray] = {}
+
+    def imgs(c: str) -> np.ndarray:
+        if c not in images:
+            images[c] = route.load_images(c, size=image_size)
+        return images[c]
+
+    cache: Optional[FeatureCache] = None
+    if features is not None:
+        cache = features if isinstance(features, FeatureCache) else FeatureCache(
+            features, key="fused", progress=cfg.progress)
+    result = PoseComparison(gt={t: poses[t] for t in tests})
+    plan = {"PoseNet": train_conditions[:1], "PoseNet++": train_conditions, "Ours": ours}
+    for method in methods:
+        tc = plan[method]
+
+        def inp(c: str, method: str = method) -> torch.Tensor:
+            if method == "Ours":
+                assert cache is not None
+                return as_network_input(cache(imgs(c)), f"features[{c}]")
+            return as_network_input(imgs(c), f"images[{c}]")
+
+        x = torch.cat([inp(c) for c in tc])
+        p = np.concatenate([poses[c] for c in tc])
+        logger.info("posenet comparison: %s on %s (%d images, %d channels)", method, tc,
+                    x.shape[0], x.shape[1])
+        rd = Path(run_dir) / method.replace("+", "p") if run_dir is not None else None
+        res = train_posenet(x, p, cfg, run_dir=rd)
+        for t in tests:
+            pred = predict_poses(res.model, inp(t))
+            result.predictions.setdefault(t, {})[method] = pred
+            result.errors.setdefault(t, {})[method] = evaluate_poses(pred, poses[t])
+        result.train_conditions[method] = list(tc)
+        result.train_seconds[method] = res.seconds
+        result.iterations_per_second[method] = res.iterations_per_second
+    return result
