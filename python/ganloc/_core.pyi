@@ -42,3 +42,84 @@ def ssim(
     k2: float = 0.03,
 ) -> float: ...
 def simd_kernel() -> str: ...
+
+# --- pr (rust/src/pr.rs) --- public API: ganloc.evaluation.metrics
+_GtArgs = tuple[int, int, npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]
+_CurveTuple = tuple[
+    npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
+    npt.NDArray[np.int64], npt.NDArray[np.int64], int, npt.NDArray[np.int64],
+]
+def pr_scan_rows(
+    scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    gt: Optional[_GtArgs] = None,
+    *,
+    higher_is_better: bool = True,
+    threads: Optional[int] = None,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]: ...
+def pr_matches_curve(
+    best_index: npt.NDArray[np.int64],
+    confidence: npt.NDArray[np.float64],
+    gt: _GtArgs,
+    *,
+    higher_is_better: bool = True,
+    protocol: Literal["single", "vprbench"] = "single",
+) -> tuple[_CurveTuple, npt.NDArray[np.int8]]: ...
+def pr_multi_curve(
+    scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    gt: _GtArgs,
+    *,
+    higher_is_better: bool = True,
+    binned: Optional[int] = None,
+    threads: Optional[int] = None,
+) -> tuple[_CurveTuple, Optional[float]]: ...
+def pr_binary_curve(
+    scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    labels: npt.NDArray[np.bool_],
+    *,
+    higher_is_better: bool = True,
+    binned: Optional[int] = None,
+    threads: Optional[int] = None,
+) -> tuple[_CurveTuple, Optional[float]]: ...
+def pr_counts(
+    precision: npt.NDArray[np.float64],
+    recall: npt.NDArray[np.float64],
+    n_thresholds: int,
+    n_relevant: int,
+    fp_tail: npt.NDArray[np.int64],
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+
+# --- seqslam (rust/src/seqslam.rs, rust/src/flow.rs) ---
+def sad_matrix(
+    q: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
+    db: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
+    *,
+    threads: Optional[int] = None,
+) -> npt.NDArray[np.float32]: ...
+def enhance_contrast_inplace(
+    diff: npt.NDArray[np.float32], r: int, *, threads: Optional[int] = None
+) -> None: ...
+def seqslam_velocities(
+    ds: int, vmin: float, vmax: float, v_step: Optional[float] = None
+) -> list[float]: ...
+def seqslam_search(
+    dd: npt.NDArray[np.float32],
+    *,
+    ds: int,
+    velocities: list[float],
+    window: str = "centred",
+    r_window: int = 10,
+    border: str = "truncate",
+    scores: Optional[npt.NDArray[np.float32]] = None,
+    threads: Optional[int] = None,
+) -> tuple[
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.uint32],
+]: ...
+def flow_match(
+    cost: npt.NDArray[np.float32], *, fan_out: int, hidden_cost: float
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float64], float]: ...

@@ -6,6 +6,9 @@
 
 pub mod error;
 pub mod parallel;
+pub mod pr;
+pub mod flow;
+pub mod seqslam;
 pub mod ssim;
 
 #[cfg(feature = "python")]

@@ -22,13 +22,18 @@
 //! performs, so the results are bit-for-bit identical to it.
 //!
 //! # Speed
-//! Scores are mapped to order-preserving `u64` keys and sorted with an LSD radix sort that
-//! skips the digits all keys share (an `f32` score costs 4 passes instead of 6), positives and
-//! negatives in parallel; per-row work on score matrices (best match, rank of the first true
-//! match) runs one row per rayon task. The optional binned sweep ([`binned`]) replaces the sort
-//! with a histogram for ≥ 1e8 scores ([`Binned`]).
+//! Scores are mapped to order-preserving keys of their own width (`u32` for `f32`, `u64` for
+//! `f64`). Large flat and all-pairs sweeps fuse sorting and counting (module `fused`): items
+//! `(key − min) << 1 | label` are scattered into ~2,048 equal-size buckets (balanced with a
+//! 16-bit histogram), each bucket is radix-sorted in cache and scanned in parallel, and TP/FP
+//! are not stored but recovered exactly on demand ([`PrCurve::counts`]). Match curves sort
+//! positives and negatives separately ([`radix_sort`], parallel LSD passes) and merge them.
+//! Per-row work on score matrices (best match, rank of the first true match) runs one row per
+//! rayon task. The optional binned sweep ([`binary_sweep_binned`], [`multi_sweep_binned`])
+//! replaces the sort with a histogram for ≥ 1e8 scores ([`Binned`]).
 
 mod binned_sweep;
+mod fused;
 mod gt;
 mod keys;
 mod rows;
@@ -36,6 +41,6 @@ mod sweep;
 
 pub use binned_sweep::{binary_sweep_binned, multi_sweep_binned, Binned};
 pub use gt::{Csr, GroundTruth, Label};
-pub use keys::{key, radix_sort, unkey};
+pub use keys::{key, key32, radix_sort, unkey, unkey32, RadixKey};
 pub use rows::{best_matches, scan_rows, RowScan, Score};
-pub use sweep::{binary_sweep, classify_matches, multi_sweep, sweep_from_keys, MatchOutcome, PrCurve, Sweep};
+pub use sweep::{binary_sweep, classify_matches, curve_from_sorted, multi_sweep, MatchOutcome, PrCurve, Sweep};

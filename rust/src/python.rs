@@ -7,6 +7,8 @@ use pyo3::prelude::*;
 
 use crate::error::GanlocError;
 
+mod pr;
+mod seqslam;
 mod ssim;
 
 pyo3::create_exception!(_core, GanlocValueError, PyValueError, "Base class of ganloc's ValueErrors.");
@@ -63,5 +65,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("NonFiniteError", py.get_type::<NonFiniteError>())?;
     m.add_function(wrap_pyfunction!(default_threads, m)?)?;
     ssim::register(m)?;
+    pr::register(m)?;
+    seqslam::register(m)?;
     Ok(())
 }

@@ -30,7 +30,10 @@ impl<'a> Csr<'a> {
     /// indices are out of range or not strictly increasing.
     pub fn new(arg: &'static str, n_q: usize, n_db: usize, indptr: &'a [i64], indices: &'a [i64]) -> Result<Self> {
         if indptr.len() != n_q + 1 {
-            return Err(GanlocError::shape(arg, format!("indptr must have n_q + 1 = {} entries, got {}", n_q + 1, indptr.len())));
+            return Err(GanlocError::shape(
+                arg,
+                format!("indptr must have n_q + 1 = {} entries, got {}", n_q + 1, indptr.len()),
+            ));
         }
         if indptr[0] != 0 {
             return Err(GanlocError::shape(arg, format!("indptr must start at 0, got {}", indptr[0])));
@@ -100,7 +103,10 @@ impl<'a> GroundTruth<'a> {
         soft_indices: &'a [i64],
     ) -> Result<Self> {
         if n_q == 0 || n_db == 0 {
-            return Err(GanlocError::shape("gt", format!("needs at least one query and one database entry, got {n_q} x {n_db}")));
+            return Err(GanlocError::shape(
+                "gt",
+                format!("needs at least one query and one database entry, got {n_q} x {n_db}"),
+            ));
         }
         let hard = Csr::new("gt (hard)", n_q, n_db, hard_indptr, hard_indices)?;
         let soft = Csr::new("gt (soft)", n_q, n_db, soft_indptr, soft_indices)?;

@@ -3,29 +3,62 @@
 
 use std::borrow::Cow;
 
-use ndarray::{ArrayView2, Axis};
 use ndarray::parallel::prelude::*;
+use ndarray::{ArrayView2, Axis};
 
 use super::gt::GroundTruth;
+use super::keys::{key, key32, unkey, unkey32, RadixKey};
 use crate::error::{GanlocError, Result};
 
-/// A score element type (`f32` or `f64`); comparisons are done in `f64`.
+/// A score element type (`f32` or `f64`); comparisons are done in `f64`, sorting on keys of
+/// the type's own width.
 pub trait Score: Copy + Send + Sync + 'static {
+    /// The order-preserving sort key of this type.
+    type Key: RadixKey;
     /// The value as `f64` (exact for both types).
     fn to_f64(self) -> f64;
+    /// The key of the effective score (the value, or its negation when lower is better);
+    /// `None` for NaN and infinities.
+    fn eff_key(self, higher_is_better: bool) -> Option<Self::Key>;
+    /// The score (as given, not negated) whose effective key is `k`.
+    fn threshold(k: Self::Key, higher_is_better: bool) -> f64;
 }
 
 impl Score for f32 {
+    type Key = u32;
     #[inline]
     fn to_f64(self) -> f64 {
         f64::from(self)
     }
+    #[inline(always)]
+    fn eff_key(self, higher: bool) -> Option<u32> {
+        self.is_finite().then(|| key32(if higher { self } else { -self }))
+    }
+    #[inline]
+    fn threshold(k: u32, higher: bool) -> f64 {
+        let e = unkey32(k);
+        f64::from(if higher { e } else { -e })
+    }
 }
 
 impl Score for f64 {
+    type Key = u64;
     #[inline]
     fn to_f64(self) -> f64 {
         self
+    }
+    #[inline(always)]
+    fn eff_key(self, higher: bool) -> Option<u64> {
+        self.is_finite().then(|| key(if higher { self } else { -self }))
+    }
+    #[inline]
+    fn threshold(k: u64, higher: bool) -> f64 {
+        let e = unkey(k);
+        if higher {
+            e
+        } else {
+            -e
+        }
     }
 }
 
@@ -115,7 +148,11 @@ fn scan_row<T: Score>(q: usize, row: &[T], hard: &[i64], soft: &[i64], higher: b
 /// # Errors
 /// [`GanlocError::Shape`] for an empty matrix or when `gt` is not Q × D;
 /// [`GanlocError::NonFinite`] for a NaN or infinite score (the first one in row order).
-pub fn scan_rows<T: Score>(scores: ArrayView2<'_, T>, gt: Option<&GroundTruth<'_>>, higher_is_better: bool) -> Result<RowScan> {
+pub fn scan_rows<T: Score>(
+    scores: ArrayView2<'_, T>,
+    gt: Option<&GroundTruth<'_>>,
+    higher_is_better: bool,
+) -> Result<RowScan> {
     let (nq, nd) = scores.dim();
     if nq == 0 || nd == 0 {
         return Err(GanlocError::shape("scores", format!("must be non-empty, got shape ({nq}, {nd})")));
@@ -138,7 +175,11 @@ pub fn scan_rows<T: Score>(scores: ArrayView2<'_, T>, gt: Option<&GroundTruth<'_
             scan_row(q, &row, hard, soft, higher_is_better)
         })
         .collect();
-    let mut out = RowScan { best_index: Vec::with_capacity(nq), best_score: Vec::with_capacity(nq), rank: Vec::with_capacity(nq) };
+    let mut out = RowScan {
+        best_index: Vec::with_capacity(nq),
+        best_score: Vec::with_capacity(nq),
+        rank: Vec::with_capacity(nq),
+    };
     for r in per_row {
         let (b, s, k) = r?;
         out.best_index.push(b);

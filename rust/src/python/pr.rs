@@ -1,0 +1,236 @@
+//! Glue for the place-recognition metrics of `rust/src/pr.rs`. The public API is
+//! `ganloc.evaluation.metrics`; these functions take already-checked arrays.
+
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::prelude::*;
+
+use super::to_py;
+use crate::error::GanlocError;
+use crate::parallel::Threads;
+use crate::pr::{self, GroundTruth, PrCurve};
+
+/// A score matrix in either float dtype.
+#[derive(FromPyObject)]
+enum Scores2<'py> {
+    F32(PyReadonlyArray2<'py, f32>),
+    F64(PyReadonlyArray2<'py, f64>),
+}
+
+/// A flat score vector in either float dtype.
+#[derive(FromPyObject)]
+enum Scores1<'py> {
+    F32(PyReadonlyArray1<'py, f32>),
+    F64(PyReadonlyArray1<'py, f64>),
+}
+
+/// `(n_q, n_db, hard_indptr, hard_indices, soft_indptr, soft_indices)`, int64 contiguous.
+type GtArgs<'py> = (
+    usize,
+    usize,
+    PyReadonlyArray1<'py, i64>,
+    PyReadonlyArray1<'py, i64>,
+    PyReadonlyArray1<'py, i64>,
+    PyReadonlyArray1<'py, i64>,
+);
+
+fn slice<'a>(a: &'a PyReadonlyArray1<'_, i64>) -> PyResult<&'a [i64]> {
+    a.as_slice().map_err(|_| to_py(GanlocError::shape("gt", "CSR arrays must be contiguous int64")))
+}
+
+fn gt_view<'a>(g: &'a GtArgs<'_>) -> PyResult<GroundTruth<'a>> {
+    GroundTruth::new(g.0, g.1, slice(&g.2)?, slice(&g.3)?, slice(&g.4)?, slice(&g.5)?).map_err(to_py)
+}
+
+/// `(precision, recall, thresholds, tp, fp, n_relevant, fp_tail)`; `tp` and `fp` are empty
+/// when the sweep did not store them (see `pr_counts`).
+type CurveTuple<'py> = (
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<i64>>,
+    u64,
+    Bound<'py, PyArray1<i64>>,
+);
+
+fn to_i64(v: Vec<u64>) -> Vec<i64> {
+    v.into_iter().map(|x| x as i64).collect()
+}
+
+fn curve_to_py(py: Python<'_>, c: PrCurve) -> CurveTuple<'_> {
+    (
+        c.precision.into_pyarray(py),
+        c.recall.into_pyarray(py),
+        c.thresholds.into_pyarray(py),
+        to_i64(c.tp).into_pyarray(py),
+        to_i64(c.fp).into_pyarray(py),
+        c.n_relevant,
+        to_i64(c.fp_tail).into_pyarray(py),
+    )
+}
+
+type Counts<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
+
+/// Exact `(tp, fp)` of a curve whose sweep did not store them (`PrCurve::counts`).
+#[pyfunction]
+fn pr_counts<'py>(
+    py: Python<'py>,
+    precision: PyReadonlyArray1<'py, f64>,
+    recall: PyReadonlyArray1<'py, f64>,
+    n_thresholds: usize,
+    n_relevant: u64,
+    fp_tail: PyReadonlyArray1<'py, i64>,
+) -> PyResult<Counts<'py>> {
+    let c = PrCurve {
+        precision: precision.as_array().to_vec(),
+        recall: recall.as_array().to_vec(),
+        thresholds: vec![0.0; n_thresholds],
+        tp: Vec::new(),
+        fp: Vec::new(),
+        fp_tail: fp_tail.as_array().iter().map(|&x| x.max(0) as u64).collect(),
+        n_relevant,
+    };
+    let (tp, fp) = py.detach(|| c.counts()).map_err(to_py)?;
+    Ok((to_i64(tp).into_pyarray(py), to_i64(fp).into_pyarray(py)))
+}
+
+/// Best match, its score and the rank of the best hard match per query row.
+#[pyfunction]
+#[pyo3(signature = (scores, gt=None, *, higher_is_better=true, threads=None))]
+#[allow(clippy::type_complexity)]
+fn pr_scan_rows<'py>(
+    py: Python<'py>,
+    scores: Scores2<'py>,
+    gt: Option<GtArgs<'py>>,
+    higher_is_better: bool,
+    threads: Option<usize>,
+) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>)> {
+    let t = Threads::new(threads).map_err(to_py)?;
+    let g = gt.as_ref().map(gt_view).transpose()?;
+    let r = match &scores {
+        Scores2::F32(a) => {
+            let v = a.as_array();
+            py.detach(|| t.install(|| pr::scan_rows(v, g.as_ref(), higher_is_better)))
+        }
+        Scores2::F64(a) => {
+            let v = a.as_array();
+            py.detach(|| t.install(|| pr::scan_rows(v, g.as_ref(), higher_is_better)))
+        }
+    }
+    .map_err(to_py)?;
+    Ok((r.best_index.into_pyarray(py), r.best_score.into_pyarray(py), r.rank.into_pyarray(py)))
+}
+
+/// The "single" or "vprbench" curve of one predicted match per query, plus the per-query
+/// outcome (1 correct, 0 wrong, -1 no prediction, -2 ignored).
+#[pyfunction]
+#[pyo3(signature = (best_index, confidence, gt, *, higher_is_better=true, protocol="single"))]
+fn pr_matches_curve<'py>(
+    py: Python<'py>,
+    best_index: PyReadonlyArray1<'py, i64>,
+    confidence: PyReadonlyArray1<'py, f64>,
+    gt: GtArgs<'py>,
+    higher_is_better: bool,
+    protocol: &str,
+) -> PyResult<(CurveTuple<'py>, Bound<'py, PyArray1<i8>>)> {
+    let g = gt_view(&gt)?;
+    let b = best_index.as_array();
+    let c = confidence.as_array();
+    let vpr = match protocol {
+        "single" => false,
+        "vprbench" => true,
+        other => {
+            return Err(to_py(GanlocError::parameter(
+                "protocol",
+                format!("must be 'single' or 'vprbench' here, got {other:?}"),
+            )))
+        }
+    };
+    let (curve, outcome) = py
+        .detach(|| -> crate::Result<_> {
+            let b = b.to_vec();
+            let c = c.to_vec();
+            let m = pr::classify_matches(&b, &c, &g, higher_is_better)?;
+            let curve = if vpr { m.vprbench_curve(higher_is_better) } else { m.single_curve(higher_is_better) };
+            Ok((curve, m.outcome))
+        })
+        .map_err(to_py)?;
+    Ok((curve_to_py(py, curve), outcome.into_pyarray(py)))
+}
+
+/// The all-pairs ("multi") curve; with `binned`, also the bound `max_recall_gap`.
+#[pyfunction]
+#[pyo3(signature = (scores, gt, *, higher_is_better=true, binned=None, threads=None))]
+fn pr_multi_curve<'py>(
+    py: Python<'py>,
+    scores: Scores2<'py>,
+    gt: GtArgs<'py>,
+    higher_is_better: bool,
+    binned: Option<usize>,
+    threads: Option<usize>,
+) -> PyResult<(CurveTuple<'py>, Option<f64>)> {
+    let t = Threads::new(threads).map_err(to_py)?;
+    let g = gt_view(&gt)?;
+    macro_rules! run {
+        ($a:expr) => {{
+            let v = $a.as_array();
+            py.detach(|| {
+                t.install(|| match binned {
+                    None => pr::multi_sweep(v, &g, higher_is_better).map(|c| (c, None)),
+                    Some(nb) => {
+                        pr::multi_sweep_binned(v, &g, higher_is_better, nb).map(|b| (b.curve, Some(b.max_recall_gap)))
+                    }
+                })
+            })
+        }};
+    }
+    let (c, gap) = match &scores {
+        Scores2::F32(a) => run!(a),
+        Scores2::F64(a) => run!(a),
+    }
+    .map_err(to_py)?;
+    Ok((curve_to_py(py, c), gap))
+}
+
+/// The curve of flat `(scores, labels)`, scikit-learn's `precision_recall_curve` input.
+#[pyfunction]
+#[pyo3(signature = (scores, labels, *, higher_is_better=true, binned=None, threads=None))]
+fn pr_binary_curve<'py>(
+    py: Python<'py>,
+    scores: Scores1<'py>,
+    labels: PyReadonlyArray1<'py, bool>,
+    higher_is_better: bool,
+    binned: Option<usize>,
+    threads: Option<usize>,
+) -> PyResult<(CurveTuple<'py>, Option<f64>)> {
+    let t = Threads::new(threads).map_err(to_py)?;
+    let l = labels.as_array();
+    macro_rules! run {
+        ($a:expr) => {{
+            let v = $a.as_array();
+            py.detach(|| {
+                t.install(|| match binned {
+                    None => pr::binary_sweep(v, l, higher_is_better).map(|c| (c, None)),
+                    Some(nb) => {
+                        pr::binary_sweep_binned(v, l, higher_is_better, nb).map(|b| (b.curve, Some(b.max_recall_gap)))
+                    }
+                })
+            })
+        }};
+    }
+    let (c, gap) = match &scores {
+        Scores1::F32(a) => run!(a),
+        Scores1::F64(a) => run!(a),
+    }
+    .map_err(to_py)?;
+    Ok((curve_to_py(py, c), gap))
+}
+
+pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(pr_scan_rows, m)?)?;
+    m.add_function(wrap_pyfunction!(pr_matches_curve, m)?)?;
+    m.add_function(wrap_pyfunction!(pr_multi_curve, m)?)?;
+    m.add_function(wrap_pyfunction!(pr_binary_curve, m)?)?;
+    m.add_function(wrap_pyfunction!(pr_counts, m)?)?;
+    Ok(())
+}
