@@ -1,0 +1,562 @@
+"""SeqSLAM (OpenSeqSLAM / OpenSeqSLAM2) as a baseline, and sequence scoring of any matrix.
+
+The pipeline (:func:`seqslam`) is grayscale -> resize to 64 x 32 -> patch normalisation
+(8 x 8; or local contrast normalisation for the ``"openseqslam2"`` preset) -> mean absolute
+difference matrix (:func:`sad_matrix`) -> local contrast enhancement along the database axis
+(:func:`enhance_contrast`) -> trajectory search (:func:`seqslam_search`). The last two steps
+work on **any** (Q, D) difference matrix, e.g. ``1 - ganloc.score_matrix(q, db)``, so
+sequence scoring can be stacked on top of ganloc's own features. The heavy steps run in
+ganloc's Rust core (``rust/src/seqslam.rs``) with the GIL released.
+
+Conventions:
+    * Matrices are (Q, D): row = query, column = database (OpenSeqSLAM stores the
+      transpose). Lower difference / score / ratio = better.
+    * The output of a search is a :class:`SequenceMatches`: per query the matched database
+      index, the sequence score, and the uniqueness ratio (best score / best score outside
+      +-Rwindow/2, in [0, 1], lower = more distinctive). Its :meth:`SequenceMatches.evaluate`
+      hands it to :func:`ganloc.evaluation.metrics.evaluate_matches` (``higher_is_better=
+      False``), so SeqSLAM gets PR curves and F1 exactly like every other method.
+    * Border queries (whose sequence window does not fit into the query sequence: the first
+      ds/2 and last ds/2 centred, the first ds causal) are OpenSeqSLAM's NaN rows. Here
+      ``border="truncate"`` (default) scores them with the frames that exist, so every query
+      gets a finite answer; ``border="skip"`` marks them invalid, and they enter the metrics
+      as "no match" (index -1: never a predicted positive, still in the recall denominator).
+      No NaN is ever produced.
+
+Presets (:data:`PRESETS`):
+    ``"openseqslam"``: OpenSeqSLAM's ``defaultParameters``: patch normalisation 8 x 8
+    (mode 1: ``127 + round((p - mean) / std)``), ds = 10, vmin = 0.8, vmax = 1.2 (integer
+    moves 8..12, i.e. five velocities), contrast window R = 10, Rwindow = 10, centred window.
+    ``"openseqslam2"``: OpenSeqSLAM2's ``default.xml``: d_s = 15, v 0.8..1.2 in steps of
+    0.1, R = 10, Rwindow = 10, with a local contrast normalisation of the images instead of
+    patch normalisation. OpenSeqSLAM2 calls MATLAB's ``localcontrast`` (an edge-aware local
+    Laplacian filter); ganloc uses a Gaussian local contrast normalisation
+    (:func:`local_contrast_normalize`), which plays the same role but is not numerically
+    MATLAB's filter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal, Optional, Union
+
+import numpy as np
+import numpy.typing as npt
+
+from ganloc import _core
+from ganloc._logging import logger
+from ganloc.exceptions import ParameterError, ShapeError
+
+__all__ = [
+    "PRESETS",
+    "SeqSLAMParams",
+    "SequenceMatches",
+    "enhance_contrast",
+    "local_contrast_normalize",
+    "patch_normalize",
+    "preprocess",
+    "sad_matrix",
+    "seqslam",
+    "seqslam_search",
+    "seqslam_velocities",
+]
+
+WindowName = Literal["centred", "centered", "causal"]
+BorderName = Literal["truncate", "skip"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SeqSLAMParams:
+    """All SeqSLAM options (see :data:`PRESETS` for the two named settings).
+
+    Attributes:
+        image_size: (width, height) the images are resized to (OpenCV Lanczos-4; MATLAB's
+            ``imresize`` uses Lanczos-3, so resized pixels differ slightly).
+        normalization: ``"patch"`` (OpenSeqSLAM), ``"lcn"`` (local contrast normalisation,
+            OpenSeqSLAM2-like) or ``"none"``.
+        patch_size: Side of the non-overlapping patches of ``"patch"``.
+        patch_mode: 1: ``127 + round(z)`` per patch (OpenSeqSLAM default); 0: min-max
+            stretch of each patch to 0..255.
+        lcn_sigma: Gaussian sigma (pixels) of ``"lcn"``.
+        ds: Sequence length; a trajectory spans ``ds + 1`` query frames.
+        vmin: Smallest velocity (database frames per query frame).
+        vmax: Largest velocity.
+        v_step: ``None``: OpenSeqSLAM's integer moves ``vmin*ds .. vmax*ds`` divided by ds;
+            a float: ``vmin, vmin + v_step, ... <= vmax`` (OpenSeqSLAM2).
+        r: Window of the local contrast enhancement (``j - r/2 .. j + r/2``).
+        r_window: Starts within +-r_window/2 of the best are excluded from the ratio.
+        window: ``"centred"`` (OpenSeqSLAM's code) or ``"causal"`` (the SeqSLAM paper).
+        border: ``"truncate"`` or ``"skip"`` (module docstring).
+    """
+
+    image_size: tuple[int, int] = (64, 32)
+    normalization: Literal["patch", "lcn", "none"] = "patch"
+    patch_size: int = 8
+    patch_mode: int = 1
+    lcn_sigma: float = 2.0
+    ds: int = 10
+    vmin: float = 0.8
+    vmax: float = 1.2
+    v_step: Optional[float] = None
+    r: int = 10
+    r_window: int = 10
+    window: WindowName = "centred"
+    border: BorderName = "truncate"
+
+
+PRESETS: dict[str, SeqSLAMParams] = {
+    "openseqslam": SeqSLAMParams(),
+    "openseqslam2": SeqSLAMParams(normalization="lcn", ds=15, v_step=0.1),
+}
+
+
+@dataclasses.dataclass
+class SequenceMatches:
+    """Per-query result of a SeqSLAM search.
+
+    Attributes:
+        best_index: (Q,) int64 matched database index; -1 for invalid (skipped) queries.
+        score: (Q,) float32 best sequence score (lower = better); +inf if invalid.
+        ratio: (Q,) float32 uniqueness ratio in [0, 1] (lower = more distinctive); +inf if
+            invalid.
+        valid: (Q,) bool, False only for ``border="skip"`` border queries.
+        length: (Q,) number of query frames of each query's trajectory (0 if invalid).
+        velocity: (Q,) float64 velocity of the best trajectory (NaN-free: 0 if invalid).
+        scores: Optional (Q, D) float32 sequence score matrix aligned with ``best_index``
+            (``scores[q].argmin() == best_index[q]``), +inf where no trajectory fits; use
+            :meth:`score_matrix` for a finite copy.
+    """
+
+    best_index: npt.NDArray[np.int64]
+    score: npt.NDArray[np.float32]
+    ratio: npt.NDArray[np.float32]
+    valid: npt.NDArray[np.bool_]
+    length: npt.NDArray[np.uint32]
+    velocity: npt.NDArray[np.float64]
+    scores: Optional[npt.NDArray[np.float32]] = None
+
+    def matches(self, confidence: Literal["ratio", "score"] = "ratio"
+                ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        """(best_index, confidence) for the metrics module (``higher_is_better=False``).
+
+        For :func:`ganloc.evaluation.metrics.pr_from_matches`: invalid queries get index -1
+        (no match).
+
+        Args:
+            confidence: ``"ratio"`` (OpenSeqSLAM's criterion) or ``"score"``.
+
+        Returns:
+            (Q,) int64 indices and (Q,) float64 confidences (1.0 / 0.0 placeholders, never
+            read, for invalid queries; all finite).
+        """
+        if confidence not in ("ratio", "score"):
+            raise ParameterError(f"confidence: must be 'ratio' or 'score', got {confidence!r}")
+        c = self.ratio if confidence == "ratio" else self.score
+        idx = np.where(self.valid, self.best_index, -1).astype(np.int64)
+        return idx, np.where(self.valid, c, 1.0).astype(np.float64)
+
+    def evaluate(self, gt: Any, *, confidence: Literal["ratio", "score"] = "ratio",
+                 **kwargs: Any) -> Any:
+        """Evaluate through :func:`ganloc.evaluation.metrics.evaluate_matches`.
+
+        Args:
+            gt: Ground truth (a ``GroundTruth`` or a (Q, D) bool matrix).
+            confidence: ``"ratio"`` or ``"score"`` (both lower-is-better).
+            **kwargs: Passed on (``protocol``, ``soft``).
+
+        Returns:
+            The metrics module's ``EvalResult``.
+        """
+        from ganloc.evaluation import metrics
+
+        idx, conf = self.matches(confidence)
+        return metrics.evaluate_matches(idx, conf, gt, higher_is_better=False, **kwargs)
+
+    def score_matrix(self) -> npt.NDArray[np.float32]:
+        """A finite copy of :attr:`scores` (lower = better) for the matrix metrics.
+
+        Entries without a trajectory (+inf) become the largest finite score + 1, so they
+        rank below every real candidate.
+
+        Raises:
+            ParameterError: The search ran without ``return_scores=True``.
+        """
+        if self.scores is None:
+            raise ParameterError("scores: the search ran without return_scores=True")
+        s = self.scores.copy()
+        fin = np.isfinite(s)
+        fill = float(s[fin].max()) + 1.0 if fin.any() else 0.0
+        s[~fin] = fill
+        return s
+
+
+def _check_int(x: Any, name: str, minimum: int) -> int:
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+        raise TypeError(f"{name}: expected an int, got {type(x).__name__}")
+    if x < minimum:
+        raise ParameterError(f"{name}: must be >= {minimum}, got {x}")
+    return int(x)
+
+
+def _check_threads(threads: Optional[int]) -> Optional[int]:
+    if threads is None:
+        return None
+    return _check_int(threads, "threads", 1)
+
+
+def _images(x: Any, name: str) -> npt.NDArray[Any]:
+    """(N, H, W) or (N, H, W, 3) array of images, uint8 or float in [0, 1]."""
+    if x is None or isinstance(x, (str, bytes)):
+        raise TypeError(f"{name}: expected an image array, got {type(x).__name__}")
+    a = np.asarray(x)
+    if a.dtype != np.uint8 and a.dtype.kind != "f":
+        raise TypeError(f"{name}: expected dtype uint8 or float, got {a.dtype}")
+    if a.ndim == 2:
+        a = a[None]
+    if a.ndim == 4 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim not in (3, 4) or (a.ndim == 4 and a.shape[-1] not in (3, 4)):
+        raise ShapeError(f"{name}: expected (N, H, W) or (N, H, W, 3) images, got shape {a.shape}")
+    if a.dtype.kind == "f":
+        if a.size and not np.isfinite(a).all():
+            from ganloc.exceptions import NonFiniteError
+
+            raise NonFiniteError(f"{name}: contains non-finite pixels")
+        if a.size and (a.min() < 0.0 or a.max() > 1.0):
+            raise ParameterError(f"{name}: float images must lie in [0, 1] (got "
+                                 f"[{a.min():.3g}, {a.max():.3g}]); pass uint8 for 0..255")
+    return a
+
+
+def _round_half_away(z: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """MATLAB's ``round`` (halves away from zero), unlike NumPy's half-to-even."""
+    return np.sign(z) * np.floor(np.abs(z) + 0.5)
+
+
+def patch_normalize(images: npt.ArrayLike, patch_size: int = 8, mode: int = 1
+                    ) -> npt.NDArray[np.uint8]:
+    """OpenSeqSLAM's patch normalisation on non-overlapping square patches.
+
+    mode 1 (default): ``127 + round((p - mean(p)) / std(p))`` with MATLAB's ``round`` and
+    ``std`` (ddof = 1), saturated to 0..255 as MATLAB's uint8 assignment does. A flat patch
+    (std = 0) becomes 127 (MATLAB's ``uint8(NaN)`` would give 0; pySeqSLAM gives NaN).
+    mode 0: min-max stretch ``round(255 (p - min) / (max - min))``; a flat patch becomes 0.
+    Partial patches at the right/bottom edge (when H or W is not a multiple of
+    ``patch_size``) are normalised as patches of their own (OpenSeqSLAM leaves them raw).
+
+    Args:
+        images: (N, H, W) grayscale uint8 (0..255) or float (0..255 scale) images.
+        patch_size: Patch side >= 1.
+        mode: 1 or 0.
+
+    Returns:
+        (N, H, W) uint8.
+    """
+    s = _check_int(patch_size, "patch_size", 1)
+    if mode not in (0, 1):
+        raise ParameterError(f"mode: must be 0 or 1, got {mode!r}")
+    x = np.asarray(images, dtype=np.float64)
+    if x.ndim == 2:
+        x = x[None]
+    if x.ndim != 3:
+        raise ShapeError(f"images: expected (N, H, W), got shape {x.shape}")
+    out = np.empty(x.shape, dtype=np.float64)
+    _, h, w = x.shape
+    for r0 in range(0, h, s):
+        for c0 in range(0, w, s):
+            p = x[:, r0:r0 + s, c0:c0 + s]
+            n = p.shape[1] * p.shape[2]
+            if mode == 1:
+                mu = p.mean(axis=(1, 2), keepdims=True)
+                sd = p.std(axis=(1, 2), ddof=1, keepdims=True) if n > 1 else np.zeros_like(mu)
+                z = np.divide(p - mu, sd, out=np.zeros_like(p), where=sd > 0)
+                out[:, r0:r0 + s, c0:c0 + s] = 127.0 + _round_half_away(z)
+            else:
+                lo = p.min(axis=(1, 2), keepdims=True)
+                span = p.max(axis=(1, 2), keepdims=True) - lo
+                f = np.divide(255.0, span, out=np.zeros_like(span), where=span > 0)
+                out[:, r0:r0 + s, c0:c0 + s] = _round_half_away(f * (p - lo))
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def local_contrast_normalize(images: npt.ArrayLike, sigma: float = 2.0
+                             ) -> npt.NDArray[np.float32]:
+    """Gaussian local contrast normalisation ``(x - mu) / max(sd, mean(sd))`` per image.
+
+    mu and sd are the Gaussian-weighted local mean and deviation (sigma in pixels,
+    reflected borders). The divisor floor ``mean(sd)`` keeps flat regions (sd = 0) finite:
+    a constant image becomes all zeros.
+
+    Args:
+        images: (N, H, W) grayscale images (any scale).
+        sigma: Gaussian sigma > 0.
+
+    Returns:
+        (N, H, W) float32.
+    """
+    import cv2
+
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ParameterError(f"sigma: must be finite and > 0, got {sigma!r}")
+    x = np.asarray(images, dtype=np.float32)
+    if x.ndim == 2:
+        x = x[None]
+    out = np.empty_like(x)
+    for i, img in enumerate(x):
+        mu = cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        var = cv2.GaussianBlur(img * img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT) - mu * mu
+        sd = np.sqrt(np.maximum(var, 0.0))
+        floor = float(sd.mean())
+        den = np.maximum(sd, floor)
+        out[i] = np.divide(img - mu, den, out=np.zeros_like(img), where=den > 0)
+    return out
+
+
+def preprocess(images: npt.ArrayLike, params: Union[str, SeqSLAMParams] = "openseqslam"
+               ) -> npt.NDArray[Any]:
+    """SeqSLAM's image preprocessing: grayscale, resize, normalisation.
+
+    Args:
+        images: (N, H, W) grayscale or (N, H, W, 3) RGB images, uint8 or float in [0, 1]
+            (float images are scaled by 255).
+        params: A preset name or :class:`SeqSLAMParams`.
+
+    Returns:
+        (N, h, w) uint8 for ``"patch"`` and ``"none"``, float32 for ``"lcn"``, with
+        (w, h) = ``params.image_size``.
+    """
+    import cv2
+
+    p = _params(params, {})
+    a = _images(images, "images")
+    if a.dtype.kind == "f":
+        a = np.round(a * 255.0).astype(np.uint8)
+    if a.ndim == 4:
+        code = cv2.COLOR_RGB2GRAY if a.shape[-1] == 3 else cv2.COLOR_RGBA2GRAY
+        if len(a):
+            a = np.stack([cv2.cvtColor(np.ascontiguousarray(im), code) for im in a])
+        else:
+            a = a[..., 0]
+    w, h = p.image_size
+    if a.shape[1:] != (h, w):
+        a = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_LANCZOS4) for im in a]) \
+            if len(a) else np.zeros((0, h, w), np.uint8)
+    if p.normalization == "patch":
+        return patch_normalize(a, p.patch_size, p.patch_mode)
+    if p.normalization == "lcn":
+        return local_contrast_normalize(a, p.lcn_sigma)
+    return a
+
+
+def sad_matrix(q: npt.ArrayLike, db: npt.ArrayLike, *, threads: Optional[int] = None
+               ) -> npt.NDArray[np.float32]:
+    """Mean absolute difference between every query and database image, shape (Q, D).
+
+    ``uint8`` images (OpenSeqSLAM's patch-normalised images) are summed exactly in integers;
+    float images are converted to float32. Parallel, GIL released, thread-count invariant.
+
+    Args:
+        q: (Q, H, W) or one (H, W) image, uint8 or float.
+        db: (D, H, W) images with the same (H, W) and dtype kind.
+        threads: Worker threads; ``None`` = all cores.
+
+    Returns:
+        (Q, D) float32, lower = more similar.
+
+    Raises:
+        TypeError: Non-numeric dtype or wrong ndim. ShapeError: different (H, W).
+        NonFiniteError: NaN/Inf pixels.
+    """
+    arrs = []
+    for name, x in (("q", q), ("db", db)):
+        a = np.asarray(x)
+        if a.dtype.kind not in "uif" or a.dtype == np.bool_:
+            raise TypeError(f"{name}: expected a uint8 or float array, got dtype {a.dtype}")
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim != 3:
+            raise TypeError(f"{name}: expected a 2-D or 3-D array, got shape {a.shape}")
+        arrs.append(a)
+    qa, da = arrs
+    if not (qa.dtype == np.uint8 and da.dtype == np.uint8):
+        qa, da = qa.astype(np.float32, copy=False), da.astype(np.float32, copy=False)
+    return _core.sad_matrix(qa, da, threads=_check_threads(threads))
+
+
+def enhance_contrast(diff: npt.ArrayLike, r: int = 10, *, overwrite: bool = False,
+                     threads: Optional[int] = None) -> npt.NDArray[np.float32]:
+    """OpenSeqSLAM's local contrast enhancement of a (Q, D) difference matrix.
+
+    ``E[q, j] = (M[q, j] - mean) / std`` over ``M[q, j - r//2 : j + r//2 + 1]`` (clipped to
+    the matrix; std with ddof = 1 as MATLAB), then ``E -= E.min()``. A window whose values
+    are all equal gives 0 (OpenSeqSLAM: NaN).
+
+    Args:
+        diff: (Q, D) difference matrix (lower = more similar), any float dtype.
+        r: Window size >= 2.
+        overwrite: Work in place when ``diff`` is already a writable C-contiguous float32
+            array (saves a (Q, D) copy for large matrices).
+        threads: Worker threads.
+
+    Returns:
+        (Q, D) float32, >= 0.
+    """
+    r = _check_int(r, "r", 2)
+    a = np.asarray(diff)
+    if a.dtype.kind not in "fiu" or a.dtype == np.bool_:
+        raise TypeError(f"diff: expected a float array, got dtype {a.dtype}")
+    if a.ndim != 2:
+        raise TypeError(f"diff: expected a 2-D (Q, D) array, got shape {a.shape}")
+    if not (overwrite and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable):
+        a = np.array(a, dtype=np.float32, order="C", copy=True)
+    _core.enhance_contrast_inplace(a, r, threads=_check_threads(threads))
+    return a
+
+
+def seqslam_velocities(ds: int = 10, vmin: float = 0.8, vmax: float = 1.2,
+                       v_step: Optional[float] = None) -> list[float]:
+    """The velocities SeqSLAM searches (see :class:`SeqSLAMParams`).
+
+    ``(10, 0.8, 1.2)`` gives 0.8, 0.9, 1.0, 1.1, 1.2.
+    """
+    return list(_core.seqslam_velocities(_check_int(ds, "ds", 0), float(vmin), float(vmax),
+                                         None if v_step is None else float(v_step)))
+
+
+def seqslam_search(
+    dd: npt.ArrayLike,
+    *,
+    ds: int = 10,
+    vmin: float = 0.8,
+    vmax: float = 1.2,
+    v_step: Optional[float] = None,
+    velocities: Optional[npt.ArrayLike] = None,
+    window: WindowName = "centred",
+    r_window: int = 10,
+    border: BorderName = "truncate",
+    return_scores: bool = False,
+    threads: Optional[int] = None,
+) -> SequenceMatches:
+    """SeqSLAM's trajectory search over a (Q, D) (enhanced) difference matrix.
+
+    For query q the trajectory covers query frames ``c0 .. c0 + ds`` (``c0 = q - ds//2``
+    centred, ``q - ds`` causal). Its score for database start s and velocity v is
+    ``sum_k dd[c0 + k, s + floor(k v)]`` (+inf when it leaves the database); the start's
+    score is the minimum over v; the match is ``argmin_s + (q - c0)`` (OpenSeqSLAM's
+    ``min_idx + ds/2``, clamped to D - 1); the ratio is best / (best outside
+    +-r_window//2 of the best start).
+
+    Args:
+        dd: (Q, D) difference matrix, lower = more similar (normally from
+            :func:`enhance_contrast`), finite.
+        ds: Sequence length >= 0 (``ds + 1`` frames; OpenSeqSLAM rounds an odd ds up).
+        vmin: Smallest velocity.
+        vmax: Largest velocity.
+        v_step: Velocity step (``None``: OpenSeqSLAM's integer moves).
+        velocities: Explicit velocities (overrides vmin/vmax/v_step).
+        window: ``"centred"`` or ``"causal"``.
+        r_window: Exclusion window of the uniqueness ratio, >= 0.
+        border: ``"truncate"`` or ``"skip"``.
+        return_scores: Also return the aligned (Q, D) sequence score matrix.
+        threads: Worker threads.
+
+    Returns:
+        A :class:`SequenceMatches`.
+
+    Raises:
+        ParameterError: Invalid options. ShapeError: a database shorter than every
+        trajectory. NonFiniteError: NaN/Inf in ``dd``.
+    """
+    ds = _check_int(ds, "ds", 0)
+    r_window = _check_int(r_window, "r_window", 0)
+    a = np.asarray(dd)
+    if a.dtype.kind not in "fiu" or a.dtype == np.bool_:
+        raise TypeError(f"dd: expected a float array, got dtype {a.dtype}")
+    if a.ndim != 2:
+        raise TypeError(f"dd: expected a 2-D (Q, D) array, got shape {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if velocities is None:
+        vel = seqslam_velocities(ds, vmin, vmax, v_step) if ds > 0 else [1.0]
+    else:
+        vel = [float(v) for v in np.asarray(velocities, dtype=np.float64).ravel()]
+    if window not in ("centred", "centered", "causal"):
+        raise ParameterError(f"window: must be 'centred' or 'causal', got {window!r}")
+    if border not in ("truncate", "skip"):
+        raise ParameterError(f"border: must be 'truncate' or 'skip', got {border!r}")
+    scores = np.empty(a.shape, dtype=np.float32) if return_scores else None
+    bi, _bs, bv, sc, ratio, valid, length = _core.seqslam_search(
+        a, ds=ds, velocities=vel, window=window, r_window=r_window, border=border,
+        scores=scores, threads=_check_threads(threads))
+    velarr = np.asarray(vel, dtype=np.float64)
+    velocity = np.where(bv >= 0, velarr[np.maximum(bv, 0)], 0.0)
+    n_bad = int((~valid).sum())
+    if n_bad:
+        logger.info("seqslam_search: %d of %d queries have no complete window (border='skip')",
+                    n_bad, len(valid))
+    return SequenceMatches(best_index=bi, score=sc, ratio=ratio, valid=valid, length=length,
+                           velocity=velocity, scores=scores)
+
+
+def _params(preset: Union[str, SeqSLAMParams], overrides: dict[str, Any]) -> SeqSLAMParams:
+    if isinstance(preset, SeqSLAMParams):
+        p = preset
+    elif isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ParameterError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
+        p = PRESETS[preset]
+    else:
+        raise TypeError(f"preset: expected a name or SeqSLAMParams, got {type(preset).__name__}")
+    fields = {f.name for f in dataclasses.fields(SeqSLAMParams)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ParameterError(f"unknown SeqSLAM option(s) {bad}; valid: {sorted(fields)}")
+    p = dataclasses.replace(p, **overrides)
+    if p.normalization not in ("patch", "lcn", "none"):
+        raise ParameterError(f"normalization: must be 'patch', 'lcn' or 'none', got "
+                             f"{p.normalization!r}")
+    if (len(p.image_size) != 2 or any(not isinstance(v, (int, np.integer)) or v < 1
+                                      for v in p.image_size)):
+        raise ParameterError(f"image_size: must be (width, height) >= 1, got {p.image_size!r}")
+    return p
+
+
+def seqslam(
+    query_images: npt.ArrayLike,
+    db_images: npt.ArrayLike,
+    preset: Union[str, SeqSLAMParams] = "openseqslam",
+    *,
+    return_scores: bool = False,
+    threads: Optional[int] = None,
+    **overrides: Any,
+) -> SequenceMatches:
+    """The full SeqSLAM baseline: preprocessing, difference matrix, enhancement, search.
+
+    Args:
+        query_images: (Q, H, W) or (Q, H, W, 3) query images in sequence order, uint8 or
+            float in [0, 1].
+        db_images: (D, H', W'[, 3]) database images in sequence order.
+        preset: ``"openseqslam"``, ``"openseqslam2"`` or a :class:`SeqSLAMParams`.
+        return_scores: Keep the aligned (Q, D) sequence score matrix.
+        threads: Worker threads.
+        **overrides: Any :class:`SeqSLAMParams` field, e.g. ``ds=20, window="causal"``.
+
+    Returns:
+        A :class:`SequenceMatches`; ``.evaluate(gt)`` gives PR/F1 via the metrics module.
+
+    Example:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> db = rng.integers(0, 256, (40, 32, 64), dtype=np.uint8)
+        >>> m = seqslam(db[5:25], db)
+        >>> m.best_index[:3].tolist()
+        [5, 6, 7]
+    """
+    p = _params(preset, overrides)
+    qa = preprocess(query_images, p)
+    da = preprocess(db_images, p)
+    diff = sad_matrix(qa, da, threads=threads)
+    dd = enhance_contrast(diff, p.r, overwrite=True, threads=threads)
+    del diff
+    return seqslam_search(dd, ds=p.ds, vmin=p.vmin, vmax=p.vmax, v_step=p.v_step,
+                          window=p.window, r_window=p.r_window, border=p.border,
+                          return_scores=return_scores, threads=threads)

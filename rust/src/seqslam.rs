@@ -1,0 +1,1487 @@
+//! SeqSLAM: the image difference matrix, local contrast enhancement and the sequence search.
+//!
+//! Layout: every matrix here is **(Q, D)**: row `q` is a query image, column `j` a database
+//! image (OpenSeqSLAM stores the transpose; nothing else changes).
+//!
+//! # Method (OpenSeqSLAM, Sünderhauf 2013, and the SeqSLAM paper)
+//! 1. [`sad_matrix`]: `M[q, j]` = mean over pixels of `|q_img − db_img|` (OpenSeqSLAM divides
+//!    the sum by a constant; the contrast enhancement below is scale invariant, so the choice
+//!    of constant changes nothing downstream).
+//! 2. [`enhance_contrast`]: along the database axis, `E[q, j] = (M[q, j] − μ) / σ` with μ, σ
+//!    (σ with `ddof = 1`, as MATLAB's `std`) over `M[q, j − R/2 ..= j + R/2]` clipped to the
+//!    matrix; then the global minimum is subtracted (`E −= min E`). A window with σ = 0 (all
+//!    values equal) gives 0 instead of OpenSeqSLAM's NaN.
+//! 3. [`search`]: for query `q` the trajectory covers the query frames `c0 ..= c0 + ds`
+//!    (`ds + 1` frames): `c0 = q − ⌊ds/2⌋` (centred, OpenSeqSLAM's code) or `c0 = q − ds`
+//!    (causal, the SeqSLAM paper's text). For a database start `s` and velocity `v` its score
+//!    is `Σ_k E[c0 + k, s + ⌊k·v⌋]` (offsets computed in `f64` exactly as MATLAB's
+//!    `floor((0:ds) .* v)`); a trajectory that leaves the database scores +∞ (OpenSeqSLAM's
+//!    extra row of `inf`). `score(s) = min_v`, the best start `s*` is the first minimum, the
+//!    match is `s* + (q − c0)` (OpenSeqSLAM's `min_idx + ds/2`, clamped to `D − 1`), and the
+//!    uniqueness ratio is `score(s*) / min{score(s) : |s − s*| > ⌊Rwindow/2⌋}` — in [0, 1],
+//!    lower is more distinctive; 0 when no finite competitor exists, 1 when both are 0.
+//!
+//! OpenSeqSLAM's default velocities are the integer moves `vmin·ds ..= vmax·ds` divided by
+//! `ds` ([`velocities`] with `v_step = None`); OpenSeqSLAM2 steps `v` by `v_step` instead.
+//! OpenSeqSLAM rounds an odd `ds` up to even; here `ds` is used as given (the trajectory
+//! has `ds + 1` frames, `⌊ds/2⌋` before the query in the centred window).
+//!
+//! # Border queries
+//! Queries whose window does not fit into `0..Q` (the first `⌊ds/2⌋` and last `⌈ds/2⌉`
+//! centred, the first `ds` causal) are OpenSeqSLAM's NaN rows. [`Border::Truncate`] (the
+//! default) clips their window to the available frames, so every query gets a finite match,
+//! score and ratio from a shorter sequence; [`Border::Skip`] marks them invalid
+//! (`valid = false`, `best_index = −1`, score and ratio +∞) for the caller to leave out.
+//!
+//! # Kernel
+//! The trajectories of all velocities form a trie over `k` (for ds = 10 and v = 0.8 … 1.2
+//! they share their first offsets); the minimum over velocities distributes over a shared
+//! prefix, so every trie edge is added once and a minimum is taken only where trajectories
+//! part. Runs of diagonal steps are read from diagonal blocks `G_m[r, s] = Σ_{t<m}
+//! E[r + t, s + t]` (m = 1, 2, 4) built once per band of 32 queries and strip of 128 starts,
+//! so the band's queries share them. For OpenSeqSLAM's defaults this is 19 vector passes per
+//! (query, start) instead of 55 additions and 5 minima. Sums are `f32` in a fixed order per
+//! entry (not `k = 0, 1, …` but the trie's), so results do not depend on the SIMD width or
+//! the number of threads; they equal the direct sums to float32 rounding (~1e-6 relative).
+
+use ndarray::{Array2, ArrayView2, ArrayView3, ArrayViewMut2, Axis};
+use rayon::prelude::*;
+
+use crate::error::{GanlocError, Result};
+use crate::parallel::Threads;
+use crate::ssim::Isa;
+
+// ----------------------------------------------------------------------------------------
+// Difference matrix
+// ----------------------------------------------------------------------------------------
+
+/// Pixel types [`sad_matrix`] accepts: `u8` (summed exactly in integers, as OpenSeqSLAM's
+/// patch-normalised `uint8` images) and `f32`.
+pub trait SadPixel: Copy + Send + Sync + 'static {
+    /// Sum of `|a[i] − b[i]|` over equal-length slices, as `f64`.
+    fn sad(a: &[Self], b: &[Self]) -> f64;
+    /// Whether the value is finite (always true for integers).
+    fn finite(self) -> bool;
+    /// The value as `f64` (error messages).
+    fn as_f64(self) -> f64;
+}
+
+impl SadPixel for u8 {
+    #[inline]
+    fn sad(a: &[u8], b: &[u8]) -> f64 {
+        sad_u8(a, b) as f64
+    }
+    fn finite(self) -> bool {
+        true
+    }
+    fn as_f64(self) -> f64 {
+        self as f64
+    }
+}
+
+/// Exact Σ |a − b| of two byte slices of equal length.
+#[inline]
+fn sad_u8(a: &[u8], b: &[u8]) -> u64 {
+    let n = a.len().min(b.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            __m128i, _mm_add_epi64, _mm_cvtsi128_si64, _mm_loadu_si128, _mm_sad_epu8, _mm_setzero_si128,
+            _mm_unpackhi_epi64,
+        };
+        let chunks = n / 16;
+        // SAFETY: SSE2 is part of the x86-64 baseline; every load reads 16 bytes at
+        // `16 * i < 16 * chunks <= n`, inside both slices; unaligned loads are allowed.
+        let total = unsafe {
+            let mut acc = _mm_setzero_si128();
+            let (pa, pb) = (a.as_ptr() as *const __m128i, b.as_ptr() as *const __m128i);
+            for i in 0..chunks {
+                let x = _mm_loadu_si128(pa.add(i));
+                let y = _mm_loadu_si128(pb.add(i));
+                acc = _mm_add_epi64(acc, _mm_sad_epu8(x, y));
+            }
+            (_mm_cvtsi128_si64(acc) + _mm_cvtsi128_si64(_mm_unpackhi_epi64(acc, acc))) as u64
+        };
+        total + a[chunks * 16..n].iter().zip(&b[chunks * 16..n]).map(|(&x, &y)| x.abs_diff(y) as u64).sum::<u64>()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        a[..n].iter().zip(&b[..n]).map(|(&x, &y)| x.abs_diff(y) as u64).sum()
+    }
+}
+
+impl SadPixel for f32 {
+    #[inline]
+    fn sad(a: &[f32], b: &[f32]) -> f64 {
+        // 16 independent f32 lanes (vectorisable without reassociation), combined in f64.
+        let mut acc = [0f32; 16];
+        let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for i in 0..16 {
+                acc[i] += (x[i] - y[i]).abs();
+            }
+        }
+        let mut total: f64 = acc.iter().map(|&v| v as f64).sum();
+        for (&x, &y) in ra.iter().zip(rb) {
+            total += (x - y).abs() as f64;
+        }
+        total
+    }
+    fn finite(self) -> bool {
+        self.is_finite()
+    }
+    fn as_f64(self) -> f64 {
+        self as f64
+    }
+}
+
+/// Copies every image of an (N, H, W) stack into one contiguous row of an (N, H·W) buffer.
+fn pack<T: SadPixel>(x: ArrayView3<'_, T>, arg: &'static str) -> Result<Vec<T>> {
+    let (n, h, w) = x.dim();
+    let mut out = Vec::with_capacity(n * h * w);
+    for (i, img) in x.axis_iter(Axis(0)).enumerate() {
+        for ((r, c), &v) in img.indexed_iter() {
+            if !v.finite() {
+                return Err(GanlocError::non_finite(
+                    arg,
+                    format!("contains non-finite values (first: {} at [{i}, {r}, {c}])", v.as_f64()),
+                ));
+            }
+            out.push(v);
+        }
+    }
+    Ok(out)
+}
+
+/// Database images scored against one query chunk before moving on (keeps them in L2).
+const SAD_DB_BLOCK: usize = 64;
+/// Queries per parallel task.
+const SAD_Q_CHUNK: usize = 8;
+
+/// Mean absolute difference between every query and every database image: `M[q, j] =
+/// mean(|q[q] − db[j]|)`, shape (Q, D).
+///
+/// `u8` images are summed exactly in integers (the result is the exact mean rounded to
+/// `f32`); `f32` images in 16 `f32` lanes combined in `f64`. Results do not depend on the
+/// number of threads.
+///
+/// # Errors
+/// [`GanlocError::Shape`] when `q` and `db` differ in (H, W) or the images are empty,
+/// [`GanlocError::NonFinite`] for NaN/Inf pixels, [`GanlocError::Parameter`] for
+/// `threads = Some(0)`.
+pub fn sad_matrix<T: SadPixel>(
+    q: ArrayView3<'_, T>,
+    db: ArrayView3<'_, T>,
+    threads: Option<usize>,
+) -> Result<Array2<f32>> {
+    let (nq, h, w) = q.dim();
+    let (nd, hd, wd) = db.dim();
+    if (h, w) != (hd, wd) {
+        return Err(GanlocError::shape(
+            "db",
+            format!("images must have the same (H, W) as q: q has ({h}, {w}), db has ({hd}, {wd})"),
+        ));
+    }
+    if h * w == 0 {
+        return Err(GanlocError::shape("q", format!("images must not be empty, got ({h}, {w})")));
+    }
+    let pool = Threads::new(threads)?;
+    let npx = h * w;
+    let (qp, dp) = pool.install(|| rayon::join(|| pack(q, "q"), || pack(db, "db")));
+    let (qp, dp) = (qp?, dp?);
+    let mut out = Array2::<f32>::zeros((nq, nd));
+    if nq == 0 || nd == 0 {
+        return Ok(out);
+    }
+    let inv = 1.0 / npx as f64;
+    let out_slice = out.as_slice_mut().ok_or_else(|| GanlocError::shape("out", "internal: not contiguous"))?;
+    pool.install(|| {
+        out_slice.par_chunks_mut(nd * SAD_Q_CHUNK).enumerate().for_each(|(ci, rows)| {
+            let q0 = ci * SAD_Q_CHUNK;
+            let nrows = rows.len() / nd;
+            for j0 in (0..nd).step_by(SAD_DB_BLOCK) {
+                let j1 = (j0 + SAD_DB_BLOCK).min(nd);
+                for r in 0..nrows {
+                    let qi = &qp[(q0 + r) * npx..(q0 + r + 1) * npx];
+                    let row = &mut rows[r * nd..(r + 1) * nd];
+                    for j in j0..j1 {
+                        row[j] = (T::sad(qi, &dp[j * npx..(j + 1) * npx]) * inv) as f32;
+                    }
+                }
+            }
+        });
+    });
+    Ok(out)
+}
+
+// ----------------------------------------------------------------------------------------
+// Contrast enhancement
+// ----------------------------------------------------------------------------------------
+
+#[inline(always)]
+fn any_non_finite_impl(sl: &[f32]) -> bool {
+    let mut acc = [false; 16];
+    let c = sl.chunks_exact(16);
+    let rest = c.remainder();
+    for ch in c {
+        for (a, &v) in acc.iter_mut().zip(ch) {
+            *a |= (v.to_bits() & 0x7f80_0000) == 0x7f80_0000;
+        }
+    }
+    acc.iter().any(|&b| b) || rest.iter().any(|v| !v.is_finite())
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+fn any_non_finite_avx512(sl: &[f32]) -> bool {
+    any_non_finite_impl(sl)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn any_non_finite_avx2(sl: &[f32]) -> bool {
+    any_non_finite_impl(sl)
+}
+
+/// Whether a slice holds NaN or ±∞ (exponent bits all ones), vectorised.
+fn any_non_finite(isa: Isa, sl: &[f32]) -> bool {
+    match isa {
+        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { any_non_finite_avx512(sl) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { any_non_finite_avx2(sl) },
+        _ => any_non_finite_impl(sl),
+    }
+}
+
+fn first_non_finite_2d(x: ArrayView2<'_, f32>, arg: &'static str) -> Result<()> {
+    // Fast vectorised pass per row, then locate.
+    let isa = Isa::detect();
+    let row_bad = |row: ndarray::ArrayView1<'_, f32>| -> bool {
+        match row.as_slice() {
+            Some(sl) => any_non_finite(isa, sl),
+            None => row.iter().any(|v| !v.is_finite()),
+        }
+    };
+    let bad = x.axis_iter(Axis(0)).into_par_iter().enumerate().find_map_first(|(r, row)| {
+        if row_bad(row) {
+            row.iter().position(|v| !v.is_finite()).map(|c| (r, c, row[c]))
+        } else {
+            None
+        }
+    });
+    match bad {
+        None => Ok(()),
+        Some((r, c, v)) => {
+            Err(GanlocError::non_finite(arg, format!("contains non-finite values (first: {v} at [{r}, {c}])")))
+        }
+    }
+}
+
+/// Local contrast enhancement of a (Q, D) difference matrix along the database axis, in
+/// place (see the module docs): `E[q, j] = (M[q, j] − μ) / σ` over the window
+/// `j − ⌊R/2⌋ ..= j + ⌊R/2⌋` clipped to `0..D`, σ with `ddof = 1` (σ = 0 or a one-element
+/// window gives 0), then `E −= min(E)`. Means and deviations are computed in `f64` (two
+/// passes per window).
+///
+/// # Errors
+/// [`GanlocError::Parameter`] when `r < 2` (the window would hold one value), or
+/// `threads = Some(0)`; [`GanlocError::NonFinite`] for NaN/Inf entries (checked first).
+pub fn enhance_contrast(mut m: ArrayViewMut2<'_, f32>, r: usize, threads: Option<usize>) -> Result<()> {
+    if r < 2 {
+        return Err(GanlocError::parameter("r", format!("must be >= 2 (the window is j - r/2 ..= j + r/2), got {r}")));
+    }
+    let pool = Threads::new(threads)?;
+    pool.install(|| first_non_finite_2d(m.view(), "diff"))?;
+    let (_, nd) = m.dim();
+    if m.is_empty() {
+        return Ok(());
+    }
+    let half = r / 2;
+    let isa = Isa::detect();
+    let min = pool.install(|| {
+        m.axis_iter_mut(Axis(0))
+            .into_par_iter()
+            .map_init(
+                || (vec![0f64; nd], vec![0f64; nd], vec![0f64; nd]),
+                |(buf, sum, ss), mut row| {
+                    for (b, &v) in buf.iter_mut().zip(row.iter()) {
+                        *b = v as f64;
+                    }
+                    let out = row.as_slice_mut();
+                    match out {
+                        Some(o) => enhance_row(isa, buf, half, sum, ss, o),
+                        None => {
+                            let mut tmp = vec![0f32; nd];
+                            let lo = enhance_row(isa, buf, half, sum, ss, &mut tmp);
+                            row.assign(&ndarray::ArrayView1::from(&tmp[..]));
+                            lo
+                        }
+                    }
+                },
+            )
+            .reduce(|| f32::INFINITY, f32::min)
+    });
+    pool.install(|| m.axis_iter_mut(Axis(0)).into_par_iter().for_each(|mut row| row.mapv_inplace(|v| v - min)));
+    Ok(())
+}
+
+/// One row of the enhancement (before the global-minimum shift); returns the row minimum.
+#[inline(always)]
+fn enhance_row_impl(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
+    window_stats(x, h, mean, ss);
+    let d = x.len();
+    let z = |v: f64, mu: f64, s2: f64, n: usize| -> f32 {
+        let var = if n > 1 { s2 / (n as f64 - 1.0) } else { 0.0 };
+        let sd = var.sqrt();
+        if sd > 0.0 {
+            ((v - mu) / sd) as f32
+        } else {
+            0.0
+        }
+    };
+    let (a, b) = if d > 2 * h { (h, d - h) } else { (d, d) };
+    let inv = 1.0 / (2 * h) as f64;
+    for j in a..b {
+        let sd = (ss[j] * inv).sqrt();
+        let e = (x[j] - mean[j]) / sd;
+        out[j] = if sd > 0.0 { e as f32 } else { 0.0 };
+    }
+    for j in (0..a).chain(b..d) {
+        let n = (j + h).min(d - 1) - j.saturating_sub(h) + 1;
+        out[j] = z(x[j], mean[j], ss[j], n);
+    }
+    let mut m = [f32::INFINITY; 16];
+    let c = out.chunks_exact(16);
+    let rest = c.remainder();
+    for ch in c {
+        for t in 0..16 {
+            m[t] = if ch[t] < m[t] { ch[t] } else { m[t] };
+        }
+    }
+    m.iter().chain(rest).fold(f32::INFINITY, |acc, &v| if v < acc { v } else { acc })
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+fn enhance_row_avx512(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
+    enhance_row_impl(x, h, mean, ss, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn enhance_row_avx2(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
+    enhance_row_impl(x, h, mean, ss, out)
+}
+
+fn enhance_row(isa: Isa, x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
+    match isa {
+        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { enhance_row_avx512(x, h, mean, ss, out) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { enhance_row_avx2(x, h, mean, ss, out) },
+        _ => enhance_row_impl(x, h, mean, ss, out),
+    }
+}
+
+/// For every `j`: `mean[j]` and `ss[j] = Σ (x − mean)²` over `x[j − h ..= j + h]` clipped
+/// to the row, both summed in window order (the two-pass formula, vectorised across `j`).
+#[inline(always)]
+fn window_stats(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64]) {
+    let d = x.len();
+    let direct = |j: usize, mean: &mut [f64], ss: &mut [f64]| {
+        let w = &x[j.saturating_sub(h)..=(j + h).min(d - 1)];
+        let mu = w.iter().sum::<f64>() / w.len() as f64;
+        mean[j] = mu;
+        ss[j] = w.iter().map(|&v| (v - mu) * (v - mu)).sum();
+    };
+    if d <= 2 * h {
+        for j in 0..d {
+            direct(j, mean, ss);
+        }
+        return;
+    }
+    // Interior j in [h, d - h): full windows.
+    let (a, b) = (h, d - h);
+    let n = (2 * h + 1) as f64;
+    let m = &mut mean[a..b];
+    m.copy_from_slice(&x[..b - a]);
+    for t in 1..=2 * h {
+        for (mi, &v) in m.iter_mut().zip(&x[t..t + b - a]) {
+            *mi += v;
+        }
+    }
+    for mi in m.iter_mut() {
+        *mi /= n;
+    }
+    let sq = &mut ss[a..b];
+    for (si, (&v, &mu)) in sq.iter_mut().zip(x[..b - a].iter().zip(m.iter())) {
+        *si = (v - mu) * (v - mu);
+    }
+    for t in 1..=2 * h {
+        for (si, (&v, &mu)) in sq.iter_mut().zip(x[t..t + b - a].iter().zip(m.iter())) {
+            *si += (v - mu) * (v - mu);
+        }
+    }
+    for j in (0..a).chain(b..d) {
+        direct(j, mean, ss);
+    }
+}
+
+// ----------------------------------------------------------------------------------------
+// Sequence search
+// ----------------------------------------------------------------------------------------
+
+/// Which query frames a trajectory covers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SeqWindow {
+    /// `q − ⌊ds/2⌋ ..= q + ⌈ds/2⌉` (OpenSeqSLAM's code).
+    Centred,
+    /// `q − ds ..= q` (the SeqSLAM paper's text; online use).
+    Causal,
+}
+
+impl std::str::FromStr for SeqWindow {
+    type Err = GanlocError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "centred" | "centered" => Ok(Self::Centred),
+            "causal" => Ok(Self::Causal),
+            o => Err(GanlocError::parameter("window", format!("must be 'centred' or 'causal', got {o:?}"))),
+        }
+    }
+}
+
+/// What to do with queries whose window does not fit into the query sequence.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Border {
+    /// Clip the window to the available frames (a shorter trajectory).
+    Truncate,
+    /// Mark the query invalid.
+    Skip,
+}
+
+impl std::str::FromStr for Border {
+    type Err = GanlocError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "truncate" => Ok(Self::Truncate),
+            "skip" => Ok(Self::Skip),
+            o => Err(GanlocError::parameter("border", format!("must be 'truncate' or 'skip', got {o:?}"))),
+        }
+    }
+}
+
+/// Sequence-search options. OpenSeqSLAM's defaults: `ds = 10`, velocities
+/// `velocities(10, 0.8, 1.2, None)` (0.8, 0.9, …, 1.2), `r_window = 10`, centred.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SearchParams {
+    /// Sequence length: a trajectory has `ds + 1` frames.
+    pub ds: usize,
+    /// Velocities (database frames per query frame), each finite and ≥ 0.
+    pub velocities: Vec<f64>,
+    /// Window placement.
+    pub window: SeqWindow,
+    /// Starts within `±⌊r_window/2⌋` of the best are excluded from the uniqueness ratio.
+    pub r_window: usize,
+    /// Border-query handling.
+    pub border: Border,
+}
+
+impl Default for SearchParams {
+    fn default() -> Self {
+        Self {
+            ds: 10,
+            velocities: vec![0.8, 0.9, 1.0, 1.1, 1.2],
+            window: SeqWindow::Centred,
+            r_window: 10,
+            border: Border::Truncate,
+        }
+    }
+}
+
+/// The velocities OpenSeqSLAM searches: with `v_step = None` the integer moves
+/// `m = vmin·ds, vmin·ds + 1, … ≤ vmax·ds` divided by `ds` (MATLAB's `move_min:move_max`,
+/// with a 1e-9 tolerance on the last step); with `Some(step)` the values `vmin + i·step ≤
+/// vmax` (OpenSeqSLAM2's `v_step`).
+///
+/// # Errors
+/// [`GanlocError::Parameter`] for non-finite or negative `vmin`, `vmax < vmin`, `ds = 0`
+/// with `v_step = None`, a step ≤ 0, or more than 10,000 velocities.
+pub fn velocities(ds: usize, vmin: f64, vmax: f64, v_step: Option<f64>) -> Result<Vec<f64>> {
+    if !(vmin.is_finite() && vmin >= 0.0) {
+        return Err(GanlocError::parameter("vmin", format!("must be finite and >= 0, got {vmin}")));
+    }
+    if !(vmax.is_finite() && vmax >= vmin) {
+        return Err(GanlocError::parameter("vmax", format!("must be finite and >= vmin ({vmin}), got {vmax}")));
+    }
+    let (start, step, span) = match v_step {
+        None => {
+            if ds == 0 {
+                return Err(GanlocError::parameter("ds", "must be >= 1 for integer-move velocities, got 0"));
+            }
+            let d = ds as f64;
+            (vmin * d, 1.0, vmax * d - vmin * d)
+        }
+        Some(st) => {
+            if !(st.is_finite() && st > 0.0) {
+                return Err(GanlocError::parameter("v_step", format!("must be finite and > 0, got {st}")));
+            }
+            (vmin, st, vmax - vmin)
+        }
+    };
+    let n = (span / step + 1e-9).floor() + 1.0;
+    if n > 10_000.0 {
+        return Err(GanlocError::parameter("v_step", format!("gives {n} velocities (at most 10000)")));
+    }
+    let n = n as usize;
+    Ok(match v_step {
+        None => (0..n).map(|i| (start + i as f64) / ds as f64).collect(),
+        Some(_) => (0..n).map(|i| start + i as f64 * step).collect(),
+    })
+}
+
+/// Per-query output of [`search`].
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SearchResult {
+    /// Matched database index (`−1` for an invalid query).
+    pub best_index: Vec<i64>,
+    /// Best trajectory start `s*` (`−1` for an invalid query).
+    pub best_start: Vec<i64>,
+    /// Index into the velocity list of the best trajectory (`−1` for an invalid query).
+    pub best_velocity: Vec<i64>,
+    /// Best trajectory score (sum of enhanced differences, lower = better; +∞ if invalid).
+    pub best_score: Vec<f32>,
+    /// Uniqueness ratio in [0, 1], lower = more distinctive (+∞ if invalid).
+    pub ratio: Vec<f32>,
+    /// Whether the query got a match.
+    pub valid: Vec<bool>,
+    /// Number of query frames in the query's trajectory (`ds + 1` unless truncated; 0 if invalid).
+    pub length: Vec<u32>,
+}
+
+/// Queries scored together: they share the diagonal blocks of their rows.
+const BAND: usize = 32;
+/// Units (bands) per parallel round; an interruption check follows each round.
+const ROUND_UNITS: usize = 256;
+/// Database starts evaluated together (one register of a trajectory program).
+const TILE: usize = 128;
+/// Longest diagonal block: `G_{2^MAX_LEVEL}`.
+const MAX_LEVEL: usize = 2;
+
+/// One instruction of a trajectory program; registers hold [`TILE`] consecutive starts, a
+/// term reads `TILE` values of diagonal block `G_{2^lvl}` at row `row0 + k`, column `s0 + o`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Op {
+    Load {
+        dst: u16,
+        lvl: u8,
+        k: u32,
+        o: u32,
+    },
+    /// `reg[dst] = term_a + term_b` (a fused Load + Add).
+    Load2 {
+        dst: u16,
+        a: (u8, u32, u32),
+        b: (u8, u32, u32),
+    },
+    Add {
+        dst: u16,
+        lvl: u8,
+        k: u32,
+        o: u32,
+    },
+    Min {
+        dst: u16,
+        src: u16,
+    },
+    /// `reg[dst] = min(reg[dst], reg[src]) + term` (a fused Min + Add).
+    MinAdd {
+        dst: u16,
+        src: u16,
+        t: (u8, u32, u32),
+    },
+}
+
+/// `min_v Σ_k E[row0 + k, s + ⌊k·v⌋]` for trajectories of `len` frames, as a register program.
+///
+/// The trajectories of all velocities form a trie over `k` (they share their first offsets);
+/// the minimum over velocities distributes over a shared prefix, so each trie edge is added
+/// once, and a minimum is taken only where trajectories part. Runs of diagonal steps (offset
+/// +1 per frame) are read from precomputed diagonal blocks `G_m[r, s] = Σ_{t<m} E[r+t, s+t]`
+/// (m = 1, 2, 4), which the queries of a band share.
+#[derive(Clone, Debug)]
+struct Program {
+    ops: Vec<Op>,
+    regs: usize,
+    out: u16,
+    levels: usize,
+    max_off: usize,
+}
+
+struct TrieNode {
+    k: usize,
+    o: usize,
+    children: Vec<usize>,
+}
+
+impl Program {
+    fn compile(offs: &[Vec<usize>], len: usize) -> Program {
+        let mut nodes = vec![TrieNode { k: 0, o: 0, children: Vec::new() }];
+        for off in offs {
+            let mut cur = 0;
+            for (k, &o) in off.iter().enumerate().take(len).skip(1) {
+                let found = nodes[cur].children.iter().copied().find(|&c| nodes[c].o == o);
+                cur = match found {
+                    Some(c) => c,
+                    None => {
+                        nodes.push(TrieNode { k, o, children: Vec::new() });
+                        let id = nodes.len() - 1;
+                        nodes[cur].children.push(id);
+                        id
+                    }
+                };
+            }
+        }
+        let mut p = Program { ops: Vec::new(), regs: 0, out: 0, levels: 1, max_off: 0 };
+        let mut free: Vec<u16> = Vec::new();
+        p.out = p.emit(&nodes, 0, &mut free);
+        p.max_off = offs.iter().map(|o| o[len - 1]).max().unwrap_or(0);
+        p
+    }
+
+    fn emit(&mut self, nodes: &[TrieNode], id: usize, free: &mut Vec<u16>) -> u16 {
+        let mut chain = vec![(nodes[id].k, nodes[id].o)];
+        let mut cur = id;
+        while nodes[cur].children.len() == 1 {
+            cur = nodes[cur].children[0];
+            chain.push((nodes[cur].k, nodes[cur].o));
+        }
+        let mut terms: Vec<(u8, u32, u32)> = Vec::new();
+        let mut i = 0;
+        while i < chain.len() {
+            let mut j = i;
+            while j + 1 < chain.len() && chain[j + 1].1 == chain[j].1 + 1 {
+                j += 1;
+            }
+            let (mut start, mut m) = (i, j - i + 1);
+            while m > 0 {
+                let lvl = (usize::BITS - 1 - m.leading_zeros()).min(MAX_LEVEL as u32) as usize;
+                terms.push((lvl as u8, chain[start].0 as u32, chain[start].1 as u32));
+                self.levels = self.levels.max(lvl + 1);
+                start += 1 << lvl;
+                m -= 1 << lvl;
+            }
+            i = j + 1;
+        }
+        let children = nodes[cur].children.clone();
+        let (dst, rest) = if children.is_empty() {
+            let r = free.pop().unwrap_or_else(|| {
+                self.regs += 1;
+                (self.regs - 1) as u16
+            });
+            if terms.len() >= 2 {
+                self.ops.push(Op::Load2 { dst: r, a: terms[0], b: terms[1] });
+                (r, &terms[2..])
+            } else {
+                let (lvl, k, o) = terms[0];
+                self.ops.push(Op::Load { dst: r, lvl, k, o });
+                (r, &terms[1..])
+            }
+        } else {
+            let regs: Vec<u16> = children.iter().map(|&c| self.emit(nodes, c, free)).collect();
+            let last = regs.len() - 1;
+            let mut rest: &[(u8, u32, u32)] = &terms[..];
+            for (i, &r) in regs.iter().enumerate().skip(1) {
+                if i == last && !rest.is_empty() {
+                    self.ops.push(Op::MinAdd { dst: regs[0], src: r, t: rest[0] });
+                    rest = &rest[1..];
+                } else {
+                    self.ops.push(Op::Min { dst: regs[0], src: r });
+                }
+                free.push(r);
+            }
+            (regs[0], rest)
+        };
+        for &(lvl, k, o) in rest {
+            self.ops.push(Op::Add { dst, lvl, k, o });
+        }
+        dst
+    }
+}
+
+/// Where the blocks of one level live: `data[(row_base + r) * stride + col0 + c]` is the
+/// block at band row `r`, strip column `c`.
+#[derive(Clone, Copy)]
+struct Level<'a> {
+    data: &'a [f32],
+    stride: usize,
+    row_base: usize,
+    col0: usize,
+}
+
+impl Level<'_> {
+    #[inline(always)]
+    fn tile(&self, r: usize, c: usize) -> &[f32; TILE] {
+        const INF: [f32; TILE] = [f32::INFINITY; TILE];
+        let at = (self.row_base + r) * self.stride + self.col0 + c;
+        self.data.get(at..at + TILE).and_then(|x| x.try_into().ok()).unwrap_or(&INF)
+    }
+}
+
+/// `out[r, c] = g[r, c] + g[r + h, c + h]` over a strip of `nrows × sw` (+∞ where that
+/// leaves the strip; programs never read those entries).
+#[inline(always)]
+fn next_level(g: Level<'_>, nrows: usize, sw: usize, h: usize, out: &mut [f32]) {
+    for r in 0..nrows {
+        let o = &mut out[r * sw..(r + 1) * sw];
+        if r + h < nrows && h < sw {
+            let x0 = (g.row_base + r) * g.stride + g.col0;
+            let y0 = (g.row_base + r + h) * g.stride + g.col0 + h;
+            let (x, y) = (&g.data[x0..x0 + sw - h], &g.data[y0..y0 + sw - h]);
+            for ((t, &a), &b) in o[..sw - h].iter_mut().zip(x).zip(y) {
+                *t = a + b;
+            }
+            o[sw - h..].fill(f32::INFINITY);
+        } else {
+            o.fill(f32::INFINITY);
+        }
+    }
+}
+
+/// Runs a program on one tile of starts; the result is in `regs[p.out]`.
+#[inline(always)]
+fn run_tile(p: &Program, lv: &[Level<'_>], row0: usize, regs: &mut [[f32; TILE]]) {
+    for op in &p.ops {
+        match *op {
+            Op::Load { dst, lvl, k, o } => {
+                regs[dst as usize] = *lv[lvl as usize].tile(row0 + k as usize, o as usize);
+            }
+            Op::Add { dst, lvl, k, o } => {
+                let src = lv[lvl as usize].tile(row0 + k as usize, o as usize);
+                let r = &mut regs[dst as usize];
+                for t in 0..TILE {
+                    r[t] += src[t];
+                }
+            }
+            Op::Load2 { dst, a, b } => {
+                let x = lv[a.0 as usize].tile(row0 + a.1 as usize, a.2 as usize);
+                let y = lv[b.0 as usize].tile(row0 + b.1 as usize, b.2 as usize);
+                let r = &mut regs[dst as usize];
+                for t in 0..TILE {
+                    r[t] = x[t] + y[t];
+                }
+            }
+            Op::Min { dst, src } => {
+                let b = regs[src as usize];
+                let a = &mut regs[dst as usize];
+                for t in 0..TILE {
+                    a[t] = if b[t] < a[t] { b[t] } else { a[t] };
+                }
+            }
+            Op::MinAdd { dst, src, t: term } => {
+                let x = lv[term.0 as usize].tile(row0 + term.1 as usize, term.2 as usize);
+                let b = regs[src as usize];
+                let a = &mut regs[dst as usize];
+                for t in 0..TILE {
+                    a[t] = (if b[t] < a[t] { b[t] } else { a[t] }) + x[t];
+                }
+            }
+        }
+    }
+}
+
+/// The rows a band of queries reads and its per-query programs.
+struct Band<'a> {
+    /// First row of the band.
+    lo: usize,
+    /// Number of rows.
+    nrows: usize,
+    /// Per query: its first row relative to `lo`, and its program.
+    queries: &'a [(usize, &'a Program)],
+    /// Blocks needed (max over the programs).
+    levels: usize,
+    /// Largest offset (max over the programs).
+    max_off: usize,
+}
+
+/// Scores every query of `band` against every start: `scores[i * d + s]`.
+///
+/// The band is processed in strips of `TILE` starts; a strip's diagonal blocks (levels ≥ 1)
+/// are built once and used by every query of the band. Level 0 is read from the matrix
+/// itself, except in the last strips, which are copied and padded with +∞.
+#[inline(always)]
+fn band_impl(
+    flat: &[f32],
+    d: usize,
+    band: &Band<'_>,
+    lv: &mut Vec<Vec<f32>>,
+    regs: &mut [[f32; TILE]],
+    scores: &mut [f32],
+) {
+    let sw = TILE + band.max_off + 1;
+    let nrows = band.nrows;
+    if lv.len() < MAX_LEVEL + 1 {
+        lv.resize(MAX_LEVEL + 1, Vec::new());
+    }
+    for l in lv.iter_mut().take(band.levels) {
+        l.resize(nrows * sw, f32::INFINITY);
+    }
+    for ti in 0..d.div_ceil(TILE) {
+        let s0 = ti * TILE;
+        let (pad, rest) = lv.split_at_mut(1);
+        let g0: Level<'_> = if s0 + sw <= d {
+            Level { data: flat, stride: d, row_base: band.lo, col0: s0 }
+        } else {
+            let avail = d - s0;
+            for r in 0..nrows {
+                let dst = &mut pad[0][r * sw..(r + 1) * sw];
+                let src = (band.lo + r) * d + s0;
+                dst[..avail].copy_from_slice(&flat[src..src + avail]);
+                dst[avail..].fill(f32::INFINITY);
+            }
+            Level { data: &pad[0], stride: sw, row_base: 0, col0: 0 }
+        };
+        let mut levels: [Level<'_>; MAX_LEVEL + 1] = [g0; MAX_LEVEL + 1];
+        let mut rest: &mut [Vec<f32>] = rest;
+        for i in 1..band.levels {
+            let (cur, tail) = rest.split_at_mut(1);
+            next_level(levels[i - 1], nrows, sw, 1 << (i - 1), &mut cur[0]);
+            levels[i] = Level { data: &cur[0], stride: sw, row_base: 0, col0: 0 };
+            rest = tail;
+        }
+        let m = TILE.min(d - s0);
+        for (i, &(row0, p)) in band.queries.iter().enumerate() {
+            run_tile(p, &levels[..band.levels], row0, regs);
+            scores[i * d + s0..i * d + s0 + m].copy_from_slice(&regs[p.out as usize][..m]);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+fn band_avx512(
+    flat: &[f32],
+    d: usize,
+    band: &Band<'_>,
+    lv: &mut Vec<Vec<f32>>,
+    regs: &mut [[f32; TILE]],
+    scores: &mut [f32],
+) {
+    band_impl(flat, d, band, lv, regs, scores);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn band_avx2(
+    flat: &[f32],
+    d: usize,
+    band: &Band<'_>,
+    lv: &mut Vec<Vec<f32>>,
+    regs: &mut [[f32; TILE]],
+    scores: &mut [f32],
+) {
+    band_impl(flat, d, band, lv, regs, scores);
+}
+
+/// `scores[i * d + s] = min_v Σ_k E[lo + row0_i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
+/// leaves the database) for every query `i` of the band.
+fn score_band(
+    isa: Isa,
+    flat: &[f32],
+    d: usize,
+    band: &Band<'_>,
+    lv: &mut Vec<Vec<f32>>,
+    regs: &mut [[f32; TILE]],
+    scores: &mut [f32],
+) {
+    match isa {
+        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { band_avx512(flat, d, band, lv, regs, scores) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { band_avx2(flat, d, band, lv, regs, scores) },
+        _ => band_impl(flat, d, band, lv, regs, scores),
+    }
+}
+
+#[inline(always)]
+fn best_and_ratio_impl(score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
+    let best = min16(score);
+    if best == f32::INFINITY {
+        return None;
+    }
+    let sb = first_equal(score, best);
+    Some((sb, best, uniqueness(score, sb, best, half)))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+fn best_and_ratio_avx512(score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
+    best_and_ratio_impl(score, half)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn best_and_ratio_avx2(score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
+    best_and_ratio_impl(score, half)
+}
+
+/// The first minimum of a score row, its value and its uniqueness ratio (`None` if the
+/// row is all +∞).
+fn best_and_ratio(isa: Isa, score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
+    match isa {
+        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { best_and_ratio_avx512(score, half) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { best_and_ratio_avx2(score, half) },
+        _ => best_and_ratio_impl(score, half),
+    }
+}
+
+/// Index of the first element equal to `v` (0 if none), 16 lanes at a time.
+#[inline(always)]
+fn first_equal(x: &[f32], v: f32) -> usize {
+    let c = x.chunks_exact(16);
+    let tail = x.len() - c.remainder().len();
+    for (ci, ch) in c.enumerate() {
+        let hit = ch.iter().fold(false, |h, &e| h | (e == v));
+        if hit {
+            return ci * 16 + ch.iter().position(|&e| e == v).unwrap_or(0);
+        }
+    }
+    tail + x[tail..].iter().position(|&e| e == v).unwrap_or(0)
+}
+
+/// Minimum of a slice (+∞ when empty), 16 lanes at a time.
+#[inline(always)]
+fn min16(x: &[f32]) -> f32 {
+    let mut m = [f32::INFINITY; 16];
+    let c = x.chunks_exact(16);
+    let rest = c.remainder();
+    for ch in c {
+        for t in 0..16 {
+            m[t] = if ch[t] < m[t] { ch[t] } else { m[t] };
+        }
+    }
+    let mut v = rest.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a });
+    for &t in &m {
+        if t < v {
+            v = t;
+        }
+    }
+    v
+}
+
+/// The query frames `(c0, c1)` of query `q`'s trajectory, or `None` when it is skipped.
+fn window_of(q: usize, nq: usize, p: &SearchParams) -> Option<(usize, usize)> {
+    let (back, fwd) = match p.window {
+        SeqWindow::Centred => (p.ds / 2, p.ds - p.ds / 2),
+        SeqWindow::Causal => (p.ds, 0),
+    };
+    let full = q >= back && q + fwd < nq;
+    match (full, p.border) {
+        (true, _) => Some((q - back, q + fwd)),
+        (false, Border::Skip) => None,
+        (false, Border::Truncate) => Some((q.saturating_sub(back), (q + fwd).min(nq - 1))),
+    }
+}
+
+/// Uniqueness ratio of a score row whose minimum `best` sits at `s_best`.
+#[inline(always)]
+fn uniqueness(score: &[f32], s_best: usize, best: f32, half: usize) -> f32 {
+    let lo = s_best.saturating_sub(half);
+    let hi = (s_best + half).min(score.len() - 1);
+    let second = min16(&score[..lo]).min(min16(&score[hi + 1..]));
+    if second == f32::INFINITY {
+        0.0
+    } else if second == 0.0 {
+        1.0
+    } else {
+        best / second
+    }
+}
+
+/// Validates the search options against a (Q, D) matrix; returns the offset table
+/// `offs[v][k] = ⌊k·v⌋` for `k = 0..=ds`.
+fn check_search(nq: usize, nd: usize, p: &SearchParams) -> Result<Vec<Vec<usize>>> {
+    if p.velocities.is_empty() {
+        return Err(GanlocError::parameter("velocities", "must not be empty"));
+    }
+    if p.velocities.len() > u16::MAX as usize {
+        return Err(GanlocError::parameter(
+            "velocities",
+            format!("at most {} velocities, got {}", u16::MAX, p.velocities.len()),
+        ));
+    }
+    if let Some(v) = p.velocities.iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
+        return Err(GanlocError::parameter("velocities", format!("must be finite and >= 0, got {v}")));
+    }
+    if p.ds > 100_000 {
+        return Err(GanlocError::parameter("ds", format!("must be <= 100000, got {}", p.ds)));
+    }
+    let offs: Vec<Vec<usize>> = p
+        .velocities
+        .iter()
+        .map(|&v| (0..=p.ds).map(|k| ((k as f64) * v).floor().min(usize::MAX as f64 / 4.0) as usize).collect())
+        .collect();
+    if nq > 0 && nd > 0 {
+        // The longest trajectory any query uses must fit into the database for some velocity.
+        let lmax = match p.border {
+            Border::Truncate => (p.ds + 1).min(nq),
+            Border::Skip => p.ds + 1,
+        };
+        let shortest = offs.iter().map(|o| o[lmax - 1]).min().unwrap_or(usize::MAX);
+        if shortest >= nd && !(p.border == Border::Skip && lmax > nq) {
+            return Err(GanlocError::shape(
+                "diff",
+                format!(
+                    "the database axis has {nd} images but the shortest trajectory ({lmax} frames at velocity {}) spans {}",
+                    p.velocities.iter().cloned().fold(f64::INFINITY, f64::min),
+                    shortest + 1
+                ),
+            ));
+        }
+    }
+    Ok(offs)
+}
+
+/// SeqSLAM's trajectory search over an enhanced (Q, D) difference matrix `dd` (see the
+/// module docs for the exact definitions and the border rule).
+///
+/// When `scores` is given (shape (Q, D)) it receives the sequence score of every query and
+/// database index, aligned like `best_index`: `scores[q, j] = score_q(j − (q − c0))`, +∞
+/// where no trajectory fits (starts before 0 or running off the database; whole rows of
+/// skipped queries). `keep_going` is called on the calling thread between blocks of
+/// queries; `false` stops with [`GanlocError::Interrupted`].
+///
+/// # Errors
+/// [`GanlocError::Parameter`] for invalid options or `threads = Some(0)`,
+/// [`GanlocError::Shape`] for a `scores` of the wrong shape or a database shorter than every
+/// trajectory, [`GanlocError::NonFinite`] for NaN/Inf in `dd`.
+pub fn search(
+    dd: ArrayView2<'_, f32>,
+    p: &SearchParams,
+    threads: Option<usize>,
+    scores: Option<ArrayViewMut2<'_, f32>>,
+    keep_going: &mut dyn FnMut() -> bool,
+) -> Result<SearchResult> {
+    let (nq, nd) = dd.dim();
+    let offs = check_search(nq, nd, p)?;
+    if let Some(s) = &scores {
+        if s.dim() != (nq, nd) {
+            return Err(GanlocError::shape("scores", format!("must have shape ({nq}, {nd}), got {:?}", s.dim())));
+        }
+    }
+    let pool = Threads::new(threads)?;
+    pool.install(|| first_non_finite_2d(dd, "diff"))?;
+    let mut res = SearchResult {
+        best_index: vec![-1; nq],
+        best_start: vec![-1; nq],
+        best_velocity: vec![-1; nq],
+        best_score: vec![f32::INFINITY; nq],
+        ratio: vec![f32::INFINITY; nq],
+        valid: vec![false; nq],
+        length: vec![0; nq],
+    };
+    if nq == 0 || nd == 0 {
+        return Ok(res);
+    }
+    let dd = dd.as_standard_layout();
+    let flat = dd.as_slice().ok_or_else(|| GanlocError::shape("diff", "internal: not contiguous"))?;
+    let isa = Isa::detect();
+    let half = p.r_window / 2;
+    // One program per trajectory length, over the velocities whose trajectory fits into the
+    // database (the others score +∞ everywhere; leaving them out bounds the strip width).
+    let programs: Vec<Option<Program>> = (1..=p.ds + 1)
+        .map(|l| {
+            let fit: Vec<Vec<usize>> = offs.iter().filter(|o| o[l - 1] < nd).cloned().collect();
+            (!fit.is_empty()).then(|| Program::compile(&fit, l))
+        })
+        .collect();
+    // Work units: runs of up to BAND queries with complete windows (they share rows), and
+    // each border query on its own.
+    let mut units: Vec<(usize, usize)> = Vec::new();
+    let mut q = 0;
+    while q < nq {
+        let full = window_of(q, nq, p).is_some_and(|(a, b)| b - a == p.ds);
+        let mut e = q + 1;
+        if full {
+            while e < nq && e - q < BAND && window_of(e, nq, p).is_some_and(|(a, b)| b - a == p.ds) {
+                e += 1;
+            }
+        }
+        units.push((q, e));
+        q = e;
+    }
+    let mut views: Vec<Option<ArrayViewMut2<'_, f32>>> = Vec::with_capacity(units.len());
+    match scores {
+        Some(mut rest) => {
+            for &(a, b) in &units {
+                let (head, tail) = rest.split_at(Axis(0), b - a);
+                views.push(Some(head));
+                rest = tail;
+            }
+        }
+        None => views.extend(units.iter().map(|_| None)),
+    }
+    type Row = (i64, i64, i64, f32, f32, bool, u32);
+    const INVALID: Row = (-1, -1, -1, f32::INFINITY, f32::INFINITY, false, 0);
+    let work = |bufs: &mut (Vec<Vec<f32>>, Vec<[f32; TILE]>, Vec<f32>),
+                (a, b): (usize, usize),
+                sc: &mut Option<ArrayViewMut2<'_, f32>>|
+     -> Vec<Row> {
+        let (lv, regs, band_scores) = bufs;
+        let wins: Vec<Option<(usize, usize)>> =
+            (a..b).map(|q| window_of(q, nq, p).filter(|&(c0, c1)| programs[c1 - c0].is_some())).collect();
+        let mut out = Vec::with_capacity(b - a);
+        let used: Vec<(usize, usize)> = wins.iter().flatten().copied().collect();
+        if used.is_empty() {
+            if let Some(s) = sc.as_mut() {
+                s.fill(f32::INFINITY);
+            }
+            out.resize(b - a, INVALID);
+            return out;
+        }
+        let lo = used.iter().map(|w| w.0).min().unwrap_or(0);
+        let hi = used.iter().map(|w| w.1).max().unwrap_or(0);
+        let queries: Vec<(usize, &Program)> =
+            used.iter().filter_map(|&(c0, c1)| programs[c1 - c0].as_ref().map(|g| (c0 - lo, g))).collect();
+        let band = Band {
+            lo,
+            nrows: hi - lo + 1,
+            queries: &queries,
+            levels: queries.iter().map(|q| q.1.levels).max().unwrap_or(1),
+            max_off: queries.iter().map(|q| q.1.max_off).max().unwrap_or(0),
+        };
+        let nregs = queries.iter().map(|q| q.1.regs).max().unwrap_or(1);
+        if regs.len() < nregs {
+            regs.resize(nregs, [0.0; TILE]);
+        }
+        band_scores.resize(queries.len() * nd, 0.0);
+        score_band(isa, flat, nd, &band, lv, regs, band_scores);
+        let mut next = 0;
+        for (i, win) in wins.iter().enumerate() {
+            let qq = a + i;
+            let Some((c0, c1)) = *win else {
+                if let Some(s) = sc.as_mut() {
+                    s.row_mut(i).fill(f32::INFINITY);
+                }
+                out.push(INVALID);
+                continue;
+            };
+            let score = &band_scores[next * nd..(next + 1) * nd];
+            next += 1;
+            let l = c1 - c0 + 1;
+            let shift = qq - c0;
+            if let Some(s) = sc.as_mut() {
+                let mut row = s.row_mut(i);
+                for j in 0..nd {
+                    row[j] = if j >= shift { score[j - shift] } else { f32::INFINITY };
+                }
+            }
+            let Some((sb, best, ratio)) = best_and_ratio(isa, score, half) else {
+                out.push(INVALID);
+                continue;
+            };
+            // Velocity of the best start: the first whose own sum is smallest.
+            let mut bv = 0usize;
+            let mut bvs = f32::INFINITY;
+            for (vi, off) in offs.iter().enumerate() {
+                if off[l - 1] + sb < nd {
+                    let v: f32 = (0..l).fold(0f32, |acc, k| acc + flat[(c0 + k) * nd + off[k] + sb]);
+                    if v < bvs {
+                        bvs = v;
+                        bv = vi;
+                    }
+                }
+            }
+            let idx = (sb + shift).min(nd - 1);
+            out.push((idx as i64, sb as i64, bv as i64, best, ratio, true, l as u32));
+        }
+        out
+    };
+    // Rounds of `4 × threads` tasks of consecutive units (one set of buffers per task),
+    // with an interruption check between rounds.
+    // Rounds of up to ROUND_UNITS units (one parallel pass each, work-stealing inside), with
+    // an interruption check between rounds.
+    let mut rows: Vec<Row> = Vec::with_capacity(nq);
+    let mut u0 = 0;
+    while u0 < units.len() {
+        let u1 = (u0 + ROUND_UNITS).min(units.len());
+        let part: Vec<Vec<Row>> = pool.install(|| {
+            units[u0..u1]
+                .par_iter()
+                .zip(views[u0..u1].par_iter_mut())
+                .map_init(|| (Vec::new(), Vec::new(), Vec::new()), |bufs, (&u, sc)| work(bufs, u, sc))
+                .collect()
+        });
+        rows.extend(part.into_iter().flatten());
+        if !keep_going() {
+            return Err(GanlocError::Interrupted);
+        }
+        u0 = u1;
+    }
+    for (q, (i, s, v, sc, r, ok, l)) in rows.into_iter().enumerate() {
+        res.best_index[q] = i;
+        res.best_start[q] = s;
+        res.best_velocity[q] = v;
+        res.best_score[q] = sc;
+        res.ratio[q] = r;
+        res.valid[q] = ok;
+        res.length[q] = l;
+    }
+    Ok(res)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::needless_range_loop)]
+mod tests {
+    use super::*;
+    use ndarray::{Array2, Array3};
+
+    fn xorshift(seed: u64) -> impl FnMut() -> f64 {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    fn rand2(q: usize, d: usize, seed: u64) -> Array2<f32> {
+        let mut r = xorshift(seed);
+        Array2::from_shape_fn((q, d), |_| r() as f32)
+    }
+
+    /// Direct evaluation of the definition, in f64, for one query.
+    fn brute(dd: &Array2<f32>, q: usize, p: &SearchParams) -> Option<(usize, f64, f64)> {
+        let (nq, nd) = dd.dim();
+        let (a, b) = window_of(q, nq, p)?;
+        let l = b - a + 1;
+        let mut score = vec![f64::INFINITY; nd];
+        for s in 0..nd {
+            for &v in &p.velocities {
+                let mut tot = 0.0;
+                let mut ok = true;
+                for k in 0..l {
+                    let j = s + ((k as f64) * v).floor() as usize;
+                    if j >= nd {
+                        ok = false;
+                        break;
+                    }
+                    tot += dd[[a + k, j]] as f64;
+                }
+                if ok && tot < score[s] {
+                    score[s] = tot;
+                }
+            }
+        }
+        let (sb, best) =
+            score.iter().enumerate().fold((0, f64::INFINITY), |acc, (i, &v)| if v < acc.1 { (i, v) } else { acc });
+        let h = p.r_window / 2;
+        let second = score
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i + h < sb || *i > sb + h)
+            .map(|(_, &v)| v)
+            .fold(f64::INFINITY, f64::min);
+        let ratio = if second.is_infinite() { 0.0 } else { best / second };
+        Some(((sb + q - a).min(nd - 1), best, ratio))
+    }
+
+    #[test]
+    fn velocities_match_openseqslam() {
+        let v = velocities(10, 0.8, 1.2, None).unwrap();
+        assert_eq!(v.len(), 5);
+        for (a, b) in v.iter().zip([0.8, 0.9, 1.0, 1.1, 1.2]) {
+            assert!((a - b).abs() < 1e-12);
+        }
+        assert_eq!(velocities(15, 0.8, 1.2, Some(0.1)).unwrap().len(), 5);
+        assert_eq!(velocities(15, 0.8, 1.2, None).unwrap().len(), 7);
+        assert!(velocities(10, 1.2, 0.8, None).is_err());
+        assert!(velocities(10, f64::NAN, 0.8, None).is_err());
+        assert!(velocities(10, 0.8, 1.2, Some(0.0)).is_err());
+    }
+
+    #[test]
+    fn sad_u8_exact_and_f32_close() {
+        let mut r = xorshift(3);
+        let q = Array3::from_shape_fn((3, 5, 29), |_| (r() * 256.0) as u8);
+        let db = Array3::from_shape_fn((4, 5, 29), |_| (r() * 256.0) as u8);
+        let m = sad_matrix(q.view(), db.view(), Some(2)).unwrap();
+        for i in 0..3 {
+            for j in 0..4 {
+                let s: i64 = q
+                    .index_axis(Axis(0), i)
+                    .iter()
+                    .zip(db.index_axis(Axis(0), j).iter())
+                    .map(|(&a, &b)| (a as i64 - b as i64).abs())
+                    .sum();
+                assert_eq!(m[[i, j]], (s as f64 / 145.0) as f32);
+            }
+        }
+        let qf = q.mapv(|v| v as f32);
+        let dbf = db.mapv(|v| v as f32);
+        let mf = sad_matrix(qf.view(), dbf.view(), None).unwrap();
+        assert!(mf.iter().zip(m.iter()).all(|(a, b)| (a - b).abs() < 1e-4));
+        // Thread-count invariance and non-contiguous input.
+        let t = qf.slice(ndarray::s![.., .., ..;2]).to_owned();
+        let m1 =
+            sad_matrix(qf.slice(ndarray::s![.., .., ..;2]), dbf.slice(ndarray::s![.., .., ..;2]), Some(1)).unwrap();
+        let m2 = sad_matrix(t.view(), dbf.slice(ndarray::s![.., .., ..;2]), Some(2)).unwrap();
+        assert_eq!(m1, m2);
+    }
+
+    #[test]
+    fn sad_errors() {
+        let a = Array3::<f32>::zeros((2, 4, 4));
+        let b = Array3::<f32>::zeros((2, 4, 5));
+        assert!(matches!(sad_matrix(a.view(), b.view(), None), Err(GanlocError::Shape { arg: "db", .. })));
+        let mut c = Array3::<f32>::zeros((2, 4, 4));
+        c[[1, 2, 3]] = f32::NAN;
+        assert!(matches!(sad_matrix(a.view(), c.view(), None), Err(GanlocError::NonFinite { arg: "db", .. })));
+        let e = Array3::<f32>::zeros((0, 4, 4));
+        assert_eq!(sad_matrix(e.view(), a.view(), None).unwrap().dim(), (0, 2));
+        assert!(sad_matrix(a.view(), a.view(), Some(0)).is_err());
+    }
+
+    #[test]
+    fn enhancement_matches_definition_and_flat_rows() {
+        let m = rand2(5, 23, 7);
+        let mut e = m.clone();
+        enhance_contrast(e.view_mut(), 10, None).unwrap();
+        let mut want = Array2::<f64>::zeros((5, 23));
+        for q in 0..5 {
+            for j in 0..23usize {
+                let (a, b) = (j.saturating_sub(5), (j + 5).min(22));
+                let w: Vec<f64> = (a..=b).map(|k| m[[q, k]] as f64).collect();
+                let mu = w.iter().sum::<f64>() / w.len() as f64;
+                let sd = (w.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / (w.len() - 1) as f64).sqrt();
+                want[[q, j]] = (m[[q, j]] as f64 - mu) / sd;
+            }
+        }
+        let lo = want.iter().cloned().fold(f64::INFINITY, f64::min);
+        for (a, b) in e.iter().zip(want.iter()) {
+            assert!((*a as f64 - (b - lo)).abs() < 1e-5);
+        }
+        let mut flat = Array2::<f32>::from_elem((2, 12), 3.0);
+        flat[[1, 0]] = 4.0;
+        enhance_contrast(flat.view_mut(), 4, None).unwrap();
+        assert!(flat.iter().all(|v| v.is_finite()));
+        assert!(enhance_contrast(flat.view_mut(), 1, None).is_err());
+        let mut bad = flat.clone();
+        bad[[0, 3]] = f32::INFINITY;
+        assert!(matches!(enhance_contrast(bad.view_mut(), 4, None), Err(GanlocError::NonFinite { .. })));
+    }
+
+    #[test]
+    fn search_matches_brute_force_all_modes() {
+        for (seed, window, border, ds) in [
+            (1, SeqWindow::Centred, Border::Truncate, 10),
+            (2, SeqWindow::Causal, Border::Truncate, 6),
+            (3, SeqWindow::Centred, Border::Skip, 4),
+            (4, SeqWindow::Causal, Border::Skip, 5),
+            (5, SeqWindow::Centred, Border::Truncate, 0),
+        ] {
+            let dd = rand2(31, 150, seed);
+            let vel = if ds > 0 { velocities(ds, 0.8, 1.2, None).unwrap() } else { vec![1.0] };
+            let p = SearchParams { ds, velocities: vel, window, r_window: 10, border };
+            let mut sc = Array2::<f32>::zeros((31, 150));
+            let r = search(dd.view(), &p, Some(2), Some(sc.view_mut()), &mut || true).unwrap();
+            for q in 0..31 {
+                match brute(&dd, q, &p) {
+                    None => {
+                        assert!(!r.valid[q] && r.best_index[q] == -1 && r.ratio[q].is_infinite());
+                        assert!(sc.row(q).iter().all(|v| v.is_infinite()));
+                    }
+                    Some((idx, best, ratio)) => {
+                        assert!(r.valid[q]);
+                        assert_eq!(r.best_index[q], idx as i64, "seed {seed} q {q}");
+                        assert!((r.best_score[q] as f64 - best).abs() < 1e-4);
+                        assert!((r.ratio[q] as f64 - ratio).abs() < 1e-5);
+                        assert!(r.ratio[q] <= 1.0 && r.ratio[q] >= 0.0);
+                        // The aligned score row has its minimum at best_index.
+                        let (amin, _) =
+                            sc.row(q)
+                                .iter()
+                                .enumerate()
+                                .fold((0, f32::INFINITY), |a, (i, &v)| if v < a.1 { (i, v) } else { a });
+                        assert_eq!(amin as i64, r.best_index[q].min(149));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn search_is_thread_invariant_and_finds_planted_diagonal() {
+        let mut dd = rand2(60, 200, 9);
+        for q in 0..60 {
+            dd[[q, q + 70]] = 0.0;
+        }
+        let p = SearchParams::default();
+        let a = search(dd.view(), &p, Some(1), None, &mut || true).unwrap();
+        let b = search(dd.view(), &p, Some(2), None, &mut || true).unwrap();
+        assert_eq!(a, b);
+        for q in 0..60 {
+            assert_eq!(a.best_index[q], q as i64 + 70);
+            assert!(a.ratio[q] < 0.5);
+        }
+        // Non-contiguous input gives the same result.
+        let t = dd.t().to_owned();
+        let c = search(t.t(), &p, None, None, &mut || true).unwrap();
+        assert_eq!(a, c);
+    }
+
+    #[test]
+    fn infeasible_velocities_are_ignored() {
+        let dd = rand2(20, 50, 3);
+        let mut p = SearchParams { ds: 4, velocities: vec![1.0, 1e9], ..SearchParams::default() };
+        let a = search(dd.view(), &p, None, None, &mut || true).unwrap();
+        p.velocities = vec![1.0];
+        let b = search(dd.view(), &p, None, None, &mut || true).unwrap();
+        assert_eq!(a.best_index, b.best_index);
+        assert_eq!(a.ratio, b.ratio);
+    }
+
+    #[test]
+    fn search_errors() {
+        let dd = rand2(20, 8, 1);
+        // Database shorter than any full trajectory.
+        assert!(matches!(
+            search(dd.view(), &SearchParams::default(), None, None, &mut || true),
+            Err(GanlocError::Shape { .. })
+        ));
+        let dd = rand2(20, 40, 1);
+        let mut p = SearchParams::default();
+        p.velocities.clear();
+        assert!(search(dd.view(), &p, None, None, &mut || true).is_err());
+        let mut p = SearchParams::default();
+        p.velocities[0] = -1.0;
+        assert!(search(dd.view(), &p, None, None, &mut || true).is_err());
+        let mut bad = dd.clone();
+        bad[[3, 3]] = f32::NAN;
+        assert!(matches!(
+            search(bad.view(), &SearchParams::default(), None, None, &mut || true),
+            Err(GanlocError::NonFinite { .. })
+        ));
+        let mut wrong = Array2::<f32>::zeros((3, 3));
+        assert!(search(dd.view(), &SearchParams::default(), None, Some(wrong.view_mut()), &mut || true).is_err());
+        assert!(matches!(
+            search(dd.view(), &SearchParams::default(), None, None, &mut || false),
+            Err(GanlocError::Interrupted)
+        ));
+        assert!("sideways".parse::<SeqWindow>().is_err());
+        assert!("drop".parse::<Border>().is_err());
+    }
+}
