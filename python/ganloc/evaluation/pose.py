@@ -115,11 +115,10 @@ def rotation_errors(pred: Any, gt: Any) -> np.ndarray:
     Returns:
         (N,) float64 errors in degrees, in [0, 180].
     """
+    from ganloc.data.poses import rotation_error_deg
+
     p, g = _pair(pred, gt)
-    qp = p[:, 3:] / np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
-    qg = g[:, 3:] / np.linalg.norm(g[:, 3:], axis=1, keepdims=True)
-    d = np.clip(np.abs(np.sum(qp * qg, axis=1)), 0.0, 1.0)
-    return np.asarray(np.degrees(2.0 * np.arccos(d)))
+    return np.asarray(rotation_error_deg(g[:, 3:], p[:, 3:]), dtype=np.float64)
 
 
 @dataclass(frozen=True)

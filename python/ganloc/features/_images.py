@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
@@ -11,27 +10,9 @@ import torch
 
 from ganloc.exceptions import ShapeError
 
-__all__ = ["ImageLike", "as_rgb_uint8", "read_rgb", "to_network_input"]
+__all__ = ["ImageLike", "as_rgb_uint8", "to_network_input"]
 
 ImageLike = Union[np.ndarray, str, "os.PathLike[str]"]
-
-
-def read_rgb(path: Union[str, os.PathLike[str]]) -> np.ndarray:
-    """Read an image file as an (H, W, 3) uint8 RGB array.
-
-    Raises:
-        FileNotFoundError: The file does not exist.
-        ValueError: OpenCV cannot decode it.
-    """
-    import cv2
-
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"image not found: {p}")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ShapeError(f"{p}: cannot be decoded as an image")
-    return np.ascontiguousarray(img[:, :, ::-1])
 
 
 def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
@@ -42,6 +23,8 @@ def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
         ShapeError: Not (H, W), (H, W, 1) or (H, W, 3).
     """
     if isinstance(img, (str, os.PathLike)):
+        from ganloc.data.base import read_rgb
+
         return read_rgb(img)
     if not isinstance(img, np.ndarray):
         raise TypeError(
