@@ -7,7 +7,9 @@ A configuration has one table per stage::
     device = "auto"              # "auto" | "cpu" | "cuda" | "cuda:N"
 
     [data]                       # the dataset (kind = "synthetic" renders ganloc's own route)
-    kind = "synthetic"           # synthetic | folder | nordland | vkitti | robotcar
+    kind = "synthetic"           # synthetic, or any ganloc.data.DATASET_KINDS: folder,
+                                 # nordland, partitioned-nordland, vprbench-nordland,
+                                 # vkitti, robotcar
     root = ""                    # dataset root (all kinds but synthetic)
     conditions = []              # conditions to load, in order ([] = all)
     max_frames = 0               # evenly subsample to at most this many frames (0 = all)
@@ -54,6 +56,7 @@ DEFAULTS: dict[str, Any] = {
     "data": {
         "kind": "synthetic",
         "root": "",
+        "options": {},            # keyword arguments of the loader (ganloc.data.load_route)
         "conditions": [],
         "max_frames": 0,
         "dark_threshold": 5.0,
@@ -65,7 +68,7 @@ DEFAULTS: dict[str, Any] = {
         "eval_range": [0.0, 1.0],
     },
     "synth": {
-        "n_frames": 120,
+        "n_frames": 200,
         "size": 128,
         "conditions": ["summer", "fall", "winter", "spring", "rain", "fog", "night"],
         "jitter": 1.0,
@@ -74,7 +77,7 @@ DEFAULTS: dict[str, Any] = {
         "preset": "cpu",
         "domain_a": ["summer", "fall", "winter"],
         "domain_b": "spring",
-        "overrides": {"n_iters": 300, "image_size": 128, "load_size": 140, "ngf": 16,
+        "overrides": {"n_iters": 1500, "image_size": 128, "load_size": 140, "ngf": 16,
                       "ndf": 16, "n_blocks": 4, "checkpoint_every": 100, "sample_every": 0,
                       "plot_every": 0},
     },
@@ -131,6 +134,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: Tables whose keys are passed through to another API (checked there, not here).
+_FREE_TABLES = {"overrides", "options"}
+
+
 def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bool) -> None:
     for key, val in over.items():
         path = f"{where}.{key}" if where else key
@@ -139,11 +146,11 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bo
                 raise ParameterError(f"config: unknown key {path!r}")
             base[key] = copy.deepcopy(val)
             continue
-        if isinstance(base[key], dict) and key != "overrides":
+        if isinstance(base[key], dict) and key not in _FREE_TABLES:
             if not isinstance(val, Mapping):
                 raise ParameterError(f"config: {path!r} must be a table")
             _merge(base[key], val, path, strict)
-        elif key == "overrides":
+        elif key in _FREE_TABLES:
             if not isinstance(val, Mapping):
                 raise ParameterError(f"config: {path!r} must be a table")
             base[key].update(copy.deepcopy(dict(val)))
@@ -170,7 +177,7 @@ def _flatten(d: Mapping[str, Any], where: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():
         path = f"{where}.{k}" if where else k
-        if isinstance(v, dict) and k != "overrides":
+        if isinstance(v, dict) and k not in _FREE_TABLES:
             out.update(_flatten(v, path))
         else:
             out[path] = v

@@ -53,20 +53,9 @@ def _load_route(cfg: Mapping[str, Any], runner: StageRunner) -> Any:
         root = Path(d["root"]).expanduser()
         if not root.exists():
             raise FileNotFoundError(f"data.root: dataset root not found: {root}")
-        conds = d["conditions"] or None
-        loaders = {
-            "folder": lambda: data.load_folder(root, conds),
-            "nordland": lambda: data.load_nordland(root, seasons=conds)
-            if conds else data.load_nordland(root),
-            "vkitti": lambda: data.load_vkitti(root, variations=conds)
-            if conds else data.load_vkitti(root),
-            "robotcar": lambda: data.load_robotcar(sorted(p for p in root.iterdir() if p.is_dir())),
-        }
-        if kind not in loaders:
-            raise ParameterError(f"data.kind: unknown {kind!r}; choose from "
-                                 f"{['synthetic', *loaders]}")
-        route = loaders[kind]()
-    if d["conditions"] and kind == "synthetic":
+        route = data.load_route(kind, root, **d["options"])
+    if d["conditions"]:
+        _check_conditions(route, list(d["conditions"]), "data.conditions")
         route = route.select(d["conditions"])
     if d["dark_threshold"] > 0 and route.aligned:
         route = route.filter_dark(d["dark_threshold"])
