@@ -85,7 +85,7 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
         b.append(("h2", "3. Place recognition"))
         b.append(("p", "F1 = maximum F1 over the threshold sweep of each query's best match "
                        "(protocol \"single\": recall over queries with a ground-truth match); "
-                       f"a match is correct within {tol:g} {unit} of the query's place."))
+                       f"a match is correct within ±{tol:g} {unit} of the query's place."))
         b.append(("table", *f1_table(summary)))
         b.append(("table", *_metric_rows(summary)))
         for p in pr["pairs"]:
