@@ -10,7 +10,8 @@ import pytest
 
 _HERE = Path(__file__).resolve().parent
 NORDLAND_64X32 = Path(
-    os.environ.get("GANLOC_NORDLAND_64X32", _HERE.parent.parent / "shared" / "data" / "nordland-64x32")
+    os.environ.get("GANLOC_NORDLAND_64X32",
+                   _HERE.parent.parent / "shared" / "data" / "nordland-64x32")
 )
 
 

@@ -14,7 +14,8 @@ COMMANDS = ["demo", "experiment", "train-gan", "select-layer", "train-pose", "sy
             "extract", "match", "evaluate", "eval-pose"]
 
 
-def ganloc(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+def ganloc(*args: str, cwd: Path | None = None,
+           timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "ganloc", *args], capture_output=True,
                           text=True, cwd=cwd, timeout=timeout)
 

@@ -11,6 +11,7 @@ exposed here as plain NumPy functions::
 
 from ganloc._core import __version__
 from ganloc._logging import logger
+from ganloc.evaluation.flow import flow_baseline, flow_match
 from ganloc.evaluation.metrics import (
     EvalResult,
     GroundTruth,
@@ -31,7 +32,6 @@ from ganloc.evaluation.metrics import (
     recall_at_100_precision,
     recall_at_k,
 )
-from ganloc.evaluation.flow import flow_baseline, flow_match
 from ganloc.evaluation.pose import PoseErrors, evaluate_poses, plot_trajectories, pose_table
 from ganloc.evaluation.seqslam import sad_matrix, seqslam, seqslam_search
 from ganloc.evaluation.ssim import score_matrix, ssim

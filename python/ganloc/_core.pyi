@@ -44,7 +44,8 @@ def ssim(
 def simd_kernel() -> str: ...
 
 # --- pr (rust/src/pr.rs) --- public API: ganloc.evaluation.metrics
-_GtArgs = tuple[int, int, npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]
+_I64 = npt.NDArray[np.int64]
+_GtArgs = tuple[int, int, _I64, _I64, _I64, _I64]
 _CurveTuple = tuple[
     npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
     npt.NDArray[np.int64], npt.NDArray[np.int64], int, npt.NDArray[np.int64],

@@ -5,9 +5,9 @@
 //! `ganloc._core`.
 
 pub mod error;
+pub mod flow;
 pub mod parallel;
 pub mod pr;
-pub mod flow;
 pub mod seqslam;
 pub mod ssim;
 

@@ -52,7 +52,7 @@ def _run_dir(args: argparse.Namespace, name: str) -> Path:
     if args.resume is not None:
         if not args.resume.is_dir():
             raise FileNotFoundError(f"--resume: run directory not found: {args.resume}")
-        return args.resume
+        return Path(args.resume)
     return new_run_dir(args.runs_root, name)
 
 

@@ -452,7 +452,7 @@ class Route:
         hw = _size_hw(size)
         it: Any = idx
         if progress:
-            from tqdm.auto import tqdm  # type: ignore[import-untyped]
+            from tqdm.auto import tqdm
             it = tqdm(idx, desc=f"{self.name}/{condition}", unit="img", leave=False)
         out: np.ndarray | None = None
         for k, i in enumerate(it):

@@ -265,7 +265,7 @@ def save_folder(route: Route, out_dir: PathLike, *, size: Size = None, ext: str 
             names = []
             it: Any = range(route.n_images(c))
             if progress:
-                from tqdm.auto import tqdm  # type: ignore[import-untyped]
+                from tqdm.auto import tqdm
                 it = tqdm(it, desc=f"export {c}", leave=False)
             for i in it:
                 img = resize_image(route.load_image(c, i), size)

@@ -1232,7 +1232,7 @@ def generate_synthetic_route(
                               str(tmp / c), names[a:a + chunk]))
         bar: Any = None
         if progress:
-            from tqdm.auto import tqdm  # type: ignore[import-untyped]
+            from tqdm.auto import tqdm
             bar = tqdm(total=n_frames * len(conditions), desc="synthetic route", unit="img")
         try:
             pending = tasks

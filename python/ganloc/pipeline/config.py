@@ -188,8 +188,9 @@ DEFAULTS_FLAT = _flatten(DEFAULTS)
 
 
 def parse_override(text: str) -> dict[str, Any]:
-    """Turn ``"section.key=value"`` (value in TOML syntax, bare words as strings) into a
-    nested dict.
+    """Turn ``"section.key=value"`` into a nested dict.
+
+    The value is read as TOML (bare words are taken as strings).
 
     Raises:
         ParameterError: No ``=`` or an empty key.

@@ -1,5 +1,7 @@
-"""The paper's protocol end to end: data, CycleGAN, layer selection, fused features, place
-recognition against the baselines, and pose regression, as cached stages of one run.
+"""The paper's protocol end to end, as cached stages of one run.
+
+Data, CycleGAN, layer selection, fused features, place recognition against the baselines,
+and pose regression.
 
 Every method's Q x D scores (ours, raw-pixel SSIM) or matches (SeqSLAM, HOG + network
 flow) go through the one evaluation path, :mod:`ganloc.evaluation.metrics`.
@@ -235,25 +237,28 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
         hw = (int(e["raw_size"][0]), int(e["raw_size"][1]))
         ks = tuple(int(k) for k in e["ks"])
         out: dict[str, Any] = {"pairs": [], "tolerance": None}
+        raw: dict[str, np.ndarray] = {}
+
+        def gray(c: str) -> np.ndarray:  # raw images for the baselines, loaded once
+            if c not in raw:
+                raw[c] = _gray(eval_route.load_images(c), hw)
+            return raw[c]
+
         for dbc, qc in pairs:
             lists = eval_route.ground_truth(qc, dbc, None if tol < 0 else tol)
             gt = metrics.gt_from_lists(lists, eval_route.n_images(dbc))
             res: dict[str, Any] = {}
-            raw_q = raw_db = None
-            if {"ssim", "seqslam", "flow"} & set(e["methods"]):
-                raw_q = _gray(eval_route.load_images(qc), hw)
-                raw_db = _gray(eval_route.load_images(dbc), hw)
             for m in e["methods"]:
                 t0 = time.perf_counter()
                 if m == "ours":
                     s = score_matrix(np.load(feats["files"][qc]), np.load(feats["files"][dbc]))
                     r = metrics.evaluate(s, gt, ks=ks)
                 elif m == "ssim":
-                    r = metrics.evaluate(score_matrix(raw_q, raw_db), gt, ks=ks)
+                    r = metrics.evaluate(score_matrix(gray(qc), gray(dbc)), gt, ks=ks)
                 elif m == "seqslam":
-                    r = seqslam(raw_q, raw_db, e["seqslam_preset"]).evaluate(gt)
+                    r = seqslam(gray(qc), gray(dbc), e["seqslam_preset"]).evaluate(gt)
                 elif m == "flow":
-                    r = flow_baseline(raw_q, raw_db, fan_out=e["flow_fan_out"]).evaluate(gt)
+                    r = flow_baseline(gray(qc), gray(dbc), fan_out=e["flow_fan_out"]).evaluate(gt)
                 else:
                     raise ParameterError(f"experiment.methods: unknown {m!r}; choose from "
                                          f"{list(METHOD_LABELS)}")

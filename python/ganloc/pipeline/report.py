@@ -1,5 +1,7 @@
-"""The run report: ``report.md`` (figures linked) and a self-contained ``report.html``
-(figures embedded), written from a pipeline summary."""
+"""The run report, written from a pipeline summary.
+
+``report.md`` links the figures; ``report.html`` embeds them and is self-contained.
+"""
 
 from __future__ import annotations
 
@@ -142,7 +144,7 @@ _CSS = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:
         "figcaption{font-size:.9em;color:#444}pre{background:#f4f4f4;padding:.5em}")
 
 
-def write_report(summary: Mapping[str, Any], run_dir: Union[str, "os.PathLike[str]"]
+def write_report(summary: Mapping[str, Any], run_dir: Union[str, os.PathLike[str]]
                  ) -> tuple[Path, Path]:
     """Write ``report.md`` and a self-contained ``report.html`` into ``run_dir``.
 

@@ -1,5 +1,8 @@
-"""Stage-by-stage run directories: each stage's outputs are reused when it is rerun with the
-same configuration, so an interrupted run resumes at least stage by stage."""
+"""Stage-by-stage run directories.
+
+Each stage's outputs are reused when it is rerun with the same configuration, so an
+interrupted run resumes at least stage by stage.
+"""
 
 from __future__ import annotations
 
