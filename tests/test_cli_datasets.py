@@ -15,7 +15,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from ganloc.data import generate_synthetic_route
 from ganloc.data.poses import invert_se3, matrix_from_pose
 
