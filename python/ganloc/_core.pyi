@@ -6,6 +6,12 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
+__all__ = [
+    "GanlocValueError", "NonFiniteError", "ParameterError", "ShapeError", "__version__",
+    "default_threads", "enhance_contrast_inplace", "flow_match", "pr_binary_curve", "pr_counts",
+    "pr_matches_curve", "pr_multi_curve", "pr_scan_rows", "sad_matrix", "score_matrix",
+    "seqslam_search", "seqslam_velocities", "simd_kernel", "ssim",
+]
 
 class GanlocValueError(ValueError): ...
 class ShapeError(GanlocValueError): ...

@@ -62,7 +62,7 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
 
     cfg = _resolve(args)
     resolve_device(cfg["device"])  # fail before creating anything
-    run_dir = _run_dir(args, args.run_name)
+    run_dir = _run_dir(args, args.run_name).resolve()
     print(f"run directory: {run_dir}", file=sys.stderr)
     summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)
     if args.stop_after is None:
