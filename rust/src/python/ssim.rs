@@ -34,19 +34,35 @@ fn params(
     Ok(SsimParams { window, win_size, sigma, data_range, normalize, k1, k2 })
 }
 
-macro_rules! with_maps {
-    ($m:expr, |$v:ident| $body:expr) => {
+/// Binds `$v` to the `ndarray` view of either float dtype of `$m` (an enum `$e` with
+/// `F32`/`F64` variants) and evaluates `$body` with it.
+macro_rules! with_view {
+    ($e:ident, $m:expr, |$v:ident| $body:expr) => {
         match $m {
-            Maps3::F32(a) => {
+            $e::F32(a) => {
                 let $v = a.as_array();
                 $body
             }
-            Maps3::F64(a) => {
+            $e::F64(a) => {
                 let $v = a.as_array();
                 $body
             }
         }
     };
+}
+
+/// Fills `out` with the score matrix of `q` and `db`, GIL released.
+fn fill(
+    py: Python<'_>,
+    q: &Maps3<'_>,
+    db: &Maps3<'_>,
+    p: &SsimParams,
+    threads: Option<usize>,
+    out: ndarray::ArrayViewMut2<'_, f32>,
+) -> PyResult<()> {
+    with_view!(Maps3, q, |qv| with_view!(Maps3, db, |dv| run_detached(py, |kg| {
+        core_ssim::score_matrix_into(qv, dv, p, threads, out, kg)
+    })))
 }
 
 /// See `ganloc.score_matrix`.
@@ -70,19 +86,13 @@ fn score_matrix<'py>(
     let p = params(window, win_size, sigma, data_range, normalize, k1, k2)?;
     match out {
         Some(mut out) => {
-            let o = out.as_array_mut();
-            with_maps!(&q, |qv| with_maps!(&db, |dv| run_detached(py, |kg| core_ssim::score_matrix_into(
-                qv, dv, &p, threads, o, kg
-            ))))?;
+            fill(py, &q, &db, &p, threads, out.as_array_mut())?;
             Ok(None)
         }
         None => {
-            let (nq, nd) = (with_maps!(&q, |v| v.dim().0), with_maps!(&db, |v| v.dim().0));
+            let (nq, nd) = (with_view!(Maps3, &q, |v| v.dim().0), with_view!(Maps3, &db, |v| v.dim().0));
             let mut res = ndarray::Array2::<f32>::zeros((nq, nd));
-            let o = res.view_mut();
-            with_maps!(&q, |qv| with_maps!(&db, |dv| run_detached(py, |kg| core_ssim::score_matrix_into(
-                qv, dv, &p, threads, o, kg
-            ))))?;
+            fill(py, &q, &db, &p, threads, res.view_mut())?;
             Ok(Some(res.into_pyarray(py)))
         }
     }
@@ -105,25 +115,7 @@ fn ssim(
     k2: f64,
 ) -> PyResult<f64> {
     let p = params(window, win_size, sigma, data_range, normalize, k1, k2)?;
-    let r = match (&a, &b) {
-        (Map2::F32(a), Map2::F32(b)) => {
-            let (a, b) = (a.as_array(), b.as_array());
-            py.detach(|| core_ssim::ssim_f64(a, b, &p))
-        }
-        (Map2::F32(a), Map2::F64(b)) => {
-            let (a, b) = (a.as_array(), b.as_array());
-            py.detach(|| core_ssim::ssim_f64(a, b, &p))
-        }
-        (Map2::F64(a), Map2::F32(b)) => {
-            let (a, b) = (a.as_array(), b.as_array());
-            py.detach(|| core_ssim::ssim_f64(a, b, &p))
-        }
-        (Map2::F64(a), Map2::F64(b)) => {
-            let (a, b) = (a.as_array(), b.as_array());
-            py.detach(|| core_ssim::ssim_f64(a, b, &p))
-        }
-    };
-    r.map_err(to_py)
+    with_view!(Map2, &a, |av| with_view!(Map2, &b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, &p)))).map_err(to_py)
 }
 
 /// The SIMD kernel the score matrix uses on this CPU ("avx512", "avx2" or "portable").
