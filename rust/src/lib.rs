@@ -9,6 +9,7 @@ pub mod flow;
 pub mod parallel;
 pub mod pr;
 pub mod seqslam;
+pub mod simd;
 pub mod ssim;
 
 #[cfg(feature = "python")]

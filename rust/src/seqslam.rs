@@ -38,18 +38,27 @@
 //! they share their first offsets); the minimum over velocities distributes over a shared
 //! prefix, so every trie edge is added once and a minimum is taken only where trajectories
 //! part. Runs of diagonal steps are read from diagonal blocks `G_m[r, s] = Σ_{t<m}
-//! E[r + t, s + t]` (m = 1, 2, 4) built once per band of 32 queries and strip of 128 starts,
-//! so the band's queries share them. For OpenSeqSLAM's defaults this is 19 vector passes per
-//! (query, start) instead of 55 additions and 5 minima. Sums are `f32` in a fixed order per
-//! entry (not `k = 0, 1, …` but the trie's), so results do not depend on the SIMD width or
-//! the number of threads; they equal the direct sums to float32 rounding (~1e-6 relative).
+//! E[r + t, s + t]` (m = 1, 2, 4) built once per band of 32 queries and strip of 256 starts,
+//! so the band's queries share them: for OpenSeqSLAM's defaults, 15 terms and 4 minima per
+//! (query, start) instead of 55 additions and 4 minima. The trie is evaluated query by query
+//! on 128 starts at a time (AVX-512; 32 with AVX2), its leaf chains summed in registers,
+//! inner nodes kept in a few L1-resident slots. The best start and the uniqueness ratio come
+//! from per-strip minima, so only the strips around the best start are rescanned, and the
+//! input is checked for NaN/Inf while the bands read it (no separate pass). Sums are `f32`
+//! in a fixed order per entry (not `k = 0, 1, …` but the trie's), so results do not depend
+//! on the SIMD width or the number of threads; they equal the direct sums to float32
+//! rounding (~1e-6 relative).
+
+use std::ops::Range;
 
 use ndarray::{Array2, ArrayView2, ArrayView3, ArrayViewMut2, Axis};
 use rayon::prelude::*;
 
 use crate::error::{GanlocError, Result};
 use crate::parallel::Threads;
-use crate::ssim::Isa;
+#[cfg(target_arch = "x86_64")]
+use crate::simd::x86;
+use crate::simd::{Isa, Lane, Portable, Simd, LANES};
 
 // ----------------------------------------------------------------------------------------
 // Difference matrix
@@ -569,46 +578,36 @@ pub struct SearchResult {
 const BAND: usize = 32;
 /// Units (bands) per parallel round; an interruption check follows each round.
 const ROUND_UNITS: usize = 256;
-/// Database starts evaluated together (one register of a trajectory program).
-const TILE: usize = 128;
+/// Database starts per strip: diagonal blocks are built strip by strip, and the minimum of
+/// every strip is kept per query for the best-match search. 256 (with 128 starts per step)
+/// measured fastest among 32–1024 on the development machine.
+const TILE: usize = 256;
 /// Longest diagonal block: `G_{2^MAX_LEVEL}`.
 const MAX_LEVEL: usize = 2;
 
-/// One instruction of a trajectory program; registers hold [`TILE`] consecutive starts, a
-/// term reads `TILE` values of diagonal block `G_{2^lvl}` at row `row0 + k`, column `s0 + o`.
+/// One term of a trajectory sum: diagonal block `G_{2^lvl}` at trajectory frame `k` and
+/// database offset `o` (relative to the query's first row and the start).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Op {
-    Load {
-        dst: u16,
-        lvl: u8,
-        k: u32,
-        o: u32,
-    },
-    /// `reg[dst] = term_a + term_b` (a fused Load + Add).
-    Load2 {
-        dst: u16,
-        a: (u8, u32, u32),
-        b: (u8, u32, u32),
-    },
-    Add {
-        dst: u16,
-        lvl: u8,
-        k: u32,
-        o: u32,
-    },
-    Min {
-        dst: u16,
-        src: u16,
-    },
-    /// `reg[dst] = min(reg[dst], reg[src]) + term` (a fused Min + Add).
-    MinAdd {
-        dst: u16,
-        src: u16,
-        t: (u8, u32, u32),
-    },
+struct Term {
+    lvl: u8,
+    k: u32,
+    o: u32,
 }
 
-/// `min_v Σ_k E[row0 + k, s + ⌊k·v⌋]` for trajectories of `len` frames, as a register program.
+/// An inner node of the trajectory trie:
+/// `reg[dst] = min(reg[r] for r in regs, Σ leaf for leaf in leaves) + Σ own`, or `Σ own`
+/// alone when the node has no children (a trie that is a single chain). Leaf chains are
+/// summed on the fly and never stored.
+#[derive(Clone, Debug, PartialEq, Eq)]
+struct Node {
+    dst: u16,
+    regs: Vec<u16>,
+    leaves: Vec<Range<usize>>,
+    own: Range<usize>,
+}
+
+/// `min_v Σ_k E[row0 + k, s + ⌊k·v⌋]` for trajectories of `len` frames, as a program over
+/// trie nodes.
 ///
 /// The trajectories of all velocities form a trie over `k` (they share their first offsets);
 /// the minimum over velocities distributes over a shared prefix, so each trie edge is added
@@ -617,9 +616,10 @@ enum Op {
 /// (m = 1, 2, 4), which the queries of a band share.
 #[derive(Clone, Debug)]
 struct Program {
-    ops: Vec<Op>,
+    terms: Vec<Term>,
+    /// Post-order: children before parents; the last node is the root.
+    nodes: Vec<Node>,
     regs: usize,
-    out: u16,
     levels: usize,
     max_off: usize,
 }
@@ -628,6 +628,17 @@ struct TrieNode {
     k: usize,
     o: usize,
     children: Vec<usize>,
+}
+
+/// A maximal single-child chain of the trie and the chains that branch off its end.
+struct Chain {
+    steps: Vec<(usize, usize)>,
+    kids: Vec<usize>,
+}
+
+enum Value {
+    Leaf(Range<usize>),
+    Reg(u16),
 }
 
 impl Program {
@@ -648,21 +659,66 @@ impl Program {
                 };
             }
         }
-        let mut p = Program { ops: Vec::new(), regs: 0, out: 0, levels: 1, max_off: 0 };
+        // Chains in pre-order (a parent before its subtree, each subtree contiguous), built
+        // with an explicit stack: a trie can be as deep as it has velocities.
+        let mut chains: Vec<Chain> = Vec::new();
+        let mut todo: Vec<(usize, Option<usize>)> = vec![(0, None)];
+        while let Some((id, parent)) = todo.pop() {
+            let mut steps = vec![(nodes[id].k, nodes[id].o)];
+            let mut cur = id;
+            while nodes[cur].children.len() == 1 {
+                cur = nodes[cur].children[0];
+                steps.push((nodes[cur].k, nodes[cur].o));
+            }
+            let me = chains.len();
+            chains.push(Chain { steps, kids: Vec::new() });
+            if let Some(pa) = parent {
+                chains[pa].kids.push(me);
+            }
+            for &c in nodes[cur].children.iter().rev() {
+                todo.push((c, Some(me)));
+            }
+        }
+        let mut p = Program {
+            terms: Vec::new(),
+            nodes: Vec::new(),
+            regs: 0,
+            levels: 1,
+            max_off: offs.iter().map(|o| o[len - 1]).max().unwrap_or(0),
+        };
+        // Reverse pre-order is a post-order: every chain after all of its descendants.
+        let mut value: Vec<Option<Value>> = (0..chains.len()).map(|_| None).collect();
         let mut free: Vec<u16> = Vec::new();
-        p.out = p.emit(&nodes, 0, &mut free);
-        p.max_off = offs.iter().map(|o| o[len - 1]).max().unwrap_or(0);
+        for ci in (0..chains.len()).rev() {
+            let kids: Vec<Value> = chains[ci].kids.iter().filter_map(|&c| value[c].take()).collect();
+            let own = p.push_terms(&chains[ci].steps);
+            if kids.is_empty() && ci != 0 {
+                value[ci] = Some(Value::Leaf(own));
+                continue;
+            }
+            let mut node = Node { dst: 0, regs: Vec::new(), leaves: Vec::new(), own };
+            for v in kids {
+                match v {
+                    Value::Leaf(r) => node.leaves.push(r),
+                    Value::Reg(r) => node.regs.push(r),
+                }
+            }
+            // A node reads its children's registers before it writes its own, query by
+            // query, so it may reuse one of them.
+            free.extend(node.regs.iter().copied());
+            node.dst = free.pop().unwrap_or_else(|| {
+                p.regs += 1;
+                (p.regs - 1) as u16
+            });
+            value[ci] = Some(Value::Reg(node.dst));
+            p.nodes.push(node);
+        }
         p
     }
 
-    fn emit(&mut self, nodes: &[TrieNode], id: usize, free: &mut Vec<u16>) -> u16 {
-        let mut chain = vec![(nodes[id].k, nodes[id].o)];
-        let mut cur = id;
-        while nodes[cur].children.len() == 1 {
-            cur = nodes[cur].children[0];
-            chain.push((nodes[cur].k, nodes[cur].o));
-        }
-        let mut terms: Vec<(u8, u32, u32)> = Vec::new();
+    /// Appends the diagonal-block terms of a chain of `(k, o)` steps; returns their range.
+    fn push_terms(&mut self, chain: &[(usize, usize)]) -> Range<usize> {
+        let first = self.terms.len();
         let mut i = 0;
         while i < chain.len() {
             let mut j = i;
@@ -672,293 +728,331 @@ impl Program {
             let (mut start, mut m) = (i, j - i + 1);
             while m > 0 {
                 let lvl = (usize::BITS - 1 - m.leading_zeros()).min(MAX_LEVEL as u32) as usize;
-                terms.push((lvl as u8, chain[start].0 as u32, chain[start].1 as u32));
+                self.terms.push(Term { lvl: lvl as u8, k: chain[start].0 as u32, o: chain[start].1 as u32 });
                 self.levels = self.levels.max(lvl + 1);
                 start += 1 << lvl;
                 m -= 1 << lvl;
             }
             i = j + 1;
         }
-        let children = nodes[cur].children.clone();
-        let (dst, rest) = if children.is_empty() {
-            let r = free.pop().unwrap_or_else(|| {
-                self.regs += 1;
-                (self.regs - 1) as u16
-            });
-            if terms.len() >= 2 {
-                self.ops.push(Op::Load2 { dst: r, a: terms[0], b: terms[1] });
-                (r, &terms[2..])
-            } else {
-                let (lvl, k, o) = terms[0];
-                self.ops.push(Op::Load { dst: r, lvl, k, o });
-                (r, &terms[1..])
-            }
-        } else {
-            let regs: Vec<u16> = children.iter().map(|&c| self.emit(nodes, c, free)).collect();
-            let last = regs.len() - 1;
-            let mut rest: &[(u8, u32, u32)] = &terms[..];
-            for (i, &r) in regs.iter().enumerate().skip(1) {
-                if i == last && !rest.is_empty() {
-                    self.ops.push(Op::MinAdd { dst: regs[0], src: r, t: rest[0] });
-                    rest = &rest[1..];
-                } else {
-                    self.ops.push(Op::Min { dst: regs[0], src: r });
-                }
-                free.push(r);
-            }
-            (regs[0], rest)
-        };
-        for &(lvl, k, o) in rest {
-            self.ops.push(Op::Add { dst, lvl, k, o });
-        }
-        dst
+        first..self.terms.len()
+    }
+
+    /// The register that holds the result.
+    fn out(&self) -> u16 {
+        self.nodes.last().map_or(0, |n| n.dst)
     }
 }
 
-/// Where the blocks of one level live: `data[(row_base + r) * stride + col0 + c]` is the
-/// block at band row `r`, strip column `c`.
-#[derive(Clone, Copy)]
-struct Level<'a> {
-    data: &'a [f32],
-    stride: usize,
-    row_base: usize,
-    col0: usize,
-}
-
-impl Level<'_> {
-    #[inline(always)]
-    fn tile(&self, r: usize, c: usize) -> &[f32; TILE] {
-        const INF: [f32; TILE] = [f32::INFINITY; TILE];
-        let at = (self.row_base + r) * self.stride + self.col0 + c;
-        self.data.get(at..at + TILE).and_then(|x| x.try_into().ok()).unwrap_or(&INF)
-    }
-}
-
-/// `out[r, c] = g[r, c] + g[r + h, c + h]` over a strip of `nrows × sw` (+∞ where that
-/// leaves the strip; programs never read those entries).
 #[inline(always)]
-fn next_level(g: Level<'_>, nrows: usize, sw: usize, h: usize, out: &mut [f32]) {
+fn add_u<V: Simd, const U: usize>(x: [V; U], y: [V; U]) -> [V; U] {
+    std::array::from_fn(|u| x[u].add(y[u]))
+}
+
+#[inline(always)]
+fn min_u<V: Simd, const U: usize>(x: [V; U], y: [V; U]) -> [V; U] {
+    std::array::from_fn(|u| x[u].min(y[u]))
+}
+
+/// One query's view of the strip buffer at one strip column: `U` vectors of [`LANES`]
+/// lanes at any term offset, read without bounds checks.
+#[derive(Clone, Copy)]
+struct Window(*const f32);
+
+impl Window {
+    /// # Safety
+    /// `self.0 + o .. self.0 + o + U·LANES` must lie inside the strip buffer
+    /// ([`band_impl`] checks this once per band for every term offset).
+    #[inline(always)]
+    unsafe fn load<V: Simd, const U: usize>(self, o: usize) -> [V; U] {
+        // SAFETY: in bounds by the caller's contract; `Lane` only needs `f32` alignment.
+        std::array::from_fn(|u| V::load(unsafe { &*self.0.add(o + u * LANES).cast::<Lane>() }))
+    }
+
+    /// `Σ` of a chain's terms (strip-buffer offsets), in term order.
+    ///
+    /// # Safety
+    /// As [`Window::load`], for every offset in `offs`.
+    #[inline(always)]
+    unsafe fn chain_sum<V: Simd, const U: usize>(self, offs: &[usize]) -> [V; U] {
+        let Some((&first, rest)) = offs.split_first() else {
+            return [V::splat(f32::INFINITY); U];
+        };
+        // SAFETY: the caller's contract.
+        let mut acc = unsafe { self.load::<V, U>(first) };
+        for &o in rest {
+            // SAFETY: as above.
+            acc = add_u(acc, unsafe { self.load::<V, U>(o) });
+        }
+        acc
+    }
+}
+
+/// Evaluates every node of `p` for one query at one strip column: register slots
+/// `regs[r * U..][..U]` (`regs` holds `p.regs · U` slots). Term `t` reads `win` at offset
+/// `toff[t]`.
+///
+/// # Safety
+/// As [`Window::load`], for every offset in `toff`.
+#[inline(always)]
+unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: Window, regs: &mut [Lane]) {
+    for node in &p.nodes {
+        let own = &toff[node.own.clone()];
+        let acc = if node.regs.is_empty() && node.leaves.is_empty() {
+            // SAFETY: the caller's contract.
+            unsafe { win.chain_sum::<V, U>(own) }
+        } else {
+            let mut acc = [V::splat(f32::INFINITY); U];
+            for &r in &node.regs {
+                let at = r as usize * U;
+                if let Some(x) = regs.get(at..at + U) {
+                    acc = min_u(acc, std::array::from_fn(|u| V::load(&x[u])));
+                }
+            }
+            for leaf in &node.leaves {
+                // SAFETY: the caller's contract.
+                acc = min_u(acc, unsafe { win.chain_sum::<V, U>(&toff[leaf.clone()]) });
+            }
+            for &o in own {
+                // SAFETY: the caller's contract.
+                acc = add_u(acc, unsafe { win.load::<V, U>(o) });
+            }
+            acc
+        };
+        let at = node.dst as usize * U;
+        if let Some(x) = regs.get_mut(at..at + U) {
+            for (v, dst) in acc.iter().zip(x) {
+                v.store(dst);
+            }
+        }
+    }
+}
+
+/// `g[h·plane + r·sw + c] = g[l·plane + r·sw + c] + g[l·plane + (r + s)·sw + c + s]`: level
+/// `h = l + 1` of a strip buffer from level `l`, `s = 2^l` (+∞ where that leaves the strip;
+/// programs never read those entries).
+#[inline(always)]
+fn next_level(g: &mut [f32], plane: usize, nrows: usize, sw: usize, l: usize) {
+    let s = 1 << l;
+    let (lo, hi) = g.split_at_mut((l + 1) * plane);
+    let (src, out) = (&lo[l * plane..], &mut hi[..plane]);
     for r in 0..nrows {
         let o = &mut out[r * sw..(r + 1) * sw];
-        if r + h < nrows && h < sw {
-            let x0 = (g.row_base + r) * g.stride + g.col0;
-            let y0 = (g.row_base + r + h) * g.stride + g.col0 + h;
-            let (x, y) = (&g.data[x0..x0 + sw - h], &g.data[y0..y0 + sw - h]);
-            for ((t, &a), &b) in o[..sw - h].iter_mut().zip(x).zip(y) {
+        if r + s < nrows && s < sw {
+            let (x, y) = (&src[r * sw..r * sw + sw - s], &src[(r + s) * sw + s..(r + s + 1) * sw]);
+            for ((t, &a), &b) in o[..sw - s].iter_mut().zip(x).zip(y) {
                 *t = a + b;
             }
-            o[sw - h..].fill(f32::INFINITY);
+            o[sw - s..].fill(f32::INFINITY);
         } else {
             o.fill(f32::INFINITY);
         }
     }
 }
 
-/// Runs a program on one tile of starts; the result is in `regs[p.out]`.
+/// Asks the cache for `x[at..at + n]` ahead of use (no-op off x86-64).
 #[inline(always)]
-fn run_tile(p: &Program, lv: &[Level<'_>], row0: usize, regs: &mut [[f32; TILE]]) {
-    for op in &p.ops {
-        match *op {
-            Op::Load { dst, lvl, k, o } => {
-                regs[dst as usize] = *lv[lvl as usize].tile(row0 + k as usize, o as usize);
-            }
-            Op::Add { dst, lvl, k, o } => {
-                let src = lv[lvl as usize].tile(row0 + k as usize, o as usize);
-                let r = &mut regs[dst as usize];
-                for t in 0..TILE {
-                    r[t] += src[t];
-                }
-            }
-            Op::Load2 { dst, a, b } => {
-                let x = lv[a.0 as usize].tile(row0 + a.1 as usize, a.2 as usize);
-                let y = lv[b.0 as usize].tile(row0 + b.1 as usize, b.2 as usize);
-                let r = &mut regs[dst as usize];
-                for t in 0..TILE {
-                    r[t] = x[t] + y[t];
-                }
-            }
-            Op::Min { dst, src } => {
-                let b = regs[src as usize];
-                let a = &mut regs[dst as usize];
-                for t in 0..TILE {
-                    a[t] = if b[t] < a[t] { b[t] } else { a[t] };
-                }
-            }
-            Op::MinAdd { dst, src, t: term } => {
-                let x = lv[term.0 as usize].tile(row0 + term.1 as usize, term.2 as usize);
-                let b = regs[src as usize];
-                let a = &mut regs[dst as usize];
-                for t in 0..TILE {
-                    a[t] = (if b[t] < a[t] { b[t] } else { a[t] }) + x[t];
-                }
-            }
+fn prefetch(x: &[f32], at: usize, n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let end = (at + n).min(x.len());
+        let mut i = at;
+        while i < end {
+            // SAFETY: `i < x.len()`, so the address is inside `x`; a prefetch never faults
+            // and reads nothing.
+            unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(x.as_ptr().add(i).cast()) };
+            i += 16;
         }
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (x, at, n);
 }
 
-/// The rows a band of queries reads and its per-query programs.
+/// A band: queries `0..nqb` whose trajectories start at rows `lo + i` and share one program.
 struct Band<'a> {
     /// First row of the band.
     lo: usize,
-    /// Number of rows.
+    /// Rows the band reads.
     nrows: usize,
-    /// Per query: its first row relative to `lo`, and its program.
-    queries: &'a [(usize, &'a Program)],
-    /// Blocks needed (max over the programs).
-    levels: usize,
-    /// Largest offset (max over the programs).
-    max_off: usize,
+    /// Number of queries.
+    nqb: usize,
+    program: &'a Program,
+    /// Rows whose entries the kernel checks for NaN/Inf while it copies them (inside
+    /// `lo..lo + nrows`).
+    check: Range<usize>,
 }
 
-/// Scores every query of `band` against every start: `scores[i * d + s]`.
-///
-/// The band is processed in strips of `TILE` starts; a strip's diagonal blocks (levels ≥ 1)
-/// are built once and used by every query of the band. Level 0 is read from the matrix
-/// itself, except in the last strips, which are copied and padded with +∞.
+/// Reusable per-task buffers of the band kernel.
+#[derive(Default)]
+struct BandBufs {
+    /// The strip buffer: level `l`, band row `r`, strip column `c` at `(l·nrows + r)·sw + c`.
+    strip: Vec<f32>,
+    regs: Vec<Lane>,
+    scores: Vec<f32>,
+    strip_min: Vec<f32>,
+    /// Whether a checked row held NaN or ±∞.
+    bad: bool,
+}
+
+/// Copies `src` to the front of `dst`; returns whether `src[..checked]` holds NaN or ±∞
+/// (`x · 0` is 0 for every finite `x` and NaN otherwise: one multiply-add per value).
 #[inline(always)]
-fn band_impl(
-    flat: &[f32],
-    d: usize,
-    band: &Band<'_>,
-    lv: &mut Vec<Vec<f32>>,
-    regs: &mut [[f32; TILE]],
-    scores: &mut [f32],
-) {
-    let sw = TILE + band.max_off + 1;
-    let nrows = band.nrows;
-    if lv.len() < MAX_LEVEL + 1 {
-        lv.resize(MAX_LEVEL + 1, Vec::new());
+fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
+    let (a, b) = src.split_at(checked.min(src.len()));
+    let (da, db) = dst.split_at_mut(a.len());
+    let n = a.len() - a.len() % LANES;
+    let ((ma, ra), (md, rd)) = (a.split_at(n), da.split_at_mut(n));
+    let mut z = [0f32; LANES];
+    for (dc, sc) in md.chunks_exact_mut(LANES).zip(ma.chunks_exact(LANES)) {
+        dc.copy_from_slice(sc);
+        for t in 0..LANES {
+            z[t] += sc[t] * 0.0;
+        }
     }
-    for l in lv.iter_mut().take(band.levels) {
-        l.resize(nrows * sw, f32::INFINITY);
+    rd.copy_from_slice(ra);
+    db[..b.len()].copy_from_slice(b);
+    z.iter().any(|&x| x != 0.0) || ra.iter().any(|v| !v.is_finite())
+}
+
+/// Scores every query of `band` against every start: `bufs.scores[i * d + s]`, and the
+/// minimum of every strip: `bufs.strip_min[i * d.div_ceil(TILE) + t]`.
+///
+/// The band is processed in strips of `TILE` starts: the strip's rows of the matrix are
+/// copied into the strip buffer (+∞ past the database's end) while the next strip's are
+/// prefetched, the diagonal blocks (levels ≥ 1) are built from them once for all queries of
+/// the band, then each node of the program runs query by query on `U × 16` starts at a
+/// time, its leaf chains summed in registers.
+#[inline(always)]
+fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+    const { assert!(TILE.is_multiple_of(U * LANES)) };
+    let p = band.program;
+    let sw = TILE + p.max_off + 1;
+    let (nrows, nqb) = (band.nrows, band.nqb);
+    let plane = nrows * sw;
+    let nstrips = d.div_ceil(TILE);
+    let BandBufs { strip, regs, scores, strip_min, bad } = bufs;
+    *bad = false;
+    strip.resize(p.levels * plane, f32::INFINITY);
+    regs.resize(p.regs.max(1) * U, [f32::INFINITY; LANES]);
+    scores.resize(nqb * d, f32::INFINITY);
+    strip_min.resize(nqb * nstrips, f32::INFINITY);
+    let toff: Vec<usize> =
+        p.terms.iter().map(|t| (t.lvl as usize * nrows + t.k as usize) * sw + t.o as usize).collect();
+    // Query `i` at strip column `c < TILE` reads `strip[i·sw + c + toff[t]..][..U·LANES]`:
+    // in bounds for every term, since `k + i < nrows` and `o + TILE < sw` (checked here
+    // once, so that the kernel can read without bounds checks).
+    let reach = toff.iter().max().map_or(0, |&o| o + (nqb.max(1) - 1) * sw + TILE);
+    if reach > strip.len() {
+        debug_assert!(false, "strip layout");
+        return;
     }
-    for ti in 0..d.div_ceil(TILE) {
+    let out = p.out() as usize;
+    for ti in 0..nstrips {
         let s0 = ti * TILE;
-        let (pad, rest) = lv.split_at_mut(1);
-        let g0: Level<'_> = if s0 + sw <= d {
-            Level { data: flat, stride: d, row_base: band.lo, col0: s0 }
-        } else {
-            let avail = d - s0;
-            for r in 0..nrows {
-                let dst = &mut pad[0][r * sw..(r + 1) * sw];
-                let src = (band.lo + r) * d + s0;
-                dst[..avail].copy_from_slice(&flat[src..src + avail]);
-                dst[avail..].fill(f32::INFINITY);
-            }
-            Level { data: &pad[0], stride: sw, row_base: 0, col0: 0 }
-        };
-        let mut levels: [Level<'_>; MAX_LEVEL + 1] = [g0; MAX_LEVEL + 1];
-        let mut rest: &mut [Vec<f32>] = rest;
-        for i in 1..band.levels {
-            let (cur, tail) = rest.split_at_mut(1);
-            next_level(levels[i - 1], nrows, sw, 1 << (i - 1), &mut cur[0]);
-            levels[i] = Level { data: &cur[0], stride: sw, row_base: 0, col0: 0 };
-            rest = tail;
+        let w = sw.min(d - s0);
+        for r in 0..nrows {
+            let src = (band.lo + r) * d + s0;
+            let dst = &mut strip[r * sw..(r + 1) * sw];
+            // Each entry of a checked row is checked once: in the strip whose own starts
+            // (not its right margin) cover it.
+            let checked = if band.check.contains(&(band.lo + r)) { TILE } else { 0 };
+            *bad |= copy_row(dst, &flat[src..src + w], checked);
+            dst[w..].fill(f32::INFINITY);
+        }
+        for l in 0..p.levels - 1 {
+            next_level(strip, plane, nrows, sw, l);
         }
         let m = TILE.min(d - s0);
-        for (i, &(row0, p)) in band.queries.iter().enumerate() {
-            run_tile(p, &levels[..band.levels], row0, regs);
-            scores[i * d + s0..i * d + s0 + m].copy_from_slice(&regs[p.out as usize][..m]);
+        for i in 0..nqb {
+            if s0 + sw < d {
+                // The next strip's new columns, a few rows per query: spread out, the
+                // prefetches overlap with the arithmetic instead of queueing.
+                for r in (i..nrows).step_by(nqb) {
+                    prefetch(flat, (band.lo + r) * d + s0 + sw, TILE);
+                }
+            }
+            for c in (0..m).step_by(U * LANES) {
+                // SAFETY: `i < nqb` and `c + U·LANES ≤ TILE`: inside `reach` (checked above).
+                unsafe { run_query::<V, U>(p, &toff, Window(strip.as_ptr().add(i * sw + c)), regs) };
+                let w = (U * LANES).min(m - c);
+                let at = i * d + s0 + c;
+                let slots = &regs[out * U..(out + 1) * U];
+                let dst = &mut scores[at..at + w];
+                if w == U * LANES {
+                    for (d16, s16) in dst.chunks_exact_mut(LANES).zip(slots) {
+                        d16.copy_from_slice(s16);
+                    }
+                } else {
+                    for (d16, s16) in dst.chunks_mut(LANES).zip(slots) {
+                        d16.copy_from_slice(&s16[..d16.len()]);
+                    }
+                }
+            }
+        }
+        for i in 0..nqb {
+            strip_min[i * nstrips + ti] = min16(&scores[i * d + s0..i * d + s0 + m]);
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn band_avx512(
-    flat: &[f32],
-    d: usize,
-    band: &Band<'_>,
-    lv: &mut Vec<Vec<f32>>,
-    regs: &mut [[f32; TILE]],
-    scores: &mut [f32],
-) {
-    band_impl(flat, d, band, lv, regs, scores);
+fn band_avx512(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+    band_impl::<x86::Avx512, 8>(flat, d, band, bufs);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn band_avx2(
-    flat: &[f32],
-    d: usize,
-    band: &Band<'_>,
-    lv: &mut Vec<Vec<f32>>,
-    regs: &mut [[f32; TILE]],
-    scores: &mut [f32],
-) {
-    band_impl(flat, d, band, lv, regs, scores);
+fn band_avx2(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+    band_impl::<x86::Avx2, 2>(flat, d, band, bufs);
 }
 
-/// `scores[i * d + s] = min_v Σ_k E[lo + row0_i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
-/// leaves the database) for every query `i` of the band.
-fn score_band(
-    isa: Isa,
-    flat: &[f32],
-    d: usize,
-    band: &Band<'_>,
-    lv: &mut Vec<Vec<f32>>,
-    regs: &mut [[f32; TILE]],
-    scores: &mut [f32],
-) {
+/// `bufs.scores[i * d + s] = min_v Σ_k E[lo + i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
+/// leaves the database) for every query `i` of the band, and the strip minima.
+fn score_band(isa: Isa, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
     match isa {
         // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { band_avx512(flat, d, band, lv, regs, scores) },
+        Isa::Avx512 => unsafe { band_avx512(flat, d, band, bufs) },
         // SAFETY: as above.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { band_avx2(flat, d, band, lv, regs, scores) },
-        _ => band_impl(flat, d, band, lv, regs, scores),
+        Isa::Avx2 => unsafe { band_avx2(flat, d, band, bufs) },
+        _ => band_impl::<Portable, 1>(flat, d, band, bufs),
     }
 }
 
-#[inline(always)]
-fn best_and_ratio_impl(score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
-    let best = min16(score);
+/// The first minimum of a score row, its value and its uniqueness ratio (`None` if the row
+/// is all +∞), from the row and its strip minima (`strip_min[t]` = minimum of
+/// `score[t * TILE..(t + 1) * TILE]`): only the strips that hold the best start or the
+/// border of its exclusion window are scanned.
+fn best_and_ratio(score: &[f32], strip_min: &[f32], half: usize) -> Option<(usize, f32, f32)> {
+    let best = min16(strip_min);
     if best == f32::INFINITY {
         return None;
     }
-    let sb = first_equal(score, best);
-    Some((sb, best, uniqueness(score, sb, best, half)))
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn best_and_ratio_avx512(score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
-    best_and_ratio_impl(score, half)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn best_and_ratio_avx2(score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
-    best_and_ratio_impl(score, half)
-}
-
-/// The first minimum of a score row, its value and its uniqueness ratio (`None` if the
-/// row is all +∞).
-fn best_and_ratio(isa: Isa, score: &[f32], half: usize) -> Option<(usize, f32, f32)> {
-    match isa {
-        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { best_and_ratio_avx512(score, half) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { best_and_ratio_avx2(score, half) },
-        _ => best_and_ratio_impl(score, half),
-    }
-}
-
-/// Index of the first element equal to `v` (0 if none), 16 lanes at a time.
-#[inline(always)]
-fn first_equal(x: &[f32], v: f32) -> usize {
-    let c = x.chunks_exact(16);
-    let tail = x.len() - c.remainder().len();
-    for (ci, ch) in c.enumerate() {
-        let hit = ch.iter().fold(false, |h, &e| h | (e == v));
-        if hit {
-            return ci * 16 + ch.iter().position(|&e| e == v).unwrap_or(0);
+    let n = score.len();
+    let t = strip_min.iter().position(|&v| v == best)?;
+    let strip = &score[t * TILE..((t + 1) * TILE).min(n)];
+    let sb = t * TILE + strip.iter().position(|&v| v == best)?;
+    let lo = sb.saturating_sub(half);
+    let hi = (sb + half).min(n - 1);
+    let mut second = f32::INFINITY;
+    for (t, &m) in strip_min.iter().enumerate() {
+        let (a, b) = (t * TILE, ((t + 1) * TILE).min(n) - 1);
+        if b < lo || a > hi {
+            second = second.min(m);
+        } else if a < lo || b > hi {
+            second = second.min(min16(&score[a..lo.max(a)])).min(min16(&score[(hi + 1).min(b + 1)..=b]));
         }
     }
-    tail + x[tail..].iter().position(|&e| e == v).unwrap_or(0)
+    let ratio = if second == f32::INFINITY {
+        0.0
+    } else if second == 0.0 {
+        1.0
+    } else {
+        best / second
+    };
+    Some((sb, best, ratio))
 }
 
 /// Minimum of a slice (+∞ when empty), 16 lanes at a time.
@@ -981,6 +1075,17 @@ fn min16(x: &[f32]) -> f32 {
     v
 }
 
+/// The first non-finite entry of rows `a..b` of a row-major matrix with `d` columns, as
+/// `(row, column, value)`.
+fn first_non_finite_rows(isa: Isa, flat: &[f32], d: usize, a: usize, b: usize) -> Option<(usize, usize, f32)> {
+    let rows = &flat[a * d..b * d];
+    if !any_non_finite(isa, rows) {
+        return None;
+    }
+    let at = rows.iter().position(|v| !v.is_finite())?;
+    Some((a + at / d, at % d, rows[at]))
+}
+
 /// The query frames `(c0, c1)` of query `q`'s trajectory, or `None` when it is skipped.
 fn window_of(q: usize, nq: usize, p: &SearchParams) -> Option<(usize, usize)> {
     let (back, fwd) = match p.window {
@@ -992,21 +1097,6 @@ fn window_of(q: usize, nq: usize, p: &SearchParams) -> Option<(usize, usize)> {
         (true, _) => Some((q - back, q + fwd)),
         (false, Border::Skip) => None,
         (false, Border::Truncate) => Some((q.saturating_sub(back), (q + fwd).min(nq - 1))),
-    }
-}
-
-/// Uniqueness ratio of a score row whose minimum `best` sits at `s_best`.
-#[inline(always)]
-fn uniqueness(score: &[f32], s_best: usize, best: f32, half: usize) -> f32 {
-    let lo = s_best.saturating_sub(half);
-    let hi = (s_best + half).min(score.len() - 1);
-    let second = min16(&score[..lo]).min(min16(&score[hi + 1..]));
-    if second == f32::INFINITY {
-        0.0
-    } else if second == 0.0 {
-        1.0
-    } else {
-        best / second
     }
 }
 
@@ -1082,7 +1172,6 @@ pub fn search(
         }
     }
     let pool = Threads::new(threads)?;
-    pool.install(|| first_non_finite_2d(dd, "diff"))?;
     let mut res = SearchResult {
         best_index: vec![-1; nq],
         best_start: vec![-1; nq],
@@ -1135,96 +1224,100 @@ pub fn search(
     }
     type Row = (i64, i64, i64, f32, f32, bool, u32);
     const INVALID: Row = (-1, -1, -1, f32::INFINITY, f32::INFINITY, false, 0);
-    let work = |bufs: &mut (Vec<Vec<f32>>, Vec<[f32; TILE]>, Vec<f32>),
-                (a, b): (usize, usize),
-                sc: &mut Option<ArrayViewMut2<'_, f32>>|
-     -> Vec<Row> {
-        let (lv, regs, band_scores) = bufs;
-        let wins: Vec<Option<(usize, usize)>> =
-            (a..b).map(|q| window_of(q, nq, p).filter(|&(c0, c1)| programs[c1 - c0].is_some())).collect();
-        let mut out = Vec::with_capacity(b - a);
-        let used: Vec<(usize, usize)> = wins.iter().flatten().copied().collect();
-        if used.is_empty() {
-            if let Some(s) = sc.as_mut() {
-                s.fill(f32::INFINITY);
-            }
-            out.resize(b - a, INVALID);
-            return out;
-        }
-        let lo = used.iter().map(|w| w.0).min().unwrap_or(0);
-        let hi = used.iter().map(|w| w.1).max().unwrap_or(0);
-        let queries: Vec<(usize, &Program)> =
-            used.iter().filter_map(|&(c0, c1)| programs[c1 - c0].as_ref().map(|g| (c0 - lo, g))).collect();
-        let band = Band {
-            lo,
-            nrows: hi - lo + 1,
-            queries: &queries,
-            levels: queries.iter().map(|q| q.1.levels).max().unwrap_or(1),
-            max_off: queries.iter().map(|q| q.1.max_off).max().unwrap_or(0),
-        };
-        let nregs = queries.iter().map(|q| q.1.regs).max().unwrap_or(1);
-        if regs.len() < nregs {
-            regs.resize(nregs, [0.0; TILE]);
-        }
-        band_scores.resize(queries.len() * nd, 0.0);
-        score_band(isa, flat, nd, &band, lv, regs, band_scores);
-        let mut next = 0;
-        for (i, win) in wins.iter().enumerate() {
-            let qq = a + i;
-            let Some((c0, c1)) = *win else {
+    type Bad = Option<(usize, usize, f32)>;
+    let nstrips = nd.div_ceil(TILE);
+    let work =
+        |bufs: &mut BandBufs, (a, b): (usize, usize), sc: &mut Option<ArrayViewMut2<'_, f32>>| -> (Vec<Row>, Bad) {
+            // Every row belongs to exactly one unit; the unit checks its own rows, which its
+            // band has just read (they are in cache).
+            let finish = |out: Vec<Row>, checked: bool| {
+                let bad = if checked { None } else { first_non_finite_rows(isa, flat, nd, a, b) };
+                (out, bad)
+            };
+            let wins: Vec<Option<(usize, usize)>> =
+                (a..b).map(|q| window_of(q, nq, p).filter(|&(c0, c1)| programs[c1 - c0].is_some())).collect();
+            let mut out = Vec::with_capacity(b - a);
+            let used: Vec<(usize, usize)> = wins.iter().flatten().copied().collect();
+            // A unit is a run of queries with complete windows (consecutive first rows, one
+            // program) or a single query.
+            let (Some(&(lo, c1)), Some(program)) =
+                (used.first(), used.first().and_then(|&(c0, c1)| programs[c1 - c0].as_ref()))
+            else {
                 if let Some(s) = sc.as_mut() {
-                    s.row_mut(i).fill(f32::INFINITY);
+                    s.fill(f32::INFINITY);
                 }
-                out.push(INVALID);
-                continue;
+                out.resize(b - a, INVALID);
+                return finish(out, false);
             };
-            let score = &band_scores[next * nd..(next + 1) * nd];
-            next += 1;
-            let l = c1 - c0 + 1;
-            let shift = qq - c0;
-            if let Some(s) = sc.as_mut() {
-                let mut row = s.row_mut(i);
-                for j in 0..nd {
-                    row[j] = if j >= shift { score[j - shift] } else { f32::INFINITY };
-                }
+            let band = Band { lo, nrows: c1 - lo + used.len(), nqb: used.len(), program, check: a..b };
+            score_band(isa, flat, nd, &band, bufs);
+            if bufs.bad {
+                return finish(out, false);
             }
-            let Some((sb, best, ratio)) = best_and_ratio(isa, score, half) else {
-                out.push(INVALID);
-                continue;
-            };
-            // Velocity of the best start: the first whose own sum is smallest.
-            let mut bv = 0usize;
-            let mut bvs = f32::INFINITY;
-            for (vi, off) in offs.iter().enumerate() {
-                if off[l - 1] + sb < nd {
-                    let v: f32 = (0..l).fold(0f32, |acc, k| acc + flat[(c0 + k) * nd + off[k] + sb]);
-                    if v < bvs {
-                        bvs = v;
-                        bv = vi;
+            let mut next = 0;
+            for (i, win) in wins.iter().enumerate() {
+                let qq = a + i;
+                let Some((c0, c1)) = *win else {
+                    if let Some(s) = sc.as_mut() {
+                        s.row_mut(i).fill(f32::INFINITY);
+                    }
+                    out.push(INVALID);
+                    continue;
+                };
+                let score = &bufs.scores[next * nd..(next + 1) * nd];
+                let smin = &bufs.strip_min[next * nstrips..(next + 1) * nstrips];
+                next += 1;
+                let l = c1 - c0 + 1;
+                let shift = qq - c0;
+                if let Some(s) = sc.as_mut() {
+                    let mut row = s.row_mut(i);
+                    for j in 0..nd {
+                        row[j] = if j >= shift { score[j - shift] } else { f32::INFINITY };
                     }
                 }
+                let Some((sb, best, ratio)) = best_and_ratio(score, smin, half) else {
+                    out.push(INVALID);
+                    continue;
+                };
+                // Velocity of the best start: the first whose own sum is smallest.
+                let mut bv = 0usize;
+                let mut bvs = f32::INFINITY;
+                for (vi, off) in offs.iter().enumerate() {
+                    if off[l - 1] + sb < nd {
+                        let v: f32 = (0..l).fold(0f32, |acc, k| acc + flat[(c0 + k) * nd + off[k] + sb]);
+                        if v < bvs {
+                            bvs = v;
+                            bv = vi;
+                        }
+                    }
+                }
+                let idx = (sb + shift).min(nd - 1);
+                out.push((idx as i64, sb as i64, bv as i64, best, ratio, true, l as u32));
             }
-            let idx = (sb + shift).min(nd - 1);
-            out.push((idx as i64, sb as i64, bv as i64, best, ratio, true, l as u32));
-        }
-        out
-    };
-    // Rounds of `4 × threads` tasks of consecutive units (one set of buffers per task),
-    // with an interruption check between rounds.
+            finish(out, true)
+        };
     // Rounds of up to ROUND_UNITS units (one parallel pass each, work-stealing inside), with
-    // an interruption check between rounds.
+    // an interruption check between rounds. The input is checked for NaN/Inf inside the
+    // units (one pass over cached rows instead of a separate pass over the matrix); the
+    // first bad entry stops the search after its round.
     let mut rows: Vec<Row> = Vec::with_capacity(nq);
     let mut u0 = 0;
     while u0 < units.len() {
         let u1 = (u0 + ROUND_UNITS).min(units.len());
-        let part: Vec<Vec<Row>> = pool.install(|| {
+        let part: Vec<(Vec<Row>, Bad)> = pool.install(|| {
             units[u0..u1]
                 .par_iter()
                 .zip(views[u0..u1].par_iter_mut())
-                .map_init(|| (Vec::new(), Vec::new(), Vec::new()), |bufs, (&u, sc)| work(bufs, u, sc))
+                .map_init(BandBufs::default, |bufs, (&u, sc)| work(bufs, u, sc))
                 .collect()
         });
-        rows.extend(part.into_iter().flatten());
+        if let Some((r, c, v)) = part.iter().find_map(|x| x.1) {
+            return Err(GanlocError::non_finite(
+                "diff",
+                format!("contains non-finite values (first: {v} at [{r}, {c}])"),
+            ));
+        }
+        rows.extend(part.into_iter().flat_map(|x| x.0));
         if !keep_going() {
             return Err(GanlocError::Interrupted);
         }
@@ -1452,6 +1545,78 @@ mod tests {
         let b = search(dd.view(), &p, None, None, &mut || true).unwrap();
         assert_eq!(a.best_index, b.best_index);
         assert_eq!(a.ratio, b.ratio);
+    }
+
+    /// Checks every query of `search` against the brute-force definition.
+    fn check_brute(dd: &Array2<f32>, p: &SearchParams, what: &str) {
+        let r = search(dd.view(), p, Some(2), None, &mut || true).unwrap();
+        for q in 0..dd.nrows() {
+            match brute(dd, q, p) {
+                None => assert!(!r.valid[q], "{what} q {q}"),
+                Some((idx, best, ratio)) => {
+                    assert_eq!(r.best_index[q], idx as i64, "{what} q {q}");
+                    assert!((r.best_score[q] as f64 - best).abs() < 1e-4 * best.max(1.0), "{what} q {q}");
+                    assert!((r.ratio[q] as f64 - ratio).abs() < 1e-5, "{what} q {q}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn search_matches_brute_force_across_bands_strips_and_windows() {
+        // 75 queries: two full bands and a partial one plus borders; 700 starts: two full
+        // strips and a partial last one; exclusion windows inside one strip, spanning
+        // strips, and wider than the database.
+        let dd = rand2(75, 700, 11);
+        for r_window in [0, 10, 300, 555, 2000] {
+            let p = SearchParams { r_window, ..SearchParams::default() };
+            check_brute(&dd, &p, &format!("r_window {r_window}"));
+        }
+        // A deep trie (31 velocities that part at many frames), a single velocity, and
+        // OpenSeqSLAM2's ds = 15 with a velocity step.
+        let deep = SearchParams {
+            ds: 8,
+            velocities: velocities(8, 0.5, 2.0, Some(0.05)).unwrap(),
+            border: Border::Skip,
+            ..SearchParams::default()
+        };
+        check_brute(&dd, &deep, "deep");
+        let one = SearchParams { velocities: vec![1.0], window: SeqWindow::Causal, ..SearchParams::default() };
+        check_brute(&dd, &one, "one velocity");
+        let os2 = SearchParams { ds: 15, velocities: velocities(15, 0.8, 1.2, Some(0.1)).unwrap(), ..Default::default() };
+        check_brute(&dd, &os2, "openseqslam2");
+    }
+
+    #[test]
+    fn non_finite_entries_are_found_where_they_are() {
+        // Anywhere in the matrix, the first bad entry (row-major) is named, whether the row
+        // belongs to a band, a border query or a skipped query, and in any strip.
+        for &(r, c) in &[(0usize, 0usize), (40, 3), (40, 699), (74, 350), (3, 256), (60, 511)] {
+            for border in [Border::Truncate, Border::Skip] {
+                let mut dd = rand2(75, 700, 12);
+                dd[[r, c]] = f32::NAN;
+                dd[[74, 699]] = f32::INFINITY;
+                let p = SearchParams { border, ..SearchParams::default() };
+                match search(dd.view(), &p, Some(2), None, &mut || true) {
+                    Err(GanlocError::NonFinite { arg: "diff", msg }) => {
+                        let want = if (r, c) == (74, 699) { "inf".to_string() } else { format!("[{r}, {c}]") };
+                        assert!(msg.contains(&want), "{msg} ({r}, {c})");
+                    }
+                    other => panic!("expected NonFinite for ({r}, {c}), got {other:?}"),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn program_blocks_and_terms() {
+        // OpenSeqSLAM's defaults: 15 terms, 4 minima (5 leaves), blocks of 1, 2 and 4.
+        let offs = check_search(20, 50, &SearchParams::default()).unwrap();
+        let p = Program::compile(&offs, 11);
+        assert_eq!(p.terms.len(), 15);
+        assert_eq!(p.nodes.iter().map(|n| n.leaves.len() + n.regs.len()).sum::<usize>(), 8);
+        assert!(p.terms.iter().all(|t| t.lvl <= 2));
+        assert_eq!(p.max_off, 12);
     }
 
     #[test]
