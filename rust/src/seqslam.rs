@@ -38,16 +38,16 @@
 //! they share their first offsets); the minimum over velocities distributes over a shared
 //! prefix, so every trie edge is added once and a minimum is taken only where trajectories
 //! part. Runs of diagonal steps are read from diagonal blocks `G_m[r, s] = Σ_{t<m}
-//! E[r + t, s + t]` (m = 1, 2, 4) built once per band of 32 queries and strip of 256 starts,
-//! so the band's queries share them: for OpenSeqSLAM's defaults, 15 terms and 4 minima per
-//! (query, start) instead of 55 additions and 4 minima. The trie is evaluated query by query
-//! on 128 starts at a time (AVX-512; 32 with AVX2), its leaf chains summed in registers,
-//! inner nodes kept in a few L1-resident slots. The best start and the uniqueness ratio come
-//! from per-strip minima, so only the strips around the best start are rescanned, and the
-//! input is checked for NaN/Inf while the bands read it (no separate pass). Sums are `f32`
-//! in a fixed order per entry (not `k = 0, 1, …` but the trie's), so results do not depend
-//! on the SIMD width or the number of threads; they equal the direct sums to float32
-//! rounding (~1e-6 relative).
+//! E[r + t, s + t]` built once per band of 32 queries and strip of 256 starts, so the band's
+//! queries share them; the block lengths are chosen per program from its run lengths (for
+//! OpenSeqSLAM's defaults 1 and 5: 13 terms and 4 minima per (query, start) instead of 55
+//! additions and 4 minima). The trie is evaluated query by query on 128 starts at a time
+//! (AVX-512; 32 with AVX2), its leaf chains summed in registers, inner nodes kept in a few
+//! L1-resident slots. The best start and the uniqueness ratio come from per-strip minima,
+//! so only the strips around the best start are rescanned, and the input is checked for
+//! NaN/Inf while the bands copy it (no separate pass). Sums are `f32` in a fixed order per
+//! entry (not `k = 0, 1, …` but the trie's), so results do not depend on the SIMD width or
+//! the number of threads; they equal the direct sums to float32 rounding (~1e-6 relative).
 
 use std::ops::Range;
 
@@ -582,11 +582,16 @@ const ROUND_UNITS: usize = 256;
 /// every strip is kept per query for the best-match search. 256 (with 128 starts per step)
 /// measured fastest among 32–1024 on the development machine.
 const TILE: usize = 256;
-/// Longest diagonal block: `G_{2^MAX_LEVEL}`.
-const MAX_LEVEL: usize = 2;
+/// Most diagonal-block lengths a program reads (`G_1` included).
+const MAX_BLOCKS: usize = 4;
+/// Terms per (query, start) a block length must save to be built: building one costs about
+/// as much as reading five or six more terms (measured on 3,576 × 3,576: blocks {1, 5} with
+/// 13 terms beat {1, 4, 5} with 10 and {1, 2, 4} with 15).
+const MIN_BLOCK_SAVING: usize = 6;
 
-/// One term of a trajectory sum: diagonal block `G_{2^lvl}` at trajectory frame `k` and
-/// database offset `o` (relative to the query's first row and the start).
+/// One term of a trajectory sum: diagonal block `G_m` (`m = Program::blocks[lvl]`) at
+/// trajectory frame `k` and database offset `o` (relative to the query's first row and the
+/// start).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Term {
     lvl: u8,
@@ -612,22 +617,112 @@ struct Node {
 /// The trajectories of all velocities form a trie over `k` (they share their first offsets);
 /// the minimum over velocities distributes over a shared prefix, so each trie edge is added
 /// once, and a minimum is taken only where trajectories part. Runs of diagonal steps (offset
-/// +1 per frame) are read from precomputed diagonal blocks `G_m[r, s] = Σ_{t<m} E[r+t, s+t]`
-/// (m = 1, 2, 4), which the queries of a band share.
+/// +1 per frame) are read from precomputed diagonal blocks `G_m[r, s] = Σ_{t<m} E[r+t, s+t]`,
+/// which the queries of a band share; the block lengths are chosen per program from the
+/// lengths of its runs (for OpenSeqSLAM's defaults 1, 4 and 5: 10 terms per start).
 #[derive(Clone, Debug)]
 struct Program {
     terms: Vec<Term>,
     /// Post-order: children before parents; the last node is the root.
     nodes: Vec<Node>,
     regs: usize,
-    levels: usize,
+    /// Block lengths, ascending; `blocks[0] = 1` (the matrix itself).
+    blocks: Vec<usize>,
+    /// How block `l ≥ 1` is built: `G[l][r, c] = Σ (G[j][r + t, c + t] for (j, t) in
+    /// recipe[l])`.
+    recipe: Vec<Vec<(usize, usize)>>,
+    /// `split[m]`: the blocks (indices) a run of `m` steps is read as, in order.
+    split: Vec<Vec<usize>>,
     max_off: usize,
+}
+
+/// For every run length `0..=n`, its split into the fewest blocks of `lens` (which holds
+/// 1), larger blocks first.
+fn splits(lens: &[usize], n: usize) -> Vec<Vec<usize>> {
+    let mut count = vec![0usize; n + 1];
+    let mut first = vec![0usize; n + 1];
+    for m in 1..=n {
+        count[m] = usize::MAX;
+        for (j, &l) in lens.iter().enumerate().rev() {
+            if l <= m && count[m - l] + 1 < count[m] {
+                count[m] = count[m - l] + 1;
+                first[m] = j;
+            }
+        }
+    }
+    (0..=n)
+        .map(|m| {
+            let mut out = Vec::with_capacity(count[m]);
+            let mut r = m;
+            while r > 0 {
+                out.push(first[r]);
+                r -= lens[first[r]];
+            }
+            out
+        })
+        .collect()
+}
+
+/// The block lengths for a program whose chains hold runs of these lengths: greedily the
+/// length that saves the most terms, while it saves at least [`MIN_BLOCK_SAVING`], up to
+/// [`MAX_BLOCKS`] (candidates: the run lengths themselves and powers of two).
+fn choose_blocks(runs: &[usize]) -> Vec<usize> {
+    let n = runs.iter().copied().max().unwrap_or(1);
+    let total = |lens: &[usize]| -> usize {
+        let sp = splits(lens, n);
+        runs.iter().map(|&m| sp[m].len()).sum()
+    };
+    let mut distinct: Vec<usize> = runs.iter().copied().filter(|&m| m >= 2).collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let mut cand: Vec<usize> = distinct.into_iter().rev().take(64).collect();
+    cand.extend((1..usize::BITS).map(|b| 1usize << b).take_while(|&m| m <= n));
+    cand.sort_unstable();
+    cand.dedup();
+    let mut lens = vec![1usize];
+    let mut cur = total(&lens);
+    while lens.len() < MAX_BLOCKS {
+        let best = cand
+            .iter()
+            .filter(|m| !lens.contains(m))
+            .map(|&m| {
+                let mut l = lens.clone();
+                l.push(m);
+                l.sort_unstable();
+                (cur - total(&l).min(cur), m)
+            })
+            .max_by_key(|&(saving, m)| (saving, std::cmp::Reverse(m)));
+        match best {
+            Some((saving, m)) if saving >= MIN_BLOCK_SAVING => {
+                lens.push(m);
+                lens.sort_unstable();
+                cur -= saving;
+            }
+            _ => break,
+        }
+    }
+    lens
 }
 
 struct TrieNode {
     k: usize,
     o: usize,
     children: Vec<usize>,
+}
+
+/// Lengths of the maximal runs of diagonal steps (offset +1 per frame) of a chain.
+fn run_lengths(chain: &[(usize, usize)]) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < chain.len() {
+        let mut j = i;
+        while j + 1 < chain.len() && chain[j + 1].1 == chain[j].1 + 1 {
+            j += 1;
+        }
+        out.push(j - i + 1);
+        i = j + 1;
+    }
+    out
 }
 
 /// A maximal single-child chain of the trie and the chains that branch off its end.
@@ -679,11 +774,33 @@ impl Program {
                 todo.push((c, Some(me)));
             }
         }
+        let runs: Vec<usize> = chains.iter().flat_map(|c| run_lengths(&c.steps)).collect();
+        let blocks = choose_blocks(&runs);
+        let split = splits(&blocks, runs.iter().copied().max().unwrap_or(1));
+        let recipe: Vec<Vec<(usize, usize)>> = blocks
+            .iter()
+            .map(|&m| {
+                if m == 1 {
+                    return Vec::new();
+                }
+                let sp = splits(&blocks[..blocks.partition_point(|&l| l < m)], m);
+                let mut t = 0;
+                sp[m]
+                    .iter()
+                    .map(|&j| {
+                        t += blocks[j];
+                        (j, t - blocks[j])
+                    })
+                    .collect()
+            })
+            .collect();
         let mut p = Program {
             terms: Vec::new(),
             nodes: Vec::new(),
             regs: 0,
-            levels: 1,
+            blocks,
+            recipe,
+            split,
             max_off: offs.iter().map(|o| o[len - 1]).max().unwrap_or(0),
         };
         // Reverse pre-order is a post-order: every chain after all of its descendants.
@@ -720,20 +837,13 @@ impl Program {
     fn push_terms(&mut self, chain: &[(usize, usize)]) -> Range<usize> {
         let first = self.terms.len();
         let mut i = 0;
-        while i < chain.len() {
-            let mut j = i;
-            while j + 1 < chain.len() && chain[j + 1].1 == chain[j].1 + 1 {
-                j += 1;
+        for m in run_lengths(chain) {
+            let mut at = i;
+            for &j in &self.split[m] {
+                self.terms.push(Term { lvl: j as u8, k: chain[at].0 as u32, o: chain[at].1 as u32 });
+                at += self.blocks[j];
             }
-            let (mut start, mut m) = (i, j - i + 1);
-            while m > 0 {
-                let lvl = (usize::BITS - 1 - m.leading_zeros()).min(MAX_LEVEL as u32) as usize;
-                self.terms.push(Term { lvl: lvl as u8, k: chain[start].0 as u32, o: chain[start].1 as u32 });
-                self.levels = self.levels.max(lvl + 1);
-                start += 1 << lvl;
-                m -= 1 << lvl;
-            }
-            i = j + 1;
+            i += m;
         }
         first..self.terms.len()
     }
@@ -828,25 +938,38 @@ unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: W
     }
 }
 
-/// `g[h·plane + r·sw + c] = g[l·plane + r·sw + c] + g[l·plane + (r + s)·sw + c + s]`: level
-/// `h = l + 1` of a strip buffer from level `l`, `s = 2^l` (+∞ where that leaves the strip;
-/// programs never read those entries).
+/// Block `l` of a strip buffer (`m` steps long) from shorter blocks: `G[l][x] = Σ
+/// (G[j][x + t·sw + t] for (j, t) in recipe)` for `x = r·sw + c`, as one pass over the
+/// plane, 64 values at a time. Entries whose block leaves the strip (`c > sw − m` or the
+/// last `m − 1` rows) hold partial sums or stale values: programs never read them (a term
+/// of block `G_m` at column `c` is only read where `c + m ≤ sw − 1`, and its rows lie inside
+/// the band).
 #[inline(always)]
-fn next_level(g: &mut [f32], plane: usize, nrows: usize, sw: usize, l: usize) {
-    let s = 1 << l;
-    let (lo, hi) = g.split_at_mut((l + 1) * plane);
-    let (src, out) = (&lo[l * plane..], &mut hi[..plane]);
-    for r in 0..nrows {
-        let o = &mut out[r * sw..(r + 1) * sw];
-        if r + s < nrows && s < sw {
-            let (x, y) = (&src[r * sw..r * sw + sw - s], &src[(r + s) * sw + s..(r + s + 1) * sw]);
-            for ((t, &a), &b) in o[..sw - s].iter_mut().zip(x).zip(y) {
-                *t = a + b;
+fn build_block(g: &mut [f32], plane: usize, nrows: usize, sw: usize, l: usize, m: usize, recipe: &[(usize, usize)]) {
+    const CH: usize = 64;
+    if nrows < m || sw < m {
+        return;
+    }
+    let (src, out) = g.split_at_mut(l * plane);
+    let n = (nrows - (m - 1)) * sw - (m - 1);
+    let out = &mut out[..n];
+    let srcs: Vec<&[f32]> =
+        recipe.iter().map(|&(j, t)| &src[j * plane + t * sw + t..j * plane + t * sw + t + n]).collect();
+    let Some((first, rest)) = srcs.split_first() else {
+        return;
+    };
+    let full = n - n % CH;
+    for x in (0..full).step_by(CH) {
+        let mut acc: [f32; CH] = first[x..x + CH].try_into().unwrap_or([0.0; CH]);
+        for r in rest {
+            for (a, &b) in acc.iter_mut().zip(&r[x..x + CH]) {
+                *a += b;
             }
-            o[sw - s..].fill(f32::INFINITY);
-        } else {
-            o.fill(f32::INFINITY);
         }
+        out[x..x + CH].copy_from_slice(&acc);
+    }
+    for x in full..n {
+        out[x] = rest.iter().fold(first[x], |a, r| a + r[x]);
     }
 }
 
@@ -932,7 +1055,8 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
     let nstrips = d.div_ceil(TILE);
     let BandBufs { strip, regs, scores, strip_min, bad } = bufs;
     *bad = false;
-    strip.resize(p.levels * plane, f32::INFINITY);
+    let levels = p.blocks.len();
+    strip.resize(levels * plane, f32::INFINITY);
     regs.resize(p.regs.max(1) * U, [f32::INFINITY; LANES]);
     scores.resize(nqb * d, f32::INFINITY);
     strip_min.resize(nqb * nstrips, f32::INFINITY);
@@ -959,8 +1083,8 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
             *bad |= copy_row(dst, &flat[src..src + w], checked);
             dst[w..].fill(f32::INFINITY);
         }
-        for l in 0..p.levels - 1 {
-            next_level(strip, plane, nrows, sw, l);
+        for l in 1..levels {
+            build_block(strip, plane, nrows, sw, l, p.blocks[l], &p.recipe[l]);
         }
         let m = TILE.min(d - s0);
         for i in 0..nqb {
@@ -1583,7 +1707,8 @@ mod tests {
         check_brute(&dd, &deep, "deep");
         let one = SearchParams { velocities: vec![1.0], window: SeqWindow::Causal, ..SearchParams::default() };
         check_brute(&dd, &one, "one velocity");
-        let os2 = SearchParams { ds: 15, velocities: velocities(15, 0.8, 1.2, Some(0.1)).unwrap(), ..Default::default() };
+        let os2 =
+            SearchParams { ds: 15, velocities: velocities(15, 0.8, 1.2, Some(0.1)).unwrap(), ..Default::default() };
         check_brute(&dd, &os2, "openseqslam2");
     }
 
@@ -1610,12 +1735,13 @@ mod tests {
 
     #[test]
     fn program_blocks_and_terms() {
-        // OpenSeqSLAM's defaults: 15 terms, 4 minima (5 leaves), blocks of 1, 2 and 4.
+        // OpenSeqSLAM's defaults: blocks of 1 and 5, 13 terms, 4 minima over 5 leaves.
         let offs = check_search(20, 50, &SearchParams::default()).unwrap();
         let p = Program::compile(&offs, 11);
-        assert_eq!(p.terms.len(), 15);
+        eprintln!("blocks {:?} terms {}", p.blocks, p.terms.len());
+        assert_eq!(p.blocks, vec![1, 5]);
+        assert_eq!(p.terms.len(), 13);
         assert_eq!(p.nodes.iter().map(|n| n.leaves.len() + n.regs.len()).sum::<usize>(), 8);
-        assert!(p.terms.iter().all(|t| t.lvl <= 2));
         assert_eq!(p.max_off, 12);
     }
 
