@@ -7,6 +7,10 @@ real-data F1 of the sequence baselines on Nordland summer vs winter.
 
 Speed peers, run in the same process on the same matrices:
 
+* ``numpy_plain``: the plain NumPy transcription of OpenSeqSLAM's ``findSingleMatch.m``
+  (tests/seqslam_reference.py ``find_single_match``, the tests' reference), one query at a
+  time; timed on ~140 evenly spaced queries and scaled to all of them.
+
 * ``numpy_vectorised``: the OpenSeqSLAM search written as whole-matrix NumPy (tests/
   seqslam_reference.py ``search_vectorised``): for each velocity, ds + 1 in-place shifted adds
   of the (Q, D) matrix, one in-place minimum, then the vectorised argmin / ratio. No Python
@@ -156,6 +160,20 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
     t1, _ = timed(lambda: ss.seqslam_search(dd, ds=10, border="skip", threads=1), args.repeat)
     res["search"]["rust_1thread_s"] = t1
     print(f"  rust 1 thread {t1 * 1e3:.1f} ms", flush=True)
+    # The plain transcription of findSingleMatch.m (tests/seqslam_reference.py, the issue's
+    # reference): one query at a time, timed on about 140 evenly spaced interior queries and scaled to all
+    # of them (its cost is the same for every query). Its matches are checked too.
+    interior = np.arange(5, n - 5)
+    sample = interior[:: max(1, len(interior) // 140)]
+    t0 = time.perf_counter()
+    plain = [ref.find_single_match(dd.T, int(qq), 10, 0.8, 1.2, 10) for qq in sample]
+    t_plain = (time.perf_counter() - t0) * len(interior) / len(sample)
+    agree_plain = float(np.mean([int(pm[0]) == m.best_index[qq] for pm, qq in zip(plain, sample)]))
+    res["search"].update({"numpy_plain_projected_s": t_plain, "speedup_vs_plain": t_plain / t_rust,
+                          "plain_sampled_queries": int(len(sample)),
+                          "best_index_agreement_plain": agree_plain})
+    print(f"  numpy plain transcription (projected from {len(sample)} queries) {t_plain:.1f} s "
+          f"({t_plain / t_rust:.0f}x) | agreement {agree_plain:.4f}", flush=True)
 
     # Projection to 27,592 x 27,592: time Q = n_proj queries against D = 27,592, scale by Q.
     big_d, nq_p = 27592, args.proj_queries
