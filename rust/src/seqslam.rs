@@ -1049,19 +1049,24 @@ fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
 fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
     const { assert!(TILE.is_multiple_of(U * LANES)) };
     let p = band.program;
-    let sw = TILE + p.max_off + 1;
+    // Row stride ≡ −1 (mod 16): the rows a block sums (`x + t·(sw + 1)`) then share one
+    // alignment, which the 64-byte-aligned buffer makes a whole cache line.
+    let sw = (TILE + p.max_off + 2).next_multiple_of(LANES) - 1;
     let (nrows, nqb) = (band.nrows, band.nqb);
-    let plane = nrows * sw;
+    // Planes start on a cache line too.
+    let plane = (nrows * sw).next_multiple_of(LANES);
     let nstrips = d.div_ceil(TILE);
-    let BandBufs { strip, regs, scores, strip_min, bad } = bufs;
+    let BandBufs { strip: buf, regs, scores, strip_min, bad } = bufs;
     *bad = false;
     let levels = p.blocks.len();
-    strip.resize(levels * plane, f32::INFINITY);
+    buf.resize(levels * plane + LANES, f32::INFINITY);
+    let skew = buf.as_ptr().align_offset(64).min(LANES);
+    let strip = &mut buf[skew..skew + levels * plane];
     regs.resize(p.regs.max(1) * U, [f32::INFINITY; LANES]);
     scores.resize(nqb * d, f32::INFINITY);
     strip_min.resize(nqb * nstrips, f32::INFINITY);
     let toff: Vec<usize> =
-        p.terms.iter().map(|t| (t.lvl as usize * nrows + t.k as usize) * sw + t.o as usize).collect();
+        p.terms.iter().map(|t| t.lvl as usize * plane + t.k as usize * sw + t.o as usize).collect();
     // Query `i` at strip column `c < TILE` reads `strip[i·sw + c + toff[t]..][..U·LANES]`:
     // in bounds for every term, since `k + i < nrows` and `o + TILE < sw` (checked here
     // once, so that the kernel can read without bounds checks).
