@@ -1018,23 +1018,28 @@ struct BandBufs {
 }
 
 /// Copies `src` to the front of `dst`; returns whether `src[..checked]` holds NaN or ±∞
-/// (`x · 0` is 0 for every finite `x` and NaN otherwise: one multiply-add per value).
+/// (`x · 0` is 0 for every finite `x` and NaN otherwise: one multiply-add per value). An
+/// inline loop: these rows are short, a `memcpy` call per row costs more than the copy.
 #[inline(always)]
 fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
-    let (a, b) = src.split_at(checked.min(src.len()));
-    let (da, db) = dst.split_at_mut(a.len());
-    let n = a.len() - a.len() % LANES;
-    let ((ma, ra), (md, rd)) = (a.split_at(n), da.split_at_mut(n));
+    let checked = checked.min(src.len());
+    let n = src.len() - src.len() % LANES;
+    let nc = checked - checked % LANES;
     let mut z = [0f32; LANES];
-    for (dc, sc) in md.chunks_exact_mut(LANES).zip(ma.chunks_exact(LANES)) {
+    let (dm, dr) = dst[..src.len()].split_at_mut(n);
+    let (sm, sr) = src.split_at(n);
+    for (j, (dc, sc)) in dm.chunks_exact_mut(LANES).zip(sm.chunks_exact(LANES)).enumerate() {
         dc.copy_from_slice(sc);
-        for t in 0..LANES {
-            z[t] += sc[t] * 0.0;
+        if j * LANES < nc {
+            for t in 0..LANES {
+                z[t] += sc[t] * 0.0;
+            }
         }
     }
-    rd.copy_from_slice(ra);
-    db[..b.len()].copy_from_slice(b);
-    z.iter().any(|&x| x != 0.0) || ra.iter().any(|v| !v.is_finite())
+    for (d, &v) in dr.iter_mut().zip(sr) {
+        *d = v;
+    }
+    z.iter().any(|&x| x != 0.0) || src[nc..checked].iter().any(|v| !v.is_finite())
 }
 
 /// Scores every query of `band` against every start: `bufs.scores[i * d + s]`, and the
