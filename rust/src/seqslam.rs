@@ -905,7 +905,7 @@ impl Window {
 /// # Safety
 /// As [`Window::load`], for every offset in `toff`.
 #[inline(always)]
-unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: Window, regs: &mut [Lane]) {
+unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: Window, regs: &mut [Slot]) {
     for node in &p.nodes {
         let own = &toff[node.own.clone()];
         let acc = if node.regs.is_empty() && node.leaves.is_empty() {
@@ -916,7 +916,7 @@ unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: W
             for &r in &node.regs {
                 let at = r as usize * U;
                 if let Some(x) = regs.get(at..at + U) {
-                    acc = min_u(acc, std::array::from_fn(|u| V::load(&x[u])));
+                    acc = min_u(acc, std::array::from_fn(|u| V::load(&x[u].0)));
                 }
             }
             for leaf in &node.leaves {
@@ -932,7 +932,7 @@ unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: W
         let at = node.dst as usize * U;
         if let Some(x) = regs.get_mut(at..at + U) {
             for (v, dst) in acc.iter().zip(x) {
-                v.store(dst);
+                v.store(&mut dst.0);
             }
         }
     }
@@ -991,6 +991,11 @@ fn prefetch(x: &[f32], at: usize, n: usize) {
     let _ = (x, at, n);
 }
 
+/// One register slot of an inner trie node: 16 lanes on their own cache line.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Slot(Lane);
+
 /// A band: queries `0..nqb` whose trajectories start at rows `lo + i` and share one program.
 struct Band<'a> {
     /// First row of the band.
@@ -1010,8 +1015,12 @@ struct Band<'a> {
 struct BandBufs {
     /// The strip buffer: level `l`, band row `r`, strip column `c` at `(l·nrows + r)·sw + c`.
     strip: Vec<f32>,
-    regs: Vec<Lane>,
+    regs: Vec<Slot>,
+    /// Query `i`'s scores at `scores[score_at + i·score_stride..][..d]` (rows start on a
+    /// cache line).
     scores: Vec<f32>,
+    score_at: usize,
+    score_stride: usize,
     strip_min: Vec<f32>,
     /// Whether a checked row held NaN or ±∞.
     bad: bool,
@@ -1042,8 +1051,8 @@ fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
     z.iter().any(|&x| x != 0.0) || src[nc..checked].iter().any(|v| !v.is_finite())
 }
 
-/// Scores every query of `band` against every start: `bufs.scores[i * d + s]`, and the
-/// minimum of every strip: `bufs.strip_min[i * d.div_ceil(TILE) + t]`.
+/// Scores every query of `band` against every start (query `i`'s row of `bufs.scores`, see
+/// [`BandBufs`]) and keeps the minimum of every strip: `bufs.strip_min[i * d.div_ceil(TILE) + t]`.
 ///
 /// The band is processed in strips of `TILE` starts: the strip's rows of the matrix are
 /// copied into the strip buffer (+∞ past the database's end) while the next strip's are
@@ -1061,17 +1070,20 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
     // Planes start on a cache line too.
     let plane = (nrows * sw).next_multiple_of(LANES);
     let nstrips = d.div_ceil(TILE);
-    let BandBufs { strip: buf, regs, scores, strip_min, bad } = bufs;
+    let BandBufs { strip: buf, regs, scores: sbuf, score_at, score_stride, strip_min, bad } = bufs;
     *bad = false;
     let levels = p.blocks.len();
     buf.resize(levels * plane + LANES, f32::INFINITY);
     let skew = buf.as_ptr().align_offset(64).min(LANES);
     let strip = &mut buf[skew..skew + levels * plane];
-    regs.resize(p.regs.max(1) * U, [f32::INFINITY; LANES]);
-    scores.resize(nqb * d, f32::INFINITY);
+    regs.resize(p.regs.max(1) * U, Slot([f32::INFINITY; LANES]));
+    let ld = d.next_multiple_of(LANES);
+    sbuf.resize(nqb * ld + LANES, f32::INFINITY);
+    *score_at = sbuf.as_ptr().align_offset(64).min(LANES);
+    *score_stride = ld;
+    let scores = &mut sbuf[*score_at..*score_at + nqb * ld];
     strip_min.resize(nqb * nstrips, f32::INFINITY);
-    let toff: Vec<usize> =
-        p.terms.iter().map(|t| t.lvl as usize * plane + t.k as usize * sw + t.o as usize).collect();
+    let toff: Vec<usize> = p.terms.iter().map(|t| t.lvl as usize * plane + t.k as usize * sw + t.o as usize).collect();
     // Query `i` at strip column `c < TILE` reads `strip[i·sw + c + toff[t]..][..U·LANES]`:
     // in bounds for every term, since `k + i < nrows` and `o + TILE < sw` (checked here
     // once, so that the kernel can read without bounds checks).
@@ -1109,22 +1121,22 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
                 // SAFETY: `i < nqb` and `c + U·LANES ≤ TILE`: inside `reach` (checked above).
                 unsafe { run_query::<V, U>(p, &toff, Window(strip.as_ptr().add(i * sw + c)), regs) };
                 let w = (U * LANES).min(m - c);
-                let at = i * d + s0 + c;
+                let at = i * ld + s0 + c;
                 let slots = &regs[out * U..(out + 1) * U];
                 let dst = &mut scores[at..at + w];
                 if w == U * LANES {
                     for (d16, s16) in dst.chunks_exact_mut(LANES).zip(slots) {
-                        d16.copy_from_slice(s16);
+                        d16.copy_from_slice(&s16.0);
                     }
                 } else {
                     for (d16, s16) in dst.chunks_mut(LANES).zip(slots) {
-                        d16.copy_from_slice(&s16[..d16.len()]);
+                        d16.copy_from_slice(&s16.0[..d16.len()]);
                     }
                 }
             }
         }
         for i in 0..nqb {
-            strip_min[i * nstrips + ti] = min16(&scores[i * d + s0..i * d + s0 + m]);
+            strip_min[i * nstrips + ti] = min16(&scores[i * ld + s0..i * ld + s0 + m]);
         }
     }
 }
@@ -1141,7 +1153,7 @@ fn band_avx2(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
     band_impl::<x86::Avx2, 2>(flat, d, band, bufs);
 }
 
-/// `bufs.scores[i * d + s] = min_v Σ_k E[lo + i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
+/// Score `s` of query `i` = `min_v Σ_k E[lo + i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
 /// leaves the database) for every query `i` of the band, and the strip minima.
 fn score_band(isa: Isa, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
     match isa {
@@ -1398,7 +1410,8 @@ pub fn search(
                     out.push(INVALID);
                     continue;
                 };
-                let score = &bufs.scores[next * nd..(next + 1) * nd];
+                let at = bufs.score_at + next * bufs.score_stride;
+                let score = &bufs.scores[at..at + nd];
                 let smin = &bufs.strip_min[next * nstrips..(next + 1) * nstrips];
                 next += 1;
                 let l = c1 - c0 + 1;
