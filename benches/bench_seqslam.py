@@ -161,8 +161,8 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
     res["search"]["rust_1thread_s"] = t1
     print(f"  rust 1 thread {t1 * 1e3:.1f} ms", flush=True)
     # The plain transcription of findSingleMatch.m (tests/seqslam_reference.py, the issue's
-    # reference): one query at a time, timed on about 140 evenly spaced interior queries and scaled to all
-    # of them (its cost is the same for every query). Its matches are checked too.
+    # reference): one query at a time, timed on about 140 evenly spaced interior queries and
+    # scaled to all of them (its cost is the same for every query). Its matches are checked.
     interior = np.arange(5, n - 5)
     sample = interior[:: max(1, len(interior) // 140)]
     t0 = time.perf_counter()
