@@ -1013,7 +1013,8 @@ struct Band<'a> {
 /// Reusable per-task buffers of the band kernel.
 #[derive(Default)]
 struct BandBufs {
-    /// The strip buffer: level `l`, band row `r`, strip column `c` at `(l·nrows + r)·sw + c`.
+    /// The strip buffer: block `l` (`Program::blocks[l]`), band row `r`, strip column `c` at
+    /// `l·plane + r·sw + c` from a 64-byte boundary (see [`band_impl`]).
     strip: Vec<f32>,
     regs: Vec<Slot>,
     /// Query `i`'s scores at `scores[score_at + i·score_stride..][..d]` (rows start on a
@@ -1027,8 +1028,8 @@ struct BandBufs {
 }
 
 /// Copies `src` to the front of `dst`; returns whether `src[..checked]` holds NaN or ±∞
-/// (`x · 0` is 0 for every finite `x` and NaN otherwise: one multiply-add per value). An
-/// inline loop: these rows are short, a `memcpy` call per row costs more than the copy.
+/// (`x · 0` is 0 for every finite `x` and NaN otherwise: one multiply-add per value, in the
+/// same pass as the copy).
 #[inline(always)]
 fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
     let checked = checked.min(src.len());
@@ -1056,8 +1057,8 @@ fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
 ///
 /// The band is processed in strips of `TILE` starts: the strip's rows of the matrix are
 /// copied into the strip buffer (+∞ past the database's end) while the next strip's are
-/// prefetched, the diagonal blocks (levels ≥ 1) are built from them once for all queries of
-/// the band, then each node of the program runs query by query on `U × 16` starts at a
+/// prefetched, the longer diagonal blocks are built from them once for all queries of the
+/// band, then each node of the program runs query by query on `U × 16` starts at a
 /// time, its leaf chains summed in registers.
 #[inline(always)]
 fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
