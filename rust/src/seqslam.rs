@@ -39,9 +39,10 @@
 //! prefix, so every trie edge is added once and a minimum is taken only where trajectories
 //! part. Runs of diagonal steps are read from diagonal blocks `G_m[r, s] = Σ_{t<m}
 //! E[r + t, s + t]` built once per band of 32 queries and strip of 256 starts, so the band's
-//! queries share them; the block lengths are chosen per program from its run lengths (for
-//! OpenSeqSLAM's defaults 1 and 5: 13 terms and 4 minima per (query, start) instead of 55
-//! additions and 4 minima). The trie is evaluated query by query on 128 starts at a time
+//! queries share them; the block lengths are chosen per program from its run lengths, and a
+//! short shared prefix is moved into the subtrees where their runs then merge into longer
+//! blocks (for OpenSeqSLAM's defaults, blocks of 1 and 5: 10 terms and 4 minima per (query,
+//! start) instead of 55 additions and 4 minima). The trie is evaluated query by query on 128 starts at a time
 //! (AVX-512; 32 with AVX2), its leaf chains summed in registers, inner nodes kept in a few
 //! L1-resident slots. The best start and the uniqueness ratio come from per-strip minima,
 //! so only the strips around the best start are rescanned, and the input is checked for
@@ -774,8 +775,35 @@ impl Program {
                 todo.push((c, Some(me)));
             }
         }
-        let runs: Vec<usize> = chains.iter().flat_map(|c| run_lengths(&c.steps)).collect();
-        let blocks = choose_blocks(&runs);
+        let runs_of = |chains: &[Chain]| -> Vec<usize> { chains.iter().flat_map(|c| run_lengths(&c.steps)).collect() };
+        let mut blocks = choose_blocks(&runs_of(&chains));
+        // A shared prefix is read once, but it also ends its runs where the trajectories
+        // part. Where moving a chain's steps into each of its children reads fewer blocks
+        // in total (the children's runs then extend across the branch), do so; parents
+        // first, then choose the blocks again for the new runs. For OpenSeqSLAM's defaults
+        // this moves the first frame into both subtrees: 10 terms instead of 13.
+        for _ in 0..2 {
+            let split = splits(&blocks, len);
+            let cost = |steps: &[(usize, usize)]| -> usize { run_lengths(steps).iter().map(|&m| split[m].len()).sum() };
+            for ci in 0..chains.len() {
+                if chains[ci].kids.is_empty() || chains[ci].steps.is_empty() {
+                    continue;
+                }
+                let kids = chains[ci].kids.clone();
+                let joined: Vec<Vec<(usize, usize)>> =
+                    kids.iter().map(|&k| [&chains[ci].steps[..], &chains[k].steps[..]].concat()).collect();
+                let before = cost(&chains[ci].steps) + kids.iter().map(|&k| cost(&chains[k].steps)).sum::<usize>();
+                let after: usize = joined.iter().map(|j| cost(j)).sum();
+                if after < before {
+                    for (&k, j) in kids.iter().zip(joined) {
+                        chains[k].steps = j;
+                    }
+                    chains[ci].steps.clear();
+                }
+            }
+            blocks = choose_blocks(&runs_of(&chains));
+        }
+        let runs = runs_of(&chains);
         let split = splits(&blocks, runs.iter().copied().max().unwrap_or(1));
         let recipe: Vec<Vec<(usize, usize)>> = blocks
             .iter()
@@ -1759,12 +1787,12 @@ mod tests {
 
     #[test]
     fn program_blocks_and_terms() {
-        // OpenSeqSLAM's defaults: blocks of 1 and 5, 13 terms, 4 minima over 5 leaves.
+        // OpenSeqSLAM's defaults: blocks of 1 and 5, 10 terms (the first frame moved into
+        // both subtrees), 4 minima over 5 leaves.
         let offs = check_search(20, 50, &SearchParams::default()).unwrap();
         let p = Program::compile(&offs, 11);
-        eprintln!("blocks {:?} terms {}", p.blocks, p.terms.len());
         assert_eq!(p.blocks, vec![1, 5]);
-        assert_eq!(p.terms.len(), 13);
+        assert_eq!(p.terms.len(), 10);
         assert_eq!(p.nodes.iter().map(|n| n.leaves.len() + n.regs.len()).sum::<usize>(), 8);
         assert_eq!(p.max_off, 12);
     }
