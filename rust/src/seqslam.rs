@@ -1765,6 +1765,34 @@ mod tests {
     }
 
     #[test]
+    fn search_matches_brute_force_on_random_shapes_and_velocity_sets() {
+        // Small and odd shapes (fewer starts than a strip, a single query, D barely longer
+        // than a trajectory), velocity sets that share no prefix or many, zero and fast
+        // velocities, both windows and borders: the unchecked loads must stay in bounds and
+        // every answer must equal the definition.
+        let mut r = xorshift(77);
+        let mut pick = |n: usize| (r() * n as f64) as usize;
+        for case in 0..120 {
+            let nq = 1 + pick(40);
+            let ds = pick(13);
+            let nv = 1 + pick(7);
+            let vel: Vec<f64> = (0..nv).map(|_| [0.0, 0.5, 0.8, 1.0, 1.05, 1.3, 2.0, 3.7][pick(8)]).collect();
+            let reach = vel.iter().map(|&v| ((ds as f64) * v).floor() as usize).min().unwrap_or(0);
+            let nd = reach + 1 + pick(300);
+            let p = SearchParams {
+                ds,
+                velocities: vel,
+                window: if pick(2) == 0 { SeqWindow::Centred } else { SeqWindow::Causal },
+                r_window: pick(40),
+                border: if pick(2) == 0 { Border::Truncate } else { Border::Skip },
+            };
+            let dd = rand2(nq, nd, 1000 + case);
+            // `nd` fits the shortest trajectory, so every case is valid.
+            check_brute(&dd, &p, &format!("case {case} {p:?} ({nq}, {nd})"));
+        }
+    }
+
+    #[test]
     fn non_finite_entries_are_found_where_they_are() {
         // Anywhere in the matrix, the first bad entry (row-major) is named, whether the row
         // belongs to a band, a border query or a skipped query, and in any strip.
