@@ -159,7 +159,10 @@ def bench_speed(args: argparse.Namespace) -> dict[str, Any]:
           f"({t_tr / t_rust:.0f}x) | agreement {agree:.4f}/{agree_tr:.4f}", flush=True)
     t1, _ = timed(lambda: ss.seqslam_search(dd, ds=10, border="skip", threads=1), args.repeat)
     res["search"]["rust_1thread_s"] = t1
-    print(f"  rust 1 thread {t1 * 1e3:.1f} ms", flush=True)
+    # On a shared VM the second core is sometimes unavailable for a whole call: a 2-thread
+    # speedup near 1 flags such a run (its 2-thread ratios are then about halved).
+    res["search"]["two_thread_speedup"] = t1 / t_rust
+    print(f"  rust 1 thread {t1 * 1e3:.1f} ms (2-thread speedup {t1 / t_rust:.2f}x)", flush=True)
     # The plain transcription of findSingleMatch.m (tests/seqslam_reference.py, the issue's
     # reference): one query at a time, timed on about 140 evenly spaced interior queries and
     # scaled to all of them (its cost is the same for every query). Its matches are checked.
