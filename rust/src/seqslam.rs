@@ -42,7 +42,8 @@
 //! queries share them; the block lengths are chosen per program from its run lengths, and a
 //! short shared prefix is moved into the subtrees where their runs then merge into longer
 //! blocks (for OpenSeqSLAM's defaults, blocks of 1 and 5: 10 terms and 4 minima per (query,
-//! start) instead of 55 additions and 4 minima). The trie is evaluated query by query on 128 starts at a time
+//! start) instead of 55 additions and 4 minima); two sibling leaves that read one block at
+//! adjacent offsets are loaded once and shifted by a lane in registers (AVX-512). The trie is evaluated query by query on 128 starts at a time
 //! (AVX-512; 32 with AVX2), its leaf chains summed in registers, inner nodes kept in a few
 //! L1-resident slots. The best start and the uniqueness ratio come from per-strip minima,
 //! so only the strips around the best start are rescanned, and the input is checked for
@@ -601,14 +602,17 @@ struct Term {
 }
 
 /// An inner node of the trajectory trie:
-/// `reg[dst] = min(reg[r] for r in regs, Σ leaf for leaf in leaves) + Σ own`, or `Σ own`
-/// alone when the node has no children (a trie that is a single chain). Leaf chains are
-/// summed on the fly and never stored.
+/// `reg[dst] = min(reg[r] for r in regs, Σ leaf for leaf in leaves, pairs) + Σ own`, or
+/// `Σ own` alone when the node has no children (a trie that is a single chain). Leaf chains
+/// are summed on the fly and never stored. A pair `t` stands for two sibling leaves of one
+/// term each, the same block and frame at offsets `o` and `o + 1`: `min(term t, term t one
+/// column later)`, read once.
 #[derive(Clone, Debug, PartialEq, Eq)]
 struct Node {
     dst: u16,
     regs: Vec<u16>,
     leaves: Vec<Range<usize>>,
+    pairs: Vec<usize>,
     own: Range<usize>,
 }
 
@@ -841,13 +845,14 @@ impl Program {
                 value[ci] = Some(Value::Leaf(own));
                 continue;
             }
-            let mut node = Node { dst: 0, regs: Vec::new(), leaves: Vec::new(), own };
+            let mut node = Node { dst: 0, regs: Vec::new(), leaves: Vec::new(), pairs: Vec::new(), own };
             for v in kids {
                 match v {
                     Value::Leaf(r) => node.leaves.push(r),
                     Value::Reg(r) => node.regs.push(r),
                 }
             }
+            p.pair_leaves(&mut node);
             // A node reads its children's registers before it writes its own, query by
             // query, so it may reuse one of them.
             free.extend(node.regs.iter().copied());
@@ -874,6 +879,30 @@ impl Program {
             i += m;
         }
         first..self.terms.len()
+    }
+
+    /// Turns sibling leaves of one term each that read the same block and frame at
+    /// adjacent offsets into pairs.
+    fn pair_leaves(&self, node: &mut Node) {
+        let single = |r: &Range<usize>| (r.len() == 1).then(|| self.terms[r.start]);
+        let mut i = 0;
+        while i < node.leaves.len() {
+            let partner = single(&node.leaves[i]).and_then(|t| {
+                node.leaves
+                    .iter()
+                    .position(|r| single(r).is_some_and(|u| u.lvl == t.lvl && u.k == t.k && u.o == t.o + 1))
+            });
+            match partner {
+                Some(j) => {
+                    node.pairs.push(node.leaves[i].start);
+                    let (a, b) = (i.max(j), i.min(j));
+                    node.leaves.remove(a);
+                    node.leaves.remove(b);
+                    i = 0;
+                }
+                None => i += 1,
+            }
+        }
     }
 
     /// The register that holds the result.
@@ -907,6 +936,24 @@ impl Window {
         std::array::from_fn(|u| V::load(unsafe { &*self.0.add(o + u * LANES).cast::<Lane>() }))
     }
 
+    /// `min(values at o, values at o + 1)`: with a register shuffle where that is cheap
+    /// (AVX-512), else two loads.
+    ///
+    /// # Safety
+    /// `self.0 + o .. self.0 + o + (U + 1)·LANES` must lie inside the strip buffer.
+    #[inline(always)]
+    unsafe fn load_pair<V: Simd, const U: usize>(self, o: usize) -> [V; U] {
+        // SAFETY (whole body): the caller's contract.
+        let x = unsafe { self.load::<V, U>(o) };
+        let y: [V; U] = if V::SHIFT_IN_REGISTERS {
+            let extra = V::load(unsafe { &*self.0.add(o + U * LANES).cast::<Lane>() });
+            std::array::from_fn(|u| x[u].next1(if u + 1 < U { x[u + 1] } else { extra }))
+        } else {
+            unsafe { self.load::<V, U>(o + 1) }
+        };
+        min_u(x, y)
+    }
+
     /// `Σ` of a chain's terms (strip-buffer offsets), in term order.
     ///
     /// # Safety
@@ -936,7 +983,7 @@ impl Window {
 unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: Window, regs: &mut [Slot]) {
     for node in &p.nodes {
         let own = &toff[node.own.clone()];
-        let acc = if node.regs.is_empty() && node.leaves.is_empty() {
+        let acc = if node.regs.is_empty() && node.leaves.is_empty() && node.pairs.is_empty() {
             // SAFETY: the caller's contract.
             unsafe { win.chain_sum::<V, U>(own) }
         } else {
@@ -946,6 +993,11 @@ unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: W
                 if let Some(x) = regs.get(at..at + U) {
                     acc = min_u(acc, std::array::from_fn(|u| V::load(&x[u].0)));
                 }
+            }
+            for &t in &node.pairs {
+                // SAFETY: the caller's contract (for `t` and the term one column later,
+                // whose last lane `load_next` reads from 16 more values at the end).
+                acc = min_u(acc, unsafe { win.load_pair::<V, U>(toff[t]) });
             }
             for leaf in &node.leaves {
                 // SAFETY: the caller's contract.
@@ -1102,9 +1154,10 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
     let BandBufs { strip: buf, regs, scores: sbuf, score_at, score_stride, strip_min, bad } = bufs;
     *bad = false;
     let levels = p.blocks.len();
-    buf.resize(levels * plane + LANES, f32::INFINITY);
+    // `LANES` values of slack after the planes: a pair reads 16 values past its term.
+    buf.resize(levels * plane + 2 * LANES, f32::INFINITY);
     let skew = buf.as_ptr().align_offset(64).min(LANES);
-    let strip = &mut buf[skew..skew + levels * plane];
+    let strip = &mut buf[skew..skew + levels * plane + LANES];
     regs.resize(p.regs.max(1) * U, Slot([f32::INFINITY; LANES]));
     let ld = d.next_multiple_of(LANES);
     sbuf.resize(nqb * ld + LANES, f32::INFINITY);
@@ -1113,10 +1166,11 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
     let scores = &mut sbuf[*score_at..*score_at + nqb * ld];
     strip_min.resize(nqb * nstrips, f32::INFINITY);
     let toff: Vec<usize> = p.terms.iter().map(|t| t.lvl as usize * plane + t.k as usize * sw + t.o as usize).collect();
-    // Query `i` at strip column `c < TILE` reads `strip[i·sw + c + toff[t]..][..U·LANES]`:
-    // in bounds for every term, since `k + i < nrows` and `o + TILE < sw` (checked here
-    // once, so that the kernel can read without bounds checks).
-    let reach = toff.iter().max().map_or(0, |&o| o + (nqb.max(1) - 1) * sw + TILE);
+    // Query `i` at strip column `c < TILE` reads `strip[i·sw + c + toff[t]..][..U·LANES]`
+    // (a pair `(U + 1)·LANES`): in bounds for every term, since `k + i < nrows`, `o + TILE <
+    // sw` and the slack (checked here once, so that the kernel can read without bounds
+    // checks).
+    let reach = toff.iter().max().map_or(0, |&o| o + (nqb.max(1) - 1) * sw + TILE + LANES);
     if reach > strip.len() {
         debug_assert!(false, "strip layout");
         return;
@@ -1816,12 +1870,21 @@ mod tests {
     #[test]
     fn program_blocks_and_terms() {
         // OpenSeqSLAM's defaults: blocks of 1 and 5, 10 terms (the first frame moved into
-        // both subtrees), 4 minima over 5 leaves.
+        // both subtrees), 8 children in all, of which two pairs of adjacent single-term
+        // leaves (v = 0.8 / 0.9 at frame 6, v = 1.0 / 1.1 at frame 10).
         let offs = check_search(20, 50, &SearchParams::default()).unwrap();
         let p = Program::compile(&offs, 11);
         assert_eq!(p.blocks, vec![1, 5]);
         assert_eq!(p.terms.len(), 10);
-        assert_eq!(p.nodes.iter().map(|n| n.leaves.len() + n.regs.len()).sum::<usize>(), 8);
+        let kids: usize = p.nodes.iter().map(|n| n.leaves.len() + n.regs.len() + 2 * n.pairs.len()).sum();
+        assert_eq!(kids, 8);
+        let pairs: Vec<(u8, u32, u32)> = p
+            .nodes
+            .iter()
+            .flat_map(|n| n.pairs.iter().map(|&t| (p.terms[t].lvl, p.terms[t].k, p.terms[t].o)))
+            .collect();
+        assert_eq!(pairs.len(), 2);
+        assert!(pairs.contains(&(1, 6, 4)) && pairs.contains(&(0, 10, 10)), "{pairs:?}");
         assert_eq!(p.max_off, 12);
     }
 

@@ -84,6 +84,11 @@ pub(crate) trait Simd: Copy {
     fn sub(self, b: Self) -> Self;
     /// Lane-wise `if b < self { b } else { self }`.
     fn min(self, b: Self) -> Self;
+    /// Whether [`Simd::next1`] is one register shuffle (cheaper than a second unaligned load
+    /// of the same values one position later).
+    const SHIFT_IN_REGISTERS: bool = false;
+    /// Lanes 1..16 of `self`, then lane 0 of `hi`: the 16 values one position later.
+    fn next1(self, hi: Self) -> Self;
     /// `self / b` (the SIMD flavours refine a reciprocal estimate with Newton steps: a
     /// relative error of about 1e-7, like a division, at a fraction of its cost).
     fn div(self, b: Self) -> Self;
@@ -124,6 +129,10 @@ impl Simd for Portable {
     #[inline(always)]
     fn min(self, b: Self) -> Self {
         Self(std::array::from_fn(|l| if b.0[l] < self.0[l] { b.0[l] } else { self.0[l] }))
+    }
+    #[inline(always)]
+    fn next1(self, hi: Self) -> Self {
+        Self(std::array::from_fn(|l| if l + 1 < LANES { self.0[l + 1] } else { hi.0[0] }))
     }
     #[inline(always)]
     fn div(self, b: Self) -> Self {
@@ -175,6 +184,17 @@ pub(crate) mod x86 {
         fn min(self, b: Self) -> Self {
             // minps(x, y) = x < y ? x : y.
             Self(unsafe { _mm512_min_ps(b.0, self.0) })
+        }
+        const SHIFT_IN_REGISTERS: bool = true;
+        #[inline(always)]
+        fn next1(self, hi: Self) -> Self {
+            // valignd: the 32-lane concatenation hi:self shifted right by one lane.
+            unsafe {
+                Self(_mm512_castsi512_ps(_mm512_alignr_epi32::<1>(
+                    _mm512_castps_si512(hi.0),
+                    _mm512_castps_si512(self.0),
+                )))
+            }
         }
         #[inline(always)]
         fn div(self, b: Self) -> Self {
@@ -228,6 +248,17 @@ pub(crate) mod x86 {
             unsafe { Self([_mm256_min_ps(b.0[0], self.0[0]), _mm256_min_ps(b.0[1], self.0[1])]) }
         }
         #[inline(always)]
+        fn next1(self, hi: Self) -> Self {
+            // Rotate each half down by one lane, then take lane 7 from the next half.
+            unsafe {
+                let rot = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
+                let r0 = _mm256_permutevar8x32_ps(self.0[0], rot);
+                let r1 = _mm256_permutevar8x32_ps(self.0[1], rot);
+                let r2 = _mm256_permutevar8x32_ps(hi.0[0], rot);
+                Self([_mm256_blend_ps::<0x80>(r0, r1), _mm256_blend_ps::<0x80>(r1, r2)])
+            }
+        }
+        #[inline(always)]
         fn div(self, b: Self) -> Self {
             unsafe {
                 // rcp (2^-12) + two Newton steps.
@@ -239,6 +270,51 @@ pub(crate) mod x86 {
                     _mm256_mul_ps(n, r)
                 };
                 Self([f(self.0[0], b.0[0]), f(self.0[1], b.0[1])])
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check_next1<V: Simd>() {
+        let a: Lane = std::array::from_fn(|l| l as f32);
+        let b: Lane = std::array::from_fn(|l| 100.0 + l as f32);
+        let mut out = [0.0; LANES];
+        V::load(&a).next1(V::load(&b)).store(&mut out);
+        let want: Lane = std::array::from_fn(|l| if l + 1 < LANES { l as f32 + 1.0 } else { 100.0 });
+        assert_eq!(out, want);
+        let mut m = [0.0; LANES];
+        V::load(&a).min(V::load(&want)).store(&mut m);
+        assert_eq!(m, a);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn check_avx512() {
+        check_next1::<x86::Avx512>();
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn check_avx2() {
+        check_next1::<x86::Avx2>();
+    }
+
+    #[test]
+    fn next1_and_min_on_every_supported_kernel() {
+        check_next1::<Portable>();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if Isa::Avx512.supported() {
+                // SAFETY: the CPU has the features (checked just above).
+                unsafe { check_avx512() };
+            }
+            if Isa::Avx2.supported() {
+                // SAFETY: as above.
+                unsafe { check_avx2() };
             }
         }
     }
