@@ -587,8 +587,9 @@ const TILE: usize = 256;
 /// Most diagonal-block lengths a program reads (`G_1` included).
 const MAX_BLOCKS: usize = 4;
 /// Terms per (query, start) a block length must save to be built: building one costs about
-/// as much as reading five or six more terms (measured on 3,576 × 3,576: blocks {1, 5} with
-/// 13 terms beat {1, 4, 5} with 10 and {1, 2, 4} with 15).
+/// as much as reading five or six more terms (measured on 3,576 × 3,576 before shared
+/// prefixes were moved: blocks {1, 5} with 13 terms beat {1, 4, 5} with 10 and {1, 2, 4}
+/// with 15).
 const MIN_BLOCK_SAVING: usize = 6;
 
 /// One term of a trajectory sum: diagonal block `G_m` (`m = Program::blocks[lvl]`) at
@@ -624,7 +625,7 @@ struct Node {
 /// once, and a minimum is taken only where trajectories part. Runs of diagonal steps (offset
 /// +1 per frame) are read from precomputed diagonal blocks `G_m[r, s] = Σ_{t<m} E[r+t, s+t]`,
 /// which the queries of a band share; the block lengths are chosen per program from the
-/// lengths of its runs (for OpenSeqSLAM's defaults 1, 4 and 5: 10 terms per start).
+/// lengths of its runs (for OpenSeqSLAM's defaults 1 and 5: 10 terms per start).
 #[derive(Clone, Debug)]
 struct Program {
     terms: Vec<Term>,
@@ -1097,14 +1098,29 @@ struct BandBufs {
     /// `l·plane + r·sw + c` from a 64-byte boundary (see [`band_impl`]).
     strip: Vec<f32>,
     regs: Vec<Slot>,
-    /// Query `i`'s scores at `scores[score_at + i·score_stride..][..d]` (rows start on a
-    /// cache line).
+    /// Query `i`'s scores: [`BandBufs::score_row`] (rows start on a cache line).
     scores: Vec<f32>,
-    score_at: usize,
-    score_stride: usize,
     strip_min: Vec<f32>,
     /// Whether a checked row held NaN or ±∞.
     bad: bool,
+}
+
+/// The first index of `x` on a 64-byte boundary (buffers keep `LANES` values of slack).
+fn line_start(x: &[f32]) -> usize {
+    x.as_ptr().align_offset(64).min(LANES)
+}
+
+impl BandBufs {
+    /// Distance between two queries' score rows for `d` starts.
+    fn score_stride(d: usize) -> usize {
+        d.next_multiple_of(LANES)
+    }
+
+    /// Query `i`'s `d` scores, as [`band_impl`] left them.
+    fn score_row(&self, i: usize, d: usize) -> &[f32] {
+        let at = line_start(&self.scores) + i * Self::score_stride(d);
+        &self.scores[at..at + d]
+    }
 }
 
 /// Copies `src` to the front of `dst`; returns whether `src[..checked]` holds NaN or ±∞
@@ -1151,19 +1167,18 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
     // Planes start on a cache line too.
     let plane = (nrows * sw).next_multiple_of(LANES);
     let nstrips = d.div_ceil(TILE);
-    let BandBufs { strip: buf, regs, scores: sbuf, score_at, score_stride, strip_min, bad } = bufs;
+    let BandBufs { strip: buf, regs, scores: sbuf, strip_min, bad } = bufs;
     *bad = false;
     let levels = p.blocks.len();
     // `LANES` values of slack after the planes: a pair reads 16 values past its term.
     buf.resize(levels * plane + 2 * LANES, f32::INFINITY);
-    let skew = buf.as_ptr().align_offset(64).min(LANES);
+    let skew = line_start(buf);
     let strip = &mut buf[skew..skew + levels * plane + LANES];
     regs.resize(p.regs.max(1) * U, Slot([f32::INFINITY; LANES]));
-    let ld = d.next_multiple_of(LANES);
+    let ld = BandBufs::score_stride(d);
     sbuf.resize(nqb * ld + LANES, f32::INFINITY);
-    *score_at = sbuf.as_ptr().align_offset(64).min(LANES);
-    *score_stride = ld;
-    let scores = &mut sbuf[*score_at..*score_at + nqb * ld];
+    let first = line_start(sbuf);
+    let scores = &mut sbuf[first..first + nqb * ld];
     strip_min.resize(nqb * nstrips, f32::INFINITY);
     let toff: Vec<usize> = p.terms.iter().map(|t| t.lvl as usize * plane + t.k as usize * sw + t.o as usize).collect();
     // Query `i` at strip column `c < TILE` reads `strip[i·sw + c + toff[t]..][..U·LANES]`
@@ -1493,8 +1508,7 @@ pub fn search(
                     out.push(INVALID);
                     continue;
                 };
-                let at = bufs.score_at + next * bufs.score_stride;
-                let score = &bufs.scores[at..at + nd];
+                let score = bufs.score_row(next, nd);
                 let smin = &bufs.strip_min[next * nstrips..(next + 1) * nstrips];
                 next += 1;
                 let l = c1 - c0 + 1;
