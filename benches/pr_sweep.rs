@@ -11,16 +11,8 @@ use _core::pr::{
     GroundTruth,
 };
 
-/// A fixed xorshift stream.
-fn stream(seed: u64) -> impl FnMut() -> u64 {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        s
-    }
-}
+mod common;
+use common::stream;
 
 fn flat(n: usize) -> (Array1<f32>, Array1<bool>) {
     let mut r = stream(1);

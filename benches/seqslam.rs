@@ -12,19 +12,11 @@ use _core::seqslam::{enhance_contrast, sad_matrix, search, velocities, SearchPar
 
 const N: usize = 3576;
 
-/// A fixed xorshift stream in [0, 1).
-fn stream(seed: u64) -> impl FnMut() -> f32 {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
+mod common;
+use common::uniform;
 
 fn matrix(q: usize, d: usize, seed: u64) -> Array2<f32> {
-    let mut r = stream(seed);
+    let mut r = uniform(seed);
     Array2::from_shape_fn((q, d), |_| r())
 }
 
@@ -58,7 +50,7 @@ fn bench_search(c: &mut Criterion) {
 }
 
 fn bench_sad(c: &mut Criterion) {
-    let mut r = stream(4);
+    let mut r = uniform(4);
     let imgs = Array3::from_shape_fn((N, 32, 64), |_| 124 + (r() * 7.0) as u8);
     let mut g = c.benchmark_group("sad_3576_64x32");
     g.sample_size(10);
