@@ -197,7 +197,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     preds_seed0: dict[str, dict[str, np.ndarray]] = {}
     gts: dict[str, np.ndarray] = {}
     for seed in args.seeds:
-        cfg = PoseTrainConfig.preset("cpu-demo", iterations=args.iters, seed=seed,
+        cfg = PoseTrainConfig.from_preset("cpu-demo", iterations=args.iters, seed=seed,
                                      beta=args.beta, progress=False, device="cpu")
         runs = [("PoseNet", "PoseNet", None, None), ("PoseNet++", "PoseNet++", None, None),
                 ("Ours", "Ours", f_trained, ["summer"]),
@@ -302,7 +302,7 @@ def cmd_diagnostics(args: argparse.Namespace) -> int:
             print(f"recall@1 (+/-2 frames) {test:7s} vs summer, {name:18s} {r1:.3f}")
     res["feature_recall_at_1"] = inv
     # Same-condition interpolation.
-    cfg = PoseTrainConfig.preset("cpu-demo", iterations=args.iters, seed=args.seeds[0],
+    cfg = PoseTrainConfig.from_preset("cpu-demo", iterations=args.iters, seed=args.seeds[0],
                                  beta=args.beta, progress=False, device="cpu")
     even, odd = np.arange(0, n, 2), np.arange(1, n, 2)
     imgs = route.load_images("summer")

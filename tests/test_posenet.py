@@ -323,8 +323,8 @@ def test_training_bad_input() -> None:
     with pytest.raises(ParameterError, match="iterations"):
         PoseTrainConfig(iterations=0)
     with pytest.raises(ParameterError, match="preset"):
-        PoseTrainConfig.preset("fast")
-    paper = PoseTrainConfig.preset("paper")
+        PoseTrainConfig.from_preset("fast")
+    paper = PoseTrainConfig.from_preset("paper")
     assert (paper.lr, paper.batch_size, paper.iterations) == (1e-4, 75, 15000)
     assert paper.input_size == 256
     assert PoseTrainConfig.from_dict(paper.to_dict()) == paper

@@ -19,16 +19,25 @@ __all__ = ["main"]
 _FMT = argparse.ArgumentDefaultsHelpFormatter
 
 
-def _pipeline_args(p: argparse.ArgumentParser, default_preset: Optional[str]) -> None:
+def _config_args(p: argparse.ArgumentParser, default_preset: Optional[str]) -> None:
+    from ganloc import presets
+
     p.add_argument("--config", type=Path, help="TOML configuration file "
                    "(tables: data, synth, gan, features, experiment, pose)")
-    p.add_argument("--preset", default=default_preset, choices=["cpu-demo", "paper", "tiny"],
-                   help="named preset applied before the file (default: the file's, "
-                        "else cpu-demo)")
+    p.add_argument("--preset", default=default_preset, choices=presets.names("pipeline"),
+                   help="named pipeline preset applied before the file (default: the "
+                        "file's, else cpu-demo); its CycleGAN / PoseNet tables name the "
+                        "component presets (gan.preset: "
+                        f"{', '.join(presets.names('cyclegan'))}; pose.preset: "
+                        f"{', '.join(presets.names('posenet'))})")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE",
                    help="override one setting (TOML value syntax), repeatable; e.g. "
                         "--set gan.overrides.n_iters=1000 --set data.root=/data/nordland")
+
+
+def _pipeline_args(p: argparse.ArgumentParser, default_preset: Optional[str]) -> None:
+    _config_args(p, default_preset)
     p.add_argument("--runs-root", type=Path, default=Path("runs"),
                    help="parent folder of new run directories")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR",
@@ -38,12 +47,33 @@ def _pipeline_args(p: argparse.ArgumentParser, default_preset: Optional[str]) ->
 
 
 def _resolve(args: argparse.Namespace) -> dict[str, Any]:
-    from ganloc.pipeline import load_config, parse_override
+    from ganloc.pipeline.config import check_config, load_config, parse_override
 
     overrides = tuple(parse_override(o) for o in args.overrides)
-    if args.device:
+    if getattr(args, "device", None):
         overrides += ({"device": args.device},)
-    return load_config(args.config, preset=args.preset, overrides=overrides)
+    cfg = load_config(args.config, preset=args.preset, overrides=overrides)
+    check_config(cfg)
+    return cfg
+
+
+def _cmd_config_show(args: argparse.Namespace) -> int:
+    from ganloc.pipeline.config import dump_toml, gan_config, pose_config
+
+    cfg = _resolve(args)
+    print(f"# resolved configuration (preset {cfg['preset']!r}"
+          + (f", file {args.config}" if args.config else "") + ")")
+    print(dump_toml(cfg), end="")
+    print("\n# what the stages build from it (fields of ganloc.training.CycleGANConfig /"
+          " PoseTrainConfig):")
+    print("# [resolved.cyclegan]")
+    gan = {k: v for k, v in gan_config(cfg).to_dict().items() if v is not None}
+    print("\n".join(f"# {line}" for line in dump_toml(gan).splitlines()))
+    if cfg["pose"]["enabled"]:
+        print("# [resolved.posenet]")
+        pose = {k: v for k, v in pose_config(cfg).to_dict().items() if v is not None}
+        print("\n".join(f"# {line}" for line in dump_toml(pose).splitlines()))
+    return 0
 
 
 def _run_dir(args: argparse.Namespace, name: str) -> Path:
@@ -193,6 +223,15 @@ def _parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=help_, description=help_, formatter_class=_FMT)
         _pipeline_args(sp, preset)
         sp.set_defaults(func=_cmd_pipeline, stop_after=stop, run_name=name)
+
+    sp = sub.add_parser("config", help="show the resolved configuration of a run",
+                        formatter_class=_FMT)
+    csub = sp.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    show = csub.add_parser("show", help="print the fully resolved configuration (TOML) of "
+                           "--config / --preset / --set, and the CycleGAN / PoseNet settings "
+                           "it resolves to", formatter_class=_FMT)
+    _config_args(show, None)
+    show.set_defaults(func=_cmd_config_show)
 
     sp = sub.add_parser("synth", help="render the synthetic multi-condition route",
                         formatter_class=_FMT)

@@ -44,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ganloc import _core
+from ganloc import presets as _presets
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError, ShapeError
 
@@ -104,9 +105,9 @@ class SeqSLAMParams:
     border: BorderName = "truncate"
 
 
+#: The named settings, built from :data:`ganloc.presets.SEQSLAM`.
 PRESETS: dict[str, SeqSLAMParams] = {
-    "openseqslam": SeqSLAMParams(),
-    "openseqslam2": SeqSLAMParams(normalization="lcn", ds=15, v_step=0.1),
+    name: SeqSLAMParams(**_presets.get("seqslam", name)) for name in _presets.names("seqslam")
 }
 
 

@@ -2,7 +2,7 @@
 
 A configuration has one table per stage::
 
-    preset = "cpu-demo"          # start from a named preset, then apply this file
+    preset = "cpu-demo"          # start from a named pipeline preset, then apply this file
     seed = 0
     device = "auto"              # "auto" | "cpu" | "cuda" | "cuda:N"
 
@@ -16,18 +16,32 @@ A configuration has one table per stage::
     dark_threshold = 5.0         # drop frames darker than this mean in any condition (0 = keep)
 
     [synth]                      # data.kind = "synthetic" only
-    n_frames = 120 ...
+    n_frames = 200 ...
 
     [gan]                        # multi-condition CycleGAN (ganloc.training.CycleGANConfig)
-    preset = "cpu"
+    preset = "cpu-demo"          # a CycleGAN preset of ganloc.presets.CYCLEGAN
     domain_a = ["summer", "fall", "winter"]
     domain_b = "spring"
-    [gan.overrides]              # any CycleGANConfig field
-    n_iters = 300
+    [gan.overrides]              # CycleGANConfig fields changed on top of gan.preset
+    n_iters = 3000
 
     [features]  ...  [experiment]  ...  [pose]  ...
 
-Every key is checked: an unknown table or key is an error naming it.
+Layers, in order: :data:`DEFAULTS` (the ``"cpu-demo"`` run), the named pipeline preset
+(:data:`ganloc.presets.PIPELINE`), the file, then ``--set`` overrides. Ordinary keys of a
+later layer replace earlier values; every key is checked (an unknown table or key, or a
+value of the wrong type, is an error naming it).
+
+Free tables - ``gan.overrides``, ``pose.overrides`` (fields of the component's dataclass)
+and ``data.options`` (keyword arguments of the dataset loader) - follow one rule: **a layer
+that names a component states it whole.** When a layer sets ``gan.preset`` (``pose.preset``,
+``data.kind``), the ``overrides`` (``options``) collected from the earlier layers are
+dropped and only that layer's own (and later layers') apply: they were written for another
+preset or dataset. A layer that does not name the component merges its free-table keys into
+the earlier ones. Component sizes therefore live in the component presets
+(:mod:`ganloc.presets`), never in a pipeline preset's overrides: the ``"paper"`` run trains
+exactly ``CycleGANConfig.from_preset("paper")`` (9 blocks, ngf 64, 256 x 256, 45,000
+iterations). ``ganloc config show`` prints the resolved configuration.
 """
 
 from __future__ import annotations
@@ -35,18 +49,34 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import sys
 from pathlib import Path
-from typing import Any, Mapping, Union
+from typing import TYPE_CHECKING, Any, Mapping, Union
 
+from ganloc import presets as _presets
 from ganloc.exceptions import ParameterError
+
+if TYPE_CHECKING:
+    from ganloc.training import CycleGANConfig
+    from ganloc.training.posenet import PoseTrainConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["DEFAULTS", "PRESETS", "config_hash", "load_config", "parse_override"]
+__all__ = [
+    "DEFAULTS",
+    "PRESETS",
+    "check_config",
+    "config_hash",
+    "dump_toml",
+    "gan_config",
+    "load_config",
+    "parse_override",
+    "pose_config",
+]
 
 #: Every table and key, with the defaults of the "cpu-demo" preset.
 DEFAULTS: dict[str, Any] = {
@@ -74,12 +104,10 @@ DEFAULTS: dict[str, Any] = {
         "jitter": 1.0,
     },
     "gan": {
-        "preset": "cpu",
+        "preset": "cpu-demo",     # ganloc.presets.CYCLEGAN
         "domain_a": ["summer", "fall", "winter"],
         "domain_b": "spring",
-        "overrides": {"n_iters": 1500, "image_size": 128, "load_size": 140, "ngf": 16,
-                      "ndf": 16, "n_blocks": 4, "checkpoint_every": 100, "sample_every": 0,
-                      "plot_every": 0},
+        "overrides": {},          # CycleGANConfig fields on top of the preset
     },
     "features": {
         "layer": "auto",          # "auto" = select by F1 on the paired set below
@@ -103,42 +131,30 @@ DEFAULTS: dict[str, Any] = {
         "enabled": True,
         "train_conditions": ["summer", "fall", "winter"],
         "test_conditions": ["rain", "night"],
-        "preset": "cpu-demo",
+        "preset": "cpu-demo",     # ganloc.presets.POSENET
         "image_size": 64,
         "methods": ["PoseNet", "PoseNet++", "Ours"],
-        "overrides": {},
+        "overrides": {},          # PoseTrainConfig fields on top of the preset
     },
 }
 
-#: Named presets: differences from :data:`DEFAULTS`.
-PRESETS: dict[str, dict[str, Any]] = {
-    "cpu-demo": {},
-    "paper": {
-        "synth": {"n_frames": 400, "size": 256},
-        "gan": {"preset": "paper", "overrides": {}},
-        "features": {"image_size": 256},
-        "experiment": {"raw_size": [32, 64]},
-        "pose": {"preset": "paper", "image_size": 256},
-    },
-    "tiny": {  # for tests: seconds, not minutes
-        "synth": {"n_frames": 24, "size": 64, "conditions": ["summer", "fall", "winter",
-                                                              "spring", "rain"]},
-        "gan": {"preset": "tiny", "overrides": {"n_iters": 4, "image_size": 32,
-                                                "load_size": 36, "checkpoint_every": 2,
-                                                "sample_every": 0, "plot_every": 0}},
-        "features": {"image_size": 32, "out_size": 16},
-        "experiment": {"queries": ["rain"], "raw_size": [16, 32]},
-        "pose": {"preset": "cpu-demo", "image_size": 32, "test_conditions": ["rain"],
-                 "overrides": {"iterations": 4, "batch_size": 4}},
-    },
-}
+#: Named pipeline presets (differences from :data:`DEFAULTS`): :data:`ganloc.presets.PIPELINE`.
+PRESETS = _presets.PIPELINE
 
 
 #: Tables whose keys are passed through to another API (checked there, not here).
 _FREE_TABLES = {"overrides", "options"}
 
+#: Table -> (the key naming its component, its free table): a layer that sets the first
+#: replaces the free table of earlier layers (module docstring).
+_OWNERS = {"gan": ("preset", "overrides"), "pose": ("preset", "overrides"),
+           "data": ("kind", "options")}
+
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bool) -> None:
+    owner = _OWNERS.get(where)
+    if owner is not None and owner[0] in over:
+        base[owner[1]] = {}
     for key, val in over.items():
         path = f"{where}.{key}" if where else key
         if key not in base:
@@ -240,10 +256,8 @@ def load_config(path: Union[str, Path, None] = None, *, preset: str | None = Non
         except tomllib.TOMLDecodeError as e:
             raise ParameterError(f"config: {p}: {e}") from e
     name = preset or file_cfg.get("preset") or DEFAULTS["preset"]
-    if name not in PRESETS:
-        raise ParameterError(f"preset: unknown {name!r}; choose from {sorted(PRESETS)}")
     cfg = copy.deepcopy(DEFAULTS)
-    _merge(cfg, PRESETS[name], "", strict=True)
+    _merge(cfg, _presets.get("pipeline", name), "", strict=True)
     _merge(cfg, file_cfg, "", strict=True)
     for o in overrides:
         _merge(cfg, o, "", strict=True)
@@ -255,3 +269,106 @@ def config_hash(obj: Any) -> str:
     """A short stable hash of a JSON-serialisable object (stage cache keys)."""
     blob = json.dumps(obj, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _toml_value(v: Any, where: str) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x, where) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x, where)}"
+                                for k, x in v.items()) + " }"
+    if v is None:
+        raise ParameterError(f"config: {where!r} is None, which TOML cannot express")
+    raise ParameterError(f"config: {where!r} has a {type(v).__name__}, which TOML cannot "
+                         "express")
+
+
+def _toml_key(k: str) -> str:
+    bare = k.replace("_", "").replace("-", "").isalnum() and k.isascii()
+    return k if bare else json.dumps(k)
+
+
+def dump_toml(cfg: Mapping[str, Any]) -> str:
+    """A configuration as TOML text that :func:`load_config` reads back to the same dict.
+
+    Plain keys first, then one ``[table]`` per nested table (free tables as
+    ``[table.overrides]`` sub-tables).
+
+    Args:
+        cfg: A resolved configuration (or any nested dict of TOML-expressible values).
+
+    Raises:
+        ParameterError: A value TOML cannot express (e.g. ``None``).
+    """
+    lines: list[str] = []
+
+    def table(d: Mapping[str, Any], where: str) -> None:
+        subs = [(k, v) for k, v in d.items() if isinstance(v, Mapping)]
+        for k, v in d.items():
+            if not isinstance(v, Mapping):
+                lines.append(f"{_toml_key(k)} = {_toml_value(v, f'{where}{k}')}")
+        for k, v in subs:
+            name = f"{where}{_toml_key(k)}"
+            lines.append("")
+            lines.append(f"[{name}]")
+            table(v, name + ".")
+
+    table(cfg, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _component(build: Any, table: str, preset: str, fields: Mapping[str, Any]) -> Any:
+    try:
+        return build(preset, **fields)
+    except (TypeError, ParameterError) as e:
+        raise ParameterError(f"config: {table}: {e}") from None
+
+
+def gan_config(cfg: Mapping[str, Any], device: str | None = None) -> CycleGANConfig:
+    """The :class:`~ganloc.training.CycleGANConfig` a resolved configuration trains.
+
+    ``CycleGANConfig.from_preset(gan.preset, seed=seed, device=device, **gan.overrides)``.
+
+    Raises:
+        ParameterError: An unknown preset or field, or a bad value, naming ``gan.overrides``.
+    """
+    from ganloc.training import CycleGANConfig
+
+    g = cfg["gan"]
+    fields = {"seed": cfg["seed"], "device": device, **g["overrides"]}
+    return _component(CycleGANConfig.from_preset, "gan.overrides", g["preset"], fields)  # type: ignore[no-any-return]
+
+
+def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainConfig:
+    """The :class:`~ganloc.training.posenet.PoseTrainConfig` of the pose stage.
+
+    Raises:
+        ParameterError: An unknown preset or field, or a bad value, naming ``pose.overrides``.
+    """
+    from ganloc.training.posenet import PoseTrainConfig
+
+    p = cfg["pose"]
+    fields = {"seed": cfg["seed"], "device": device, **p["overrides"]}
+    return _component(PoseTrainConfig.from_preset, "pose.overrides", p["preset"], fields)  # type: ignore[no-any-return]
+
+
+def check_config(cfg: Mapping[str, Any]) -> None:
+    """Validate the component configurations of a resolved configuration (nothing created).
+
+    Raises:
+        ParameterError: The first problem, naming the table.
+    """
+    gan_config(cfg)
+    pose_config(cfg)

@@ -19,6 +19,7 @@ import numpy as np
 
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError
+from ganloc.pipeline.config import gan_config, pose_config
 from ganloc.pipeline.stages import StageRunner
 
 __all__ = ["METHOD_LABELS", "run_pipeline"]
@@ -167,14 +168,14 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
 
     # --- CycleGAN --------------------------------------------------------------------
     def train_gan(stage: Path) -> dict[str, Any]:
-        from ganloc.training import CycleGANConfig, train_cyclegan
+        from ganloc.training import train_cyclegan
 
-        conf = CycleGANConfig.from_preset(g["preset"], **{"seed": cfg["seed"], "device": device,
-                                                          **g["overrides"]})
+        conf = gan_config(cfg, device)
         domain_a = {c: route.images[c] for c in g["domain_a"]}
         gan_dir = train_cyclegan(conf, domain_a, route.images[g["domain_b"]],
                                  runs_root=stage, name="cyclegan")
-        return {"run_dir": str(gan_dir), "checkpoint": str(gan_dir / "checkpoints" / "latest.pt")}
+        return {"run_dir": str(gan_dir), "checkpoint": str(gan_dir / "checkpoints" / "latest.pt"),
+                "config": conf.to_dict()}
 
     gan = runner.run("train-gan", {"gan": g, "seed": cfg["seed"], "data": cfg["data"],
                                    "synth": cfg["synth"]}, train_gan)
@@ -182,9 +183,15 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     if stop_after == "train-gan":
         return summary
     from ganloc.features import FeatureExtractor, select_layer
-    from ganloc.models.cyclegan import load_generator
+    from ganloc.models.cyclegan import count_parameters, load_generator
 
     generator = load_generator(gan["checkpoint"])
+    gc = gan.get("config") or {}
+    summary["networks"] = {"CycleGAN generator G_AB": {
+        "parameters": count_parameters(generator), "preset": gc.get("preset"),
+        "architecture": f"ngf {generator.ngf}, {generator.n_blocks} residual blocks",
+        "input": f"{gc.get('image_size')} x {gc.get('image_size')} crops",
+        "iterations": gc.get("n_iters")}}
     f = cfg["features"]
     _check_conditions(route, [f["select_database"], f["select_query"]], "features.select_*")
 
@@ -284,14 +291,9 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
 
         def pose(stage: Path) -> dict[str, Any]:
             from ganloc.evaluation.pose import plot_trajectories, pose_table
-            from ganloc.training.posenet import (
-                PoseTrainConfig,
-                compare_on_route,
-                fused_feature_fn,
-            )
+            from ganloc.training.posenet import compare_on_route, fused_feature_fn
 
-            conf = PoseTrainConfig.preset(p["preset"], **{"seed": cfg["seed"], "device": device,
-                                                          **p["overrides"]})
+            conf = pose_config(cfg, device)
             cmp = compare_on_route(full, p["train_conditions"], p["test_conditions"],
                                    features=fused_feature_fn(extractor, layer), config=conf,
                                    methods=p["methods"], image_size=p["image_size"],
@@ -305,7 +307,11 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
                     "errors": {t: {m: er.summary() for m, er in per.items()}
                                for t, per in cmp.errors.items()},
                     "train_conditions": cmp.train_conditions,
-                    "iterations_per_second": cmp.iterations_per_second}
+                    "iterations_per_second": cmp.iterations_per_second,
+                    "networks": {m: {"parameters": cmp.parameters[m], "preset": p["preset"],
+                                     "input": " x ".join(map(str, cmp.input_shape[m])),
+                                     "iterations": conf.iterations}
+                                 for m in cmp.parameters}}
 
         summary["pose"] = runner.run("pose", {"pose": p, "layer": layer, "gan": gan,
                                               "data": cfg["data"]}, pose)

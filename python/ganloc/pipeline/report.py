@@ -53,12 +53,27 @@ def _metric_rows(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]
     return header, rows
 
 
+def _network_rows(summary: Mapping[str, Any]) -> list[list[str]]:
+    """One row per trained network: parameters, preset, input size, iterations, device."""
+    nets = dict(summary.get("networks") or {})
+    pose = summary.get("pose") or {}
+    nets.update({f"PoseNet regressor ({m})": v for m, v in (pose.get("networks") or {}).items()})
+    dev = str(summary.get("device", ""))
+    return [[name, f"{v['parameters']:,}", str(v.get("preset")), str(v.get("input")),
+             f"{v['iterations']:,}" if isinstance(v.get("iterations"), int) else "",
+             dev] for name, v in nets.items()]
+
+
 def _blocks(summary: Mapping[str, Any]) -> list[Block]:
     b: list[Block] = [("h1", "ganloc run report")]
     b.append(("p", f"Run directory `{summary['run_dir']}` · preset `{summary['preset']}` · "
                    f"device `{summary['device']}` · total "
                    f"{summary.get('total_seconds', 0.0):.0f} s"))
     b.append(("pre", summary.get("dataset", "")))
+    nets = _network_rows(summary)
+    if nets:
+        b.append(("table", ["network", "parameters", "preset", "input", "iterations",
+                            "device"], nets))
     gan = summary.get("gan")
     if gan:
         b.append(("h2", "1. Multi-condition CycleGAN"))

@@ -7,6 +7,7 @@ import json
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
 
+from ganloc import presets as _presets
 from ganloc.exceptions import ParameterError
 
 __all__ = ["PRESETS", "CycleGANConfig"]
@@ -24,8 +25,8 @@ class CycleGANConfig:
     crop, random flip), ~45k iterations; ``amp="auto"`` uses bfloat16 autocast where the CPU
     has native bf16 (2-3x faster, losses unchanged within seed-to-seed spread). Use
     :meth:`from_preset` for ``"paper"``, ``"cyclegan"`` (the official implementation's
-    defaults), ``"cpu"`` (a small model that trains on a laptop CPU in minutes) and
-    ``"tiny"`` (unit tests).
+    defaults), ``"cpu-demo"`` (the demo's network), ``"cpu"`` (a small model that trains on
+    a laptop CPU in minutes) and ``"tiny"`` (unit tests); :mod:`ganloc.presets` lists them.
 
     Attributes:
         image_size: Training crop side (multiple of 4).
@@ -219,14 +220,14 @@ class CycleGANConfig:
 
     @classmethod
     def from_preset(cls, name: str = "paper", **overrides: Any) -> CycleGANConfig:
-        """A preset (``"paper"``, ``"cyclegan"``, ``"cpu"``, ``"tiny"``) with overrides.
+        """A preset of :data:`ganloc.presets.CYCLEGAN` with field overrides.
+
+        Presets: ``"paper"``, ``"cyclegan"``, ``"cpu-demo"``, ``"cpu"``, ``"tiny"``.
 
         Raises:
             ParameterError: Unknown preset or key.
         """
-        if name not in PRESETS:
-            raise ParameterError(f"preset: unknown preset {name!r}; choose from {sorted(PRESETS)}")
-        values = {**PRESETS[name], "preset": name, **overrides}
+        values = {**_presets.get("cyclegan", name), "preset": name, **overrides}
         return cls.from_dict(values)
 
     def replace(self, **changes: Any) -> CycleGANConfig:
@@ -234,50 +235,5 @@ class CycleGANConfig:
         return self.from_dict({**self.to_dict(), **changes})
 
 
-#: Named presets: field overrides on top of the dataclass defaults.
-PRESETS: dict[str, dict[str, Any]] = {
-    # Section IV-B: omega 20, Adam(0.9, 0.999, 1e-10), fixed lr 2e-4, batch 1, 256 x 256,
-    # ~45k iterations. The paper writes Eq. 2 as a log loss but, like CycleGAN (whose
-    # paper does the same), the default here is least squares; gan_mode="vanilla" is Eq. 2
-    # literally.
-    "paper": {},
-    # pytorch-CycleGAN-and-pix2pix defaults: lambda 10, identity 0.5 * 10, Adam(0.5, 0.999),
-    # eps 1e-8, lr constant then linear decay (its 100 + 100 epochs, here in iterations).
-    "cyclegan": {
-        "lambda_cycle": 10.0,
-        "lambda_identity": 5.0,
-        "beta1": 0.5,
-        "eps": 1e-8,
-        "lr_policy": "linear",
-        "n_iters": 100_000,
-        "n_iters_decay": 100_000,
-    },
-    # A small network for CPU training in minutes (64 x 64 crops).
-    "cpu": {
-        "image_size": 64,
-        "load_size": 72,
-        "ngf": 16,
-        "ndf": 16,
-        "n_blocks": 3,
-        "n_iters": 2000,
-        "checkpoint_every": 500,
-        "sample_every": 500,
-        "plot_every": 250,
-    },
-    # Unit tests: a few iterations of a 4-filter network on 32 x 32 crops.
-    "tiny": {
-        "image_size": 32,
-        "load_size": 36,
-        "ngf": 4,
-        "ndf": 4,
-        "n_blocks": 1,
-        "n_layers_D": 2,
-        "pool_size": 4,
-        "n_iters": 4,
-        "checkpoint_every": 2,
-        "sample_every": 0,
-        "plot_every": 0,
-        "n_samples": 2,
-        "device": "cpu",
-    },
-}
+#: Named presets (field values on top of the dataclass defaults): :data:`ganloc.presets.CYCLEGAN`.
+PRESETS = _presets.CYCLEGAN

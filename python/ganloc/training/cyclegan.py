@@ -53,6 +53,7 @@ from ganloc.training.config import CycleGANConfig
 from ganloc.training.image_pool import ImagePool
 from ganloc.training.losses import GANLoss
 from ganloc.training.sampling import UnpairedSampler, center_view
+from ganloc.utils.budget import CYCLEGAN_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 from ganloc.utils.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ganloc.utils.rundir import new_run_dir, resolve_device
 
@@ -425,6 +426,7 @@ class CycleGANTrainer:
         end = c.total_iters if until is None else int(until)
         if end < self.iteration:
             raise ParameterError(f"until: {end} is before the current iteration {self.iteration}")
+        self.warn_duration(end)
         run = self.run_dir
         self._write_config()
         csv_path = run / "losses.csv"
@@ -503,6 +505,24 @@ class CycleGANTrainer:
         self.save_translations()
         logger.info("CycleGAN training done: %s", run)
         return run
+
+    def warn_duration(self, end: int) -> bool:
+        """Warn (one log line) when training to ``end`` on the CPU will take over an hour.
+
+        The estimate scales the paper network's measured CPU step time
+        (:data:`ganloc.utils.budget.CYCLEGAN_PAPER_CPU_SECONDS`) by
+        ``(ngf / 64)^2 (image_size / 256)^2 batch_size``.
+
+        Returns:
+            Whether it warned.
+        """
+        c = self.config
+        scale = (c.ngf / 64) ** 2 * (c.image_size / 256) ** 2 * c.batch_size
+        todo = end - self.iteration
+        secs = estimate_seconds(CYCLEGAN_PAPER_CPU_SECONDS, scale, todo)
+        return warn_cpu_duration(f"CycleGAN preset {c.preset!r} (ngf {c.ngf}, {c.n_blocks} "
+                                 f"blocks, {c.image_size} x {c.image_size})", self.device,
+                                 secs, todo, "--preset cpu-demo, or gan.preset = \"cpu\"")
 
     def _periodic(self, end: int) -> None:
         c, it = self.config, self.iteration

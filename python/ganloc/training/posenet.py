@@ -21,7 +21,7 @@ Training is resumable: ``run_dir/last.pt`` holds the model, optimizer, learned l
 weights, sampler and RNG states; ``run_dir/loss_log.csv`` the loss log.
 
 Example:
-    >>> cfg = PoseTrainConfig.preset("cpu-demo", iterations=20)          # doctest: +SKIP
+    >>> cfg = PoseTrainConfig.from_preset("cpu-demo", iterations=20)          # doctest: +SKIP
     >>> result = train_posenet(x_train, poses_train, cfg, run_dir="runs/p")  # doctest: +SKIP
     >>> pred = predict_poses(result.model, x_test)                       # doctest: +SKIP
 """
@@ -43,11 +43,13 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ganloc import presets as _presets
 from ganloc._logging import logger
 from ganloc.evaluation.pose import PoseErrors, check_poses, evaluate_poses
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
 from ganloc.models.posenet import PoseNet, PoseNetSpec
 from ganloc.utils import CheckpointError, load_checkpoint, resolve_device, save_checkpoint
+from ganloc.utils.budget import POSENET_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 
 __all__ = [
     "METHODS",
@@ -172,29 +174,19 @@ class PoseTrainConfig:
         return cls(**dict(d))
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> PoseTrainConfig:
-        """A named preset (see :data:`PRESETS`) with field overrides.
+    def from_preset(cls, name: str, **overrides: Any) -> PoseTrainConfig:
+        """A preset of :data:`ganloc.presets.POSENET` with field overrides.
+
+        Presets: ``"paper"``, ``"cpu-demo"``, ``"tiny"``.
 
         Raises:
             ParameterError: Unknown preset or field.
         """
-        if name not in PRESETS:
-            raise ParameterError(f"preset: unknown {name!r}; choose from {sorted(PRESETS)}")
-        return cls.from_dict({**PRESETS[name], **overrides})
+        return cls.from_dict({**_presets.get("posenet", name), **overrides})
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    # Section IV-A: GoogLeNet, 256x256 inputs, Adam lr 1e-4 fixed, batch 75, <= 15,000
-    # iterations, Gaussian init. (beta is not given in the paper; 500 is PoseNet's
-    # outdoor value.)
-    "paper": {},
-    # A tiny network for CPU demos and the synthetic-route benchmark: width 1/8, 64x64
-    # inputs, no aux heads, lr 1e-3 (10x the paper's, to converge within the short
-    # budget). (Batch norm trained markedly slower than LRN at this size.)
-    "cpu-demo": {"iterations": 400, "batch_size": 32, "lr": 1e-3, "width": 0.125,
-                 "aux_heads": False, "norm": "lrn", "input_size": 64,
-                 "checkpoint_every": 100, "log_every": 10, "val_every": 100},
-}
+#: Named presets (field values on top of the dataclass defaults): :data:`ganloc.presets.POSENET`.
+PRESETS = _presets.POSENET
 
 
 # ---------------------------------------------------------------------------- statistics
@@ -609,6 +601,11 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
             raise ShapeError(f"val: {val_x.shape[1]} channels, training has {x.shape[1]}")
 
     device = resolve_device(cfg.device)
+    side = cfg.input_size or int(max(x.shape[2], x.shape[3]))
+    scale = cfg.width ** 2 * (side / 256) ** 2 * min(cfg.batch_size, x.shape[0]) / 75
+    warn_cpu_duration(f"PoseNet (width {cfg.width}, {side} x {side}, batch {cfg.batch_size})",
+                      device, estimate_seconds(POSENET_PAPER_CPU_SECONDS, scale, cfg.iterations),
+                      cfg.iterations, "pose.preset = \"cpu-demo\"")
     stats = pose_statistics(p)
     targets = _targets(p, stats)
     n = x.shape[0]
@@ -774,6 +771,8 @@ class PoseComparison:
         train_conditions: Method -> conditions it was trained on.
         train_seconds: Method -> training wall time.
         iterations_per_second: Method -> training speed.
+        parameters: Method -> parameter count of its network.
+        input_shape: Method -> (C, H, W) of its training inputs.
     """
 
     gt: dict[str, np.ndarray] = field(default_factory=dict)
@@ -782,6 +781,8 @@ class PoseComparison:
     train_conditions: dict[str, list[str]] = field(default_factory=dict)
     train_seconds: dict[str, float] = field(default_factory=dict)
     iterations_per_second: dict[str, float] = field(default_factory=dict)
+    parameters: dict[str, int] = field(default_factory=dict)
+    input_shape: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
 
 def compare_on_route(route: Any, train_conditions: Sequence[str],
@@ -827,7 +828,7 @@ def compare_on_route(route: Any, train_conditions: Sequence[str],
     """
     from ganloc.exceptions import GanlocValueError
 
-    cfg = config if config is not None else PoseTrainConfig.preset("cpu-demo")
+    cfg = config if config is not None else PoseTrainConfig.from_preset("cpu-demo")
     train_conditions = list(train_conditions)
     tests = [test_conditions] if isinstance(test_conditions, str) else list(test_conditions)
     if not train_conditions:
@@ -885,4 +886,6 @@ def compare_on_route(route: Any, train_conditions: Sequence[str],
         result.train_conditions[method] = list(tc)
         result.train_seconds[method] = res.seconds
         result.iterations_per_second[method] = res.iterations_per_second
+        result.parameters[method] = sum(int(q.numel()) for q in res.model.parameters())
+        result.input_shape[method] = tuple(int(v) for v in x.shape[1:])
     return result
