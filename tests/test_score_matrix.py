@@ -221,6 +221,36 @@ def test_properties_symmetry_range_identity(maps, seed):
     np.testing.assert_allclose(np.diag(s_aa)[non_constant], 1.0, atol=1e-5)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-30, 30), st.sampled_from([np.float32, np.float64]),
+       st.sampled_from(["gaussian", "uniform"]), st.integers(0, 2**32 - 1))
+def test_any_scale_with_matching_data_range_matches_skimage(exponent, dtype, window, seed):
+    """Issue 16.4: Q * s, D * s with data_range=s used to give all-NaN for s >= 1e10."""
+    rng = np.random.default_rng(seed)
+    s = 10.0**exponent
+    q = (rng.random((2, 20, 20)) * s).astype(dtype)
+    db = (rng.random((3, 20, 20)) * s).astype(dtype)
+    got = ganloc.score_matrix(q, db, normalize=False, data_range=s, window=window)
+    assert np.isfinite(got).all()
+    want = _skimage_matrix(q, db, window, normalize=False, data_range=s)
+    np.testing.assert_allclose(got, want, atol=TOL, rtol=0)
+    one = ganloc.ssim(q[0], db[1], normalize=False, data_range=s, window=window)
+    assert one == pytest.approx(want[0, 1], abs=1e-9)
+
+
+def test_values_far_outside_data_range_raise(rng):
+    q = rng.random((2, 16, 16)) * 1e9
+    with pytest.raises(ParameterError, match="data_range: .*q holds values up to"):
+        ganloc.score_matrix(q, q, normalize=False)
+    with pytest.raises(ParameterError, match="data_range"):
+        ganloc.ssim(q[0], q[1], normalize=False)
+    with pytest.raises(ParameterError, match="data_range"):
+        ganloc.score_matrix(q, q, data_range=1e-9)
+    with pytest.raises(ParameterError, match="k1: must lie in"):
+        ganloc.score_matrix(q, q, k1=1e-12)
+    assert np.isfinite(ganloc.score_matrix(q, q, normalize=False, data_range=1e9)).all()
+
+
 @pytest.mark.filterwarnings("ignore:.*fork.*:DeprecationWarning")
 def test_forked_child_does_not_hang(rng):
     """A fork (e.g. a DataLoader worker) of a process that used the thread pools."""

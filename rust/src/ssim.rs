@@ -97,6 +97,16 @@ impl Default for SsimParams {
     }
 }
 
+/// Smallest and largest accepted `k1`, `k2`: the constants `C = k²` (on values divided by
+/// `data_range`) and their products stay normal `f32` numbers, so no SSIM denominator can
+/// underflow to 0 or overflow.
+pub const K_RANGE: (f64, f64) = (1e-8, 1e4);
+
+/// Largest accepted `|value| / data_range` (after the optional normalisation). SSIM is computed
+/// on the values divided by `data_range`; up to this bound every term of the `f32` kernel
+/// (products of local means and variances up to ~1e33) stays finite.
+pub const MAX_SCALED_VALUE: f64 = 1e8;
+
 /// Validated, resolved SSIM constants.
 #[derive(Clone, Debug)]
 pub struct SsimKernel {
@@ -104,8 +114,10 @@ pub struct SsimKernel {
     w32: Vec<f32>,
     win: usize,
     cov_norm: f64,
+    /// `k1²` and `k2²`: the constants of the maps divided by `data_range`.
     c1: f64,
     c2: f64,
+    data_range: f64,
     normalize: bool,
 }
 
@@ -129,16 +141,36 @@ fn check_positive(arg: &'static str, v: f64) -> Result<()> {
     }
 }
 
+fn check_k(arg: &'static str, v: f64) -> Result<()> {
+    check_positive(arg, v)?;
+    let (lo, hi) = K_RANGE;
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(GanlocError::parameter(arg, format!("must lie in [{lo:e}, {hi:e}], got {v}")))
+    }
+}
+
 impl SsimParams {
     /// Validates the options and resolves the window.
     ///
     /// # Errors
-    /// [`GanlocError::Parameter`] for an even or too small `win_size`, or a `sigma`,
-    /// `data_range`, `k1` or `k2` that is not finite and positive.
+    /// [`GanlocError::Parameter`] for an even or too small `win_size`, a `sigma` or
+    /// `data_range` that is not finite and positive, or a `k1` or `k2` outside [`K_RANGE`].
     pub fn kernel(&self) -> Result<SsimKernel> {
         check_positive("data_range", self.data_range)?;
-        check_positive("k1", self.k1)?;
-        check_positive("k2", self.k2)?;
+        if self.normalize && 1.0 / self.data_range > MAX_SCALED_VALUE {
+            return Err(GanlocError::parameter(
+                "data_range",
+                format!(
+                    "is {}, but normalize=True maps values to [0, 1]: SSIM is computed on values / data_range, \
+                     which must stay within {MAX_SCALED_VALUE:e}",
+                    self.data_range
+                ),
+            ));
+        }
+        check_k("k1", self.k1)?;
+        check_k("k2", self.k2)?;
         if self.window == Window::Gaussian {
             check_positive("sigma", self.sigma)?;
         }
@@ -186,8 +218,9 @@ impl SsimParams {
             w64,
             win,
             cov_norm,
-            c1: (self.k1 * self.data_range).powi(2),
-            c2: (self.k2 * self.data_range).powi(2),
+            c1: self.k1 * self.k1,
+            c2: self.k2 * self.k2,
+            data_range: self.data_range,
             normalize: self.normalize,
         })
     }
@@ -253,6 +286,11 @@ fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKerne
         } else {
             x.iter_mut().for_each(|v| *v = 0.0);
         }
+    }
+    // SSIM of (x, y) with range L equals SSIM of (x / L, y / L) with range 1, whose terms
+    // stay in range for any scale of the values (see `MAX_SCALED_VALUE`).
+    if k.data_range != 1.0 {
+        x.iter_mut().for_each(|v| *v /= k.data_range);
     }
     let mean = x.iter().sum::<f64>() / x.len() as f64;
     let mu = filter_valid(&x, g, &k.w64);
@@ -509,16 +547,48 @@ fn run_units(isa: Isa, qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &Kern
     }
 }
 
-fn first_non_finite<T: Copy + Into<f64> + Sync>(x: ArrayView3<'_, T>, arg: &'static str) -> Result<()> {
-    let bad = x.axis_iter(Axis(0)).into_par_iter().enumerate().find_map_first(|(n, m)| {
-        m.indexed_iter().find(|(_, &v)| !v.into().is_finite()).map(|((r, c), &v)| (n, r, c, v.into()))
-    });
-    match bad {
-        None => Ok(()),
-        Some((n, r, c, v)) => {
-            Err(GanlocError::non_finite(arg, format!("contains non-finite values (first: {v} at [{n}, {r}, {c}])")))
+/// Checks that every value of `x` is finite and, without normalisation, that the values
+/// divided by `data_range` stay within [`MAX_SCALED_VALUE`].
+fn check_values<T: Copy + Into<f64> + Sync>(x: ArrayView3<'_, T>, arg: &'static str, k: &SsimKernel) -> Result<()> {
+    let per_map: Vec<std::result::Result<f64, (usize, usize, usize, f64)>> = x
+        .axis_iter(Axis(0))
+        .into_par_iter()
+        .enumerate()
+        .map(|(n, m)| {
+            let mut max_abs = 0.0f64;
+            for ((r, c), &v) in m.indexed_iter() {
+                let v: f64 = v.into();
+                if !v.is_finite() {
+                    return Err((n, r, c, v));
+                }
+                max_abs = max_abs.max(v.abs());
+            }
+            Ok(max_abs)
+        })
+        .collect();
+    let mut max_abs = 0.0f64;
+    for m in per_map {
+        match m {
+            Ok(v) => max_abs = max_abs.max(v),
+            Err((n, r, c, v)) => {
+                return Err(GanlocError::non_finite(
+                    arg,
+                    format!("contains non-finite values (first: {v} at [{n}, {r}, {c}])"),
+                ))
+            }
         }
     }
+    if !k.normalize && max_abs / k.data_range > MAX_SCALED_VALUE {
+        return Err(GanlocError::parameter(
+            "data_range",
+            format!(
+                "is {}, but {arg} holds values up to {max_abs:e}: SSIM is computed on values / data_range, which \
+                 must stay within {MAX_SCALED_VALUE:e} (pass the range the values span, or normalize=True)",
+                k.data_range
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Validates the shapes of a score-matrix call and returns the resolved kernel and map size.
@@ -609,8 +679,8 @@ where
     }
     let pool = Threads::new(threads)?;
     pool.install(|| {
-        first_non_finite(q, "q")?;
-        first_non_finite(db, "db")
+        check_values(q, "q", &k)?;
+        check_values(db, "db", &k)
     })?;
     if nq == 0 || nd == 0 {
         return Ok(());
@@ -734,8 +804,8 @@ where
     let qa = a.insert_axis(Axis(0));
     let qb = b.insert_axis(Axis(0));
     let (k, g) = check_inputs(&qa, &qb, params)?;
-    first_non_finite(qa, "a")?;
-    first_non_finite(qb, "b")?;
+    check_values(qa, "a", &k)?;
+    check_values(qb, "b", &k)?;
     let sa = map_stats(a, g, &k);
     let sb = map_stats(b, g, &k);
     let prod: Vec<f64> = sa.centered.iter().zip(&sb.centered).map(|(&x, &y)| x * y).collect();
@@ -802,8 +872,8 @@ mod tests {
                 }
                 let n = k.cov_norm;
                 let (va, vb, vab) = (n * (saa - ma * ma), n * (sbb - mb * mb), n * (sab - ma * mb));
-                total +=
-                    ((2.0 * ma * mb + k.c1) * (2.0 * vab + k.c2)) / ((ma * ma + mb * mb + k.c1) * (va + vb + k.c2));
+                let (c1, c2) = ((p.k1 * p.data_range).powi(2), (p.k2 * p.data_range).powi(2));
+                total += ((2.0 * ma * mb + c1) * (2.0 * vab + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2));
             }
         }
         total / ((h - win + 1) * (w - win + 1)) as f64
@@ -825,8 +895,8 @@ mod tests {
         let q = rand_maps(5, 23, 19, 1);
         let db = rand_maps(21, 23, 19, 2);
         for window in [Window::Gaussian, Window::Uniform] {
-            for normalize in [true, false] {
-                let p = SsimParams { window, normalize, ..Default::default() };
+            for (normalize, data_range) in [(true, 1.0), (false, 1.0), (true, 2.5), (false, 0.7)] {
+                let p = SsimParams { window, normalize, data_range, ..Default::default() };
                 for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
                     if !isa.supported() {
                         continue;
@@ -845,6 +915,57 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn any_scale_with_a_matching_data_range_gives_the_same_finite_scores() {
+        let q = rand_maps(3, 20, 20, 21);
+        let db = rand_maps(17, 20, 20, 22);
+        let p1 = SsimParams { normalize: false, ..Default::default() };
+        let want = score_matrix(q.view(), db.view(), &p1, None).expect("valid");
+        for e in (-30..=30).step_by(5) {
+            let s = 10f64.powi(e);
+            let (qs, ds) = (q.mapv(|v| f64::from(v) * s), db.mapv(|v| f64::from(v) * s));
+            let p = SsimParams { data_range: s, ..p1.clone() };
+            for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+                if !isa.supported() {
+                    continue;
+                }
+                let mut out = Array2::<f32>::zeros((3, 17));
+                score_matrix_into_isa(qs.view(), ds.view(), &p, None, out.view_mut(), &mut || true, isa)
+                    .expect("valid input");
+                for (g, w) in out.iter().zip(want.iter()) {
+                    assert!(g.is_finite() && (g - w).abs() < 1e-6, "scale {s:e} {isa:?}: {g} vs {w}");
+                }
+            }
+            let r = ssim_f64(qs.index_axis(Axis(0), 0), ds.index_axis(Axis(0), 0), &p).expect("valid");
+            assert!((r - f64::from(want[[0, 0]])).abs() < 1e-6, "scale {s:e}: {r}");
+        }
+    }
+
+    #[test]
+    fn values_far_outside_data_range_are_a_parameter_error() {
+        let q = rand_maps(2, 16, 16, 23).mapv(|v| v * 1e9);
+        let p = SsimParams { normalize: false, ..Default::default() };
+        let e = score_matrix(q.view(), q.view(), &p, None).expect_err("out of range");
+        assert!(matches!(e, GanlocError::Parameter { arg: "data_range", .. }), "{e}");
+        let ok = SsimParams { data_range: 1e9, ..p.clone() };
+        assert!(score_matrix(q.view(), q.view(), &ok, None).is_ok());
+        let tiny = SsimParams { data_range: 1e-9, ..Default::default() };
+        assert!(matches!(tiny.kernel(), Err(GanlocError::Parameter { arg: "data_range", .. })));
+        for (k1, k2) in [(1e-9, 0.03), (0.01, 1e5)] {
+            let bad = SsimParams { k1, k2, ..Default::default() };
+            assert!(matches!(bad.kernel(), Err(GanlocError::Parameter { .. })), "{k1} {k2}");
+        }
+        // The extreme accepted constants still give finite scores, also on constant maps.
+        let z = Array3::<f32>::zeros((1, 16, 16));
+        for (k1, k2) in [(K_RANGE.0, K_RANGE.0), (K_RANGE.1, K_RANGE.1)] {
+            let p = SsimParams { k1, k2, ..Default::default() };
+            let s = score_matrix(z.view(), z.view(), &p, None).expect("valid");
+            assert!((s[[0, 0]] - 1.0).abs() < 1e-6, "{k1} {k2}: {}", s[[0, 0]]);
+            let s = score_matrix(q.view(), z.view(), &p, None).expect("valid");
+            assert!(s.iter().all(|v| v.is_finite()));
         }
     }
 

@@ -83,12 +83,14 @@ def score_matrix(
             the Gaussian window (as scikit-image), 7 for the uniform one. A Gaussian window
             with an explicit ``win_size`` is truncated to that size and renormalised.
         sigma: Standard deviation of the Gaussian window.
-        data_range: Dynamic range L used in C1 = (k1 L)^2 and C2 = (k2 L)^2.
+        data_range: Dynamic range L used in C1 = (k1 L)^2 and C2 = (k2 L)^2. SSIM is
+            computed on the values divided by L (the same SSIM, and safe at any scale), so
+            ``|value| / L`` must stay within 1e8 (a ParameterError otherwise).
         normalize: Rescale each map to [0, 1] by its own min and max first (fused maps are
             unbounded channel sums); a constant map becomes all zeros. ``False`` uses the
             values as given.
-        k1: SSIM constant K1 > 0.
-        k2: SSIM constant K2 > 0.
+        k1: SSIM constant K1, in [1e-8, 1e4].
+        k2: SSIM constant K2, in [1e-8, 1e4].
         out: Optional writable float32 array of shape (Q, D), e.g. an ``np.memmap``, filled
             in place and returned. The inputs are packed block by block, so the call needs
             at most about 128 MiB on top of the inputs and ``out`` whatever Q and D: with
@@ -105,8 +107,9 @@ def score_matrix(
         TypeError: ``q``, ``db`` not float32/float64, or not 2-D/3-D.
         ShapeError: Different H, W; maps smaller than the window; ``out`` of the wrong
             shape.
-        ParameterError: Even or too small ``win_size``; ``sigma``, ``data_range``, ``k1``,
-            ``k2`` not finite and positive; bad ``threads`` or ``window``.
+        ParameterError: Even or too small ``win_size``; ``sigma``, ``data_range`` not finite
+            and positive, values more than 1e8 x ``data_range``; ``k1``, ``k2`` outside
+            [1e-8, 1e4]; bad ``threads`` or ``window``.
         NonFiniteError: NaN or Inf in ``q`` or ``db`` (found before anything is written).
         ValueError: ``out`` not a writable float32 ndarray (all of the above except
             TypeError are ValueErrors too).
