@@ -284,7 +284,36 @@ def test_identity_loss(domains) -> None:
         expect_a = F.l1_loss(t.G_A(b), b).item() * 2.5
     losses = t.train_step(a, b)
     assert losses["idt_A"] == pytest.approx(expect_a, rel=1e-5)
-    assert losses["G"] == pytest.approx(sum(losses[k] for k in LOSS_COLUMNS[1:7]), rel=1e-5)
+    assert losses["G"] == pytest.approx(sum(losses[k] for k in LOSS_COLUMNS[1:8]), rel=1e-5)
+
+
+def test_feature_consistency_loss(domains) -> None:
+    """L_feat (beyond the paper): 0 for identical translations, the logged term otherwise."""
+    t = CycleGANTrainer(tiny(lambda_feature=3.0, feature_layer="conv2", amp="none"), *domains)
+    a, b, _ = t.next_batch()
+    assert t._feature_indices() == [1, 4]  # conv1, conv2 (the conv outputs)
+    with torch.no_grad():
+        assert t.feature_consistency(a, a, b, b).item() == 0.0
+        fake_b, fake_a = t.G_A(a), t.G_B(b)
+        expect = t.feature_consistency(a, fake_b, b, fake_a).item()
+        # independent computation: instance-normalised conv outputs of G_A, per layer
+        def z(x, upto):
+            return F.instance_norm(t.G_A.model[: upto + 1](x))
+        ref = sum(F.l1_loss(z(x, i), z(y, i)).item()
+                  for x, y in ((a, fake_b), (b, fake_a)) for i in (1, 4)) / 2
+    assert expect == pytest.approx(ref, rel=1e-5)
+    assert expect > 0
+    losses = t.train_step(a, b)
+    assert losses["feat"] == pytest.approx(3.0 * expect, rel=1e-4)
+    assert losses["G"] == pytest.approx(sum(losses[k] for k in LOSS_COLUMNS[1:8]), rel=1e-5)
+    off = CycleGANTrainer(tiny(amp="none"), *domains)
+    assert off.train_step(*off.next_batch()[:2])["feat"] == 0.0
+
+
+@pytest.mark.parametrize("layer", ["conv4", "res2", "uconv1", 3])
+def test_feature_layer_validated(layer) -> None:
+    with pytest.raises(ParameterError, match="feature_layer"):
+        tiny(feature_layer=layer)  # the tiny preset has one residual block
 
 
 # ------------------------------------------------------------------ run dir and resume

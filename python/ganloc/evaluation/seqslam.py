@@ -58,6 +58,7 @@ __all__ = [
     "preprocess",
     "sad_matrix",
     "seqslam",
+    "seqslam_on_difference",
     "seqslam_search",
     "seqslam_velocities",
 ]
@@ -556,8 +557,39 @@ def seqslam(
     qa = preprocess(query_images, p)
     da = preprocess(db_images, p)
     diff = sad_matrix(qa, da, threads=threads)
-    dd = enhance_contrast(diff, p.r, overwrite=True, threads=threads)
-    del diff
+    return seqslam_on_difference(diff, p, return_scores=return_scores, threads=threads,
+                                 overwrite=True)
+
+
+def seqslam_on_difference(
+    diff: npt.ArrayLike,
+    preset: Union[str, SeqSLAMParams] = "openseqslam",
+    *,
+    return_scores: bool = False,
+    threads: Optional[int] = None,
+    overwrite: bool = False,
+    **overrides: Any,
+) -> SequenceMatches:
+    """SeqSLAM's contrast enhancement and trajectory search on any difference matrix.
+
+    The sequence half of :func:`seqslam`, for the differences of another method, e.g.
+    ``1 - S`` of fused-map SSIM scores (ganloc's ``ours_seqslam``) or of raw-pixel SSIM
+    (``ssim_seqslam``). The image options of ``preset`` (size, normalisation) are unused.
+
+    Args:
+        diff: (Q, D) differences, lower = more similar, finite.
+        preset: ``"openseqslam"``, ``"openseqslam2"`` or a :class:`SeqSLAMParams`
+            (``r``, ``ds``, velocities, ``window``, ``r_window``, ``border`` are used).
+        return_scores: Keep the aligned (Q, D) sequence score matrix.
+        threads: Worker threads.
+        overwrite: Enhance ``diff`` in place when it is a C-contiguous float32 array.
+        **overrides: Any :class:`SeqSLAMParams` field.
+
+    Returns:
+        A :class:`SequenceMatches`.
+    """
+    p = _params(preset, overrides)
+    dd = enhance_contrast(diff, p.r, overwrite=overwrite, threads=threads)
     return seqslam_search(dd, ds=p.ds, vmin=p.vmin, vmax=p.vmax, v_step=p.v_step,
                           window=p.window, r_window=p.r_window, border=p.border,
                           return_scores=return_scores, threads=threads)

@@ -47,6 +47,13 @@ class CycleGANConfig:
         lambda_cycle: Cycle-consistency weight omega of Eq. 3 (paper: 20; CycleGAN: 10).
         lambda_identity: Absolute weight of the L1 identity loss ``|G_AB(b) - b| +
             |G_BA(a) - a|`` (paper: 0; CycleGAN's default is 0.5 x lambda = 5).
+        lambda_feature: Weight of the encoder-feature consistency loss (beyond the paper;
+            0 = off, the paper): G_AB's encoder must give the same instance-normalised
+            activations, at every layer from conv1 to ``feature_layer``, for an image and
+            for its translation into the other domain
+            (:meth:`ganloc.training.CycleGANTrainer.feature_consistency`).
+        feature_layer: Deepest encoder layer of that loss (``"conv1"`` .. ``"conv3"`` or
+            ``"res<k>"``).
         pool_size: Image-pool capacity (50).
         lr: Adam learning rate.
         beta1: Adam beta1.
@@ -93,6 +100,8 @@ class CycleGANConfig:
     gan_mode: str = "lsgan"
     lambda_cycle: float = 20.0
     lambda_identity: float = 0.0
+    lambda_feature: float = 0.0
+    feature_layer: str = "conv3"
     pool_size: int = 50
     lr: float = 2e-4
     beta1: float = 0.9
@@ -154,7 +163,8 @@ class CycleGANConfig:
                 raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
             if v < lo:
                 raise ParameterError(f"{name}: must be >= {lo}, got {v}")
-        for name in ("init_gain", "lambda_cycle", "lambda_identity", "lr", "beta1", "beta2", "eps"):
+        for name in ("init_gain", "lambda_cycle", "lambda_identity", "lambda_feature", "lr",
+                     "beta1", "beta2", "eps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{name}: expected a number, got {type(v).__name__}")
@@ -182,6 +192,13 @@ class CycleGANConfig:
                 raise ParameterError(
                     f"{name}: must be one of {allowed}, got {getattr(self, name)!r}"
                 )
+        fl = self.feature_layer
+        if not isinstance(fl, str) or not (
+            fl in ("conv1", "conv2", "conv3")
+            or (fl.startswith("res") and fl[3:].isdigit() and 1 <= int(fl[3:]) <= self.n_blocks)
+        ):
+            raise ParameterError(f"feature_layer: must be conv1, conv2, conv3 or res1..res"
+                                 f"{self.n_blocks}, got {fl!r}")
         if self.image_size % 4:
             raise ParameterError(f"image_size: must be a multiple of 4, got {self.image_size}")
         if self.preprocess == "resize_and_crop" and self.load_size < self.image_size:

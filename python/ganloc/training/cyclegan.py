@@ -74,6 +74,7 @@ LOSS_COLUMNS: tuple[str, ...] = (
     "cycle_B",
     "idt_A",
     "idt_B",
+    "feat",
     "D_A",
     "D_B",
 )
@@ -152,6 +153,20 @@ def _digest(obj: Any, h: Optional[Any] = None) -> str:
     else:
         h.update(repr(obj).encode())
     return h.hexdigest() if top else ""
+
+
+def _encoder_activations(gen: ResnetGenerator, x: torch.Tensor,
+                         indices: Sequence[int]) -> list[torch.Tensor]:
+    """Outputs of ``gen.model[i]`` for each ``i`` in ``indices`` (ascending), one pass."""
+    out: list[torch.Tensor] = []
+    want = set(indices)
+    for i, module in enumerate(gen.model):
+        x = module(x)
+        if i in want:
+            out.append(x)
+            if len(out) == len(want):
+                break
+    return out
 
 
 def cpu_has_native_bf16() -> bool:
@@ -342,7 +357,7 @@ class CycleGANTrainer:
         if rng is None:
             rng = np.random.default_rng([c.seed, _STREAM_POOL, self.iteration])
         gan = self.gan_loss
-        lam, lam_id = c.lambda_cycle, c.lambda_identity
+        lam, lam_id, lam_f = c.lambda_cycle, c.lambda_identity, c.lambda_feature
         # --- generators (discriminators frozen, as upstream)
         _set_requires_grad([self.D_A, self.D_B], False)
         self.opt_G.zero_grad(set_to_none=True)
@@ -358,9 +373,14 @@ class CycleGANTrainer:
                 loss_idt_b = F.l1_loss(self.G_B(real_a).float(), real_a) * lam_id
             else:
                 loss_idt_a = loss_idt_b = torch.zeros((), device=real_a.device)
+            if lam_f > 0:
+                loss_feat = self.feature_consistency(real_a, fake_b, real_b, fake_a) * lam_f
+            else:
+                loss_feat = torch.zeros((), device=real_a.device)
         loss_cyc_a = F.l1_loss(rec_a.float(), real_a) * lam
         loss_cyc_b = F.l1_loss(rec_b.float(), real_b) * lam
-        loss_g = loss_g_a + loss_g_b + loss_cyc_a + loss_cyc_b + loss_idt_a + loss_idt_b
+        loss_g = (loss_g_a + loss_g_b + loss_cyc_a + loss_cyc_b + loss_idt_a + loss_idt_b
+                  + loss_feat)
         loss_g.backward()
         self.opt_G.step()
         # --- discriminators
@@ -389,6 +409,7 @@ class CycleGANTrainer:
                     loss_cyc_b,
                     loss_idt_a,
                     loss_idt_b,
+                    loss_feat,
                     loss_d_a,
                     loss_d_b,
                 ]
@@ -399,6 +420,45 @@ class CycleGANTrainer:
             .tolist()
         )
         return dict(zip(LOSS_COLUMNS, vals))
+
+    def feature_consistency(self, real_a: torch.Tensor, fake_b: torch.Tensor,
+                            real_b: torch.Tensor, fake_a: torch.Tensor) -> torch.Tensor:
+        """Encoder-feature consistency of G_AB across its own translations (beyond the paper).
+
+        The fused features come from G_AB's encoder for every condition, so the encoder
+        should describe a place the same way whatever its appearance. Each image and its
+        translation into the other domain (same place, other appearance; the translation
+        detached, so the generators are not pushed towards the identity) are encoded by
+        G_AB, and the mean L1 distance between their instance-normalised activations
+        (each channel standardised per image, so shrinking the activations cannot lower
+        the loss) is averaged over the encoder layers conv1 .. ``config.feature_layer``::
+
+            L_feat = mean_l ( |z_l(a) - z_l(G_AB(a))|_1 + |z_l(b) - z_l(G_BA(b))|_1 )
+
+        Args:
+            real_a: (N, 3, S, S) domain-A images in [-1, 1].
+            fake_b: (N, 3, S, S) their translations G_AB(real_a).
+            real_b: (N, 3, S, S) domain-B images.
+            fake_a: (N, 3, S, S) their translations G_BA(real_b).
+
+        Returns:
+            The unweighted loss (a scalar tensor).
+        """
+        idx = self._feature_indices()
+        pairs = ((real_a, fake_b.detach()), (real_b, fake_a.detach()))
+        total = torch.zeros((), device=real_a.device)
+        for x, y in pairs:
+            fx = _encoder_activations(self.G_A, torch.cat([x, y]), idx)
+            for f in fx:
+                z = F.instance_norm(f.float())
+                total = total + F.l1_loss(z[: len(x)], z[len(x):])
+        return total / len(idx)
+
+    def _feature_indices(self) -> list[int]:
+        layers = self.G_A.layers()
+        names = list(layers)
+        last = names.index(self.config.feature_layer)
+        return [layers[n].conv for n in names[: last + 1]]
 
     def next_batch(self) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
         """The augmented A and B batches of the current iteration, on the device."""
