@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -249,6 +250,69 @@ def test_values_far_outside_data_range_raise(rng):
     with pytest.raises(ParameterError, match="k1: must lie in"):
         ganloc.score_matrix(q, q, k1=1e-12)
     assert np.isfinite(ganloc.score_matrix(q, q, normalize=False, data_range=1e9)).all()
+
+
+def _threads_calls():
+    """One call per public function that takes ``threads`` (flow_match has no threads)."""
+    from ganloc.evaluation import metrics
+    from ganloc.evaluation import seqslam as ss
+
+    maps = np.random.default_rng(3).random((2, 16, 16), dtype=np.float32)
+    s = np.random.default_rng(4).random((6, 6))
+    gt = metrics.gt_from_tolerance(6, 6, 1)
+    return {
+        "score_matrix": lambda t: ganloc.score_matrix(maps, maps, threads=t),
+        "best_matches": lambda t: metrics.best_matches(s, threads=t),
+        "pr_curve": lambda t: metrics.pr_curve(s, gt, threads=t),
+        "pr_curve multi": lambda t: metrics.pr_curve(s, gt, protocol="multi", threads=t),
+        "binary_pr_curve": lambda t: metrics.binary_pr_curve(s.ravel() > 0.5, s.ravel(),
+                                                             threads=t),
+        "recall_at_k": lambda t: metrics.recall_at_k(s, gt, threads=t),
+        "evaluate": lambda t: metrics.evaluate(s, gt, threads=t),
+        "sad_matrix": lambda t: ss.sad_matrix(maps, maps, threads=t),
+        "enhance_contrast": lambda t: ss.enhance_contrast(s, 4, threads=t),
+        "seqslam_search": lambda t: ss.seqslam_search(s, ds=2, threads=t),
+    }
+
+
+@pytest.mark.parametrize("name", list(_threads_calls()))
+def test_threads_follow_one_rule_everywhere(name):
+    """Issue 16.5: the same rule for every function; bool is a TypeError."""
+    call = _threads_calls()[name]
+    limit = max(4 * (os.cpu_count() or 1), 8)
+    call(None)
+    call(1)
+    call(np.int64(2))
+    for bad in (True, False, np.bool_(True), 1.5, "2"):
+        with pytest.raises(TypeError, match="threads"):
+            call(bad)
+    for bad in (0, -1, limit + 1, 10**6, 10**30):
+        t = time.perf_counter()
+        with pytest.raises(ParameterError, match=rf"threads: must be an integer in 1\.\.={limit}"):
+            call(bad)
+        assert time.perf_counter() - t < 1.0  # rejected up front, no pool is built
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc")
+def test_thread_pools_are_not_kept_per_thread_count(rng):
+    """Issue 16.5: threads=1..N used to leave one pool per count alive (1,832 OS threads)."""
+    q = rng.random((2, 16, 16), dtype=np.float32)
+    limit = max(4 * (os.cpu_count() or 1), 8)
+
+    def n_threads() -> int:
+        return len(os.listdir("/proc/self/task"))
+
+    ganloc.score_matrix(q, q)  # the global pool exists
+    before = n_threads()
+    sizes = list(range(1, limit + 1))
+    for _ in range(2):
+        for t in sizes:
+            ganloc.score_matrix(q, q, threads=t)
+    kept = sum(sorted(sizes)[-4:])  # at most four cached pools, the last four sizes
+    deadline = time.monotonic() + 10
+    while n_threads() - before > kept and time.monotonic() < deadline:
+        time.sleep(0.05)  # dropped pools' threads exit asynchronously
+    assert n_threads() - before <= kept, (n_threads(), before, kept)
 
 
 @pytest.mark.filterwarnings("ignore:.*fork.*:DeprecationWarning")

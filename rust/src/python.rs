@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 
 use crate::error::GanlocError;
 
+mod args;
 mod pr;
 mod seqslam;
 mod ssim;

@@ -180,7 +180,7 @@ const SAD_Q_CHUNK: usize = 8;
 /// # Errors
 /// [`GanlocError::Shape`] when `q` and `db` differ in (H, W) or the images are empty,
 /// [`GanlocError::NonFinite`] for NaN/Inf pixels, [`GanlocError::Parameter`] for
-/// `threads = Some(0)`.
+/// a `threads` that [`crate::parallel::Threads::new`] rejects.
 pub fn sad_matrix<T: SadPixel>(
     q: ArrayView3<'_, T>,
     db: ArrayView3<'_, T>,
@@ -300,7 +300,7 @@ fn first_non_finite_2d(x: ArrayView2<'_, f32>, arg: &'static str) -> Result<()> 
 ///
 /// # Errors
 /// [`GanlocError::Parameter`] when `r < 2` (the window would hold one value), or
-/// `threads = Some(0)`; [`GanlocError::NonFinite`] for NaN/Inf entries (checked first).
+/// a `threads` that [`crate::parallel::Threads::new`] rejects; [`GanlocError::NonFinite`] for NaN/Inf entries (checked first).
 pub fn enhance_contrast(mut m: ArrayViewMut2<'_, f32>, r: usize, threads: Option<usize>) -> Result<()> {
     if r < 2 {
         return Err(GanlocError::parameter("r", format!("must be >= 2 (the window is j - r/2 ..= j + r/2), got {r}")));
@@ -1398,7 +1398,7 @@ fn check_search(nq: usize, nd: usize, p: &SearchParams) -> Result<Vec<Vec<usize>
 /// queries; `false` stops with [`GanlocError::Interrupted`].
 ///
 /// # Errors
-/// [`GanlocError::Parameter`] for invalid options or `threads = Some(0)`,
+/// [`GanlocError::Parameter`] for invalid options or a `threads` that [`crate::parallel::Threads::new`] rejects,
 /// [`GanlocError::Shape`] for a `scores` of the wrong shape or a database shorter than every
 /// trajectory, [`GanlocError::NonFinite`] for NaN/Inf in `dd`.
 pub fn search(

@@ -635,7 +635,7 @@ const QUERY_CHUNK: usize = 8;
 ///
 /// # Errors
 /// [`GanlocError::Shape`] for mismatched or too small maps or a wrong `out` shape,
-/// [`GanlocError::Parameter`] for invalid options or `threads = Some(0)`,
+/// [`GanlocError::Parameter`] for invalid options or a `threads` that [`crate::parallel::Threads::new`] rejects,
 /// [`GanlocError::NonFinite`] for NaN/Inf inputs (checked before anything is written).
 pub fn score_matrix_into<TQ, TD>(
     q: ArrayView3<'_, TQ>,

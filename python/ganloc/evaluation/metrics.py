@@ -513,12 +513,6 @@ def _as_scores(x: Any, name: str, ndim: int) -> npt.NDArray[np.floating[Any]]:
     return np.ascontiguousarray(a)
 
 
-def _check_threads(threads: Optional[int]) -> None:
-    if threads is not None and (isinstance(threads, bool)
-                                or not isinstance(threads, (int, np.integer)) or threads < 1):
-        raise ParameterError(f"threads: must be an integer >= 1 or None, got {threads!r}")
-
-
 def _check_binned(binned: Optional[int]) -> Optional[int]:
     if binned is None:
         return None
@@ -574,7 +568,6 @@ def best_matches(
         TypeError: Wrong dtype. ShapeError: Not 2-D or empty. NonFiniteError: NaN/Inf.
     """
     s = _as_scores(scores, "scores", 2)
-    _check_threads(threads)
     idx, val, _ = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better),
                                      threads=threads)
     return idx, val
@@ -688,7 +681,6 @@ def pr_curve(
     """
     protocol = _check_protocol(protocol)  # type: ignore[assignment]
     s = _as_scores(scores, "scores", 2)
-    _check_threads(threads)
     nb = _check_binned(binned)
     g = _resolve_gt(gt, soft, s.shape)
     if protocol == "multi":
@@ -742,7 +734,6 @@ def binary_pr_curve(
         raise ShapeError(f"y_true: must have the shape of y_score {s.shape}, got {y.shape}")
     if not y.any():
         raise GanlocValueError("y_true: has no positive label, so recall is undefined")
-    _check_threads(threads)
     raw, gap = _core.pr_binary_curve(s, np.ascontiguousarray(y),
                                      higher_is_better=bool(higher_is_better),
                                      binned=_check_binned(binned), threads=threads)
@@ -870,7 +861,6 @@ def recall_at_k(
     """
     k = _check_ks(ks)
     s = _as_scores(scores, "scores", 2)
-    _check_threads(threads)
     g = _resolve_gt(gt, soft, s.shape)
     _, _, rank = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
                                     threads=threads)
@@ -991,7 +981,6 @@ def evaluate(
     protocol = _check_protocol(protocol)  # type: ignore[assignment]
     k = _check_ks(ks)
     s = _as_scores(scores, "scores", 2)
-    _check_threads(threads)
     g = _resolve_gt(gt, soft, s.shape)
     idx, val, rank = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
                                         threads=threads)

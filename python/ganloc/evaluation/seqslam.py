@@ -200,12 +200,6 @@ def _check_int(x: Any, name: str, minimum: int) -> int:
     return int(x)
 
 
-def _check_threads(threads: Optional[int]) -> Optional[int]:
-    if threads is None:
-        return None
-    return _check_int(threads, "threads", 1)
-
-
 def _images(x: Any, name: str) -> npt.NDArray[Any]:
     """(N, H, W) or (N, H, W, 3) array of images, uint8 or float in [0, 1]."""
     if x is None or isinstance(x, (str, bytes)):
@@ -382,7 +376,7 @@ def sad_matrix(q: npt.ArrayLike, db: npt.ArrayLike, *, threads: Optional[int] = 
     qa, da = arrs
     if not (qa.dtype == np.uint8 and da.dtype == np.uint8):
         qa, da = qa.astype(np.float32, copy=False), da.astype(np.float32, copy=False)
-    return _core.sad_matrix(qa, da, threads=_check_threads(threads))
+    return _core.sad_matrix(qa, da, threads=threads)
 
 
 def enhance_contrast(diff: npt.ArrayLike, r: int = 10, *, overwrite: bool = False,
@@ -411,7 +405,7 @@ def enhance_contrast(diff: npt.ArrayLike, r: int = 10, *, overwrite: bool = Fals
         raise TypeError(f"diff: expected a 2-D (Q, D) array, got shape {a.shape}")
     if not (overwrite and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable):
         a = np.array(a, dtype=np.float32, order="C", copy=True)
-    _core.enhance_contrast_inplace(a, r, threads=_check_threads(threads))
+    _core.enhance_contrast_inplace(a, r, threads=threads)
     return a
 
 
@@ -488,7 +482,7 @@ def seqslam_search(
     scores = np.empty(a.shape, dtype=np.float32) if return_scores else None
     bi, _bs, bv, sc, ratio, valid, length = _core.seqslam_search(
         a, ds=ds, velocities=vel, window=window, r_window=r_window, border=border,
-        scores=scores, threads=_check_threads(threads))
+        scores=scores, threads=threads)
     velarr = np.asarray(vel, dtype=np.float64)
     velocity = np.where(bv >= 0, velarr[np.maximum(bv, 0)], 0.0)
     n_bad = int((~valid).sum())

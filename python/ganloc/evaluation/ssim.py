@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ganloc import _core
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ShapeError
 
 __all__ = ["score_matrix", "ssim"]
 
@@ -35,14 +35,6 @@ def _as_maps(x: Any, name: str, ndims: tuple[int, ...]) -> npt.NDArray[np.floati
     if not arr.dtype.isnative:
         arr = arr.astype(arr.dtype.newbyteorder("="))
     return arr
-
-
-def _check_options(win_size: Optional[int], threads: Optional[int]) -> None:
-    if win_size is not None and (not isinstance(win_size, (int, np.integer)) or win_size < 3
-                                 or win_size % 2 == 0):
-        raise ParameterError(f"win_size: must be an odd integer >= 3, got {win_size!r}")
-    if threads is not None and (not isinstance(threads, (int, np.integer)) or threads < 1):
-        raise ParameterError(f"threads: must be an integer >= 1 or None, got {threads!r}")
 
 
 def score_matrix(
@@ -96,15 +88,16 @@ def score_matrix(
             at most about 128 MiB on top of the inputs and ``out`` whatever Q and D: with
             memory-mapped ``q``, ``db`` and ``out``, a database larger than RAM is scored
             with bounded memory.
-        threads: Number of worker threads; ``None`` uses all cores (or
-            ``RAYON_NUM_THREADS``).
+        threads: Number of worker threads, 1 ..= 4 x the cores (at least 8); ``None``
+            uses all cores (or ``RAYON_NUM_THREADS``).
 
     Returns:
         The (Q, D) float32 score matrix (``out`` itself when given). Values lie in [-1, 1];
         higher means more similar.
 
     Raises:
-        TypeError: ``q``, ``db`` not float32/float64, or not 2-D/3-D.
+        TypeError: ``q``, ``db`` not float32/float64, or not 2-D/3-D; an option of the
+            wrong type (e.g. ``sigma="abc"``, ``threads=True``), named in the message.
         ShapeError: Different H, W; maps smaller than the window; ``out`` of the wrong
             shape.
         ParameterError: Even or too small ``win_size``; ``sigma``, ``data_range`` not finite
@@ -128,24 +121,10 @@ def score_matrix(
         qa = qa[None]
     if da.ndim == 2:
         da = da[None]
-    _check_options(win_size, threads)
-    if out is not None:
-        if not isinstance(out, np.ndarray):
-            raise ShapeError(f"out: expected a numpy array, got {type(out).__name__}")
-        if out.dtype != np.float32:
-            raise ShapeError(f"out: expected dtype float32, got {out.dtype}")
-        if out.shape != (qa.shape[0], da.shape[0]):
-            raise ShapeError(
-                f"out: must have shape ({qa.shape[0]}, {da.shape[0]}), got {out.shape}"
-            )
-        if not out.flags.writeable:
-            raise ShapeError("out: array is read-only")
-        if not out.dtype.isnative:
-            raise ShapeError("out: array must be in native byte order")
+    # The core checks every option (types and ranges, `out` included) and names it.
     res = _core.score_matrix(
-        qa, da, window=window, win_size=win_size, sigma=float(sigma),
-        data_range=float(data_range), normalize=bool(normalize), k1=float(k1), k2=float(k2),
-        out=out, threads=threads,
+        qa, da, window=window, win_size=win_size, sigma=sigma, data_range=data_range,
+        normalize=bool(normalize), k1=k1, k2=k2, out=out, threads=threads,
     )
     if out is not None:
         return out
@@ -192,8 +171,7 @@ def ssim(
     ba = _as_maps(b, "b", (2,))
     if aa.shape != ba.shape:
         raise ShapeError(f"b: must have the shape of a {aa.shape}, got {ba.shape}")
-    _check_options(win_size, None)
     return float(_core.ssim(
-        aa, ba, window=window, win_size=win_size, sigma=float(sigma),
-        data_range=float(data_range), normalize=bool(normalize), k1=float(k1), k2=float(k2),
+        aa, ba, window=window, win_size=win_size, sigma=sigma, data_range=data_range,
+        normalize=bool(normalize), k1=k1, k2=k2,
     ))

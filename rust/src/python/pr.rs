@@ -4,7 +4,7 @@
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
-use super::to_py;
+use super::{args, to_py};
 use crate::error::GanlocError;
 use crate::parallel::Threads;
 use crate::pr::{self, GroundTruth, PrCurve};
@@ -102,8 +102,8 @@ fn pr_scan_rows<'py>(
     py: Python<'py>,
     scores: Scores2<'py>,
     gt: Option<GtArgs<'py>>,
-    higher_is_better: bool,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>)> {
     let t = Threads::new(threads).map_err(to_py)?;
     let g = gt.as_ref().map(gt_view).transpose()?;
@@ -124,19 +124,22 @@ fn pr_scan_rows<'py>(
 /// The "single" or "vprbench" curve of one predicted match per query, plus the per-query
 /// outcome (1 correct, 0 wrong, -1 no prediction, -2 ignored).
 #[pyfunction]
-#[pyo3(signature = (best_index, confidence, gt, *, higher_is_better=true, protocol="single"))]
+#[pyo3(
+    signature = (best_index, confidence, gt, *, higher_is_better=true, protocol="single".to_owned()),
+    text_signature = "(best_index, confidence, gt, *, higher_is_better=True, protocol='single')"
+)]
 fn pr_matches_curve<'py>(
     py: Python<'py>,
     best_index: PyReadonlyArray1<'py, i64>,
     confidence: PyReadonlyArray1<'py, f64>,
     gt: GtArgs<'py>,
-    higher_is_better: bool,
-    protocol: &str,
+    #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
+    #[pyo3(from_py_with = args::protocol_arg)] protocol: String,
 ) -> PyResult<(CurveTuple<'py>, Bound<'py, PyArray1<i8>>)> {
     let g = gt_view(&gt)?;
     let b = best_index.as_array();
     let c = confidence.as_array();
-    let vpr = match protocol {
+    let vpr = match protocol.as_str() {
         "single" => false,
         "vprbench" => true,
         other => {
@@ -165,9 +168,9 @@ fn pr_multi_curve<'py>(
     py: Python<'py>,
     scores: Scores2<'py>,
     gt: GtArgs<'py>,
-    higher_is_better: bool,
-    binned: Option<usize>,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
+    #[pyo3(from_py_with = args::binned_arg)] binned: Option<usize>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<(CurveTuple<'py>, Option<f64>)> {
     let t = Threads::new(threads).map_err(to_py)?;
     let g = gt_view(&gt)?;
@@ -199,9 +202,9 @@ fn pr_binary_curve<'py>(
     py: Python<'py>,
     scores: Scores1<'py>,
     labels: PyReadonlyArray1<'py, bool>,
-    higher_is_better: bool,
-    binned: Option<usize>,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
+    #[pyo3(from_py_with = args::binned_arg)] binned: Option<usize>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<(CurveTuple<'py>, Option<f64>)> {
     let t = Threads::new(threads).map_err(to_py)?;
     let l = labels.as_array();

@@ -1,9 +1,9 @@
 //! Glue for `rust/src/seqslam.rs` (SeqSLAM) and `rust/src/flow.rs` (network-flow matching).
 
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2, PyReadonlyArray3, PyReadwriteArray2};
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::prelude::*;
 
-use super::{run_detached, to_py};
+use super::{args, run_detached, to_py};
 use crate::flow as core_flow;
 use crate::seqslam::{self as core, Border, SearchParams, SeqWindow};
 
@@ -21,7 +21,7 @@ fn sad_matrix<'py>(
     py: Python<'py>,
     q: Images<'py>,
     db: Images<'py>,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Bound<'py, numpy::PyArray2<f32>>> {
     let mut out = None;
     match (&q, &db) {
@@ -53,10 +53,11 @@ fn sad_matrix<'py>(
 #[pyo3(signature = (diff, r, *, threads=None))]
 fn enhance_contrast_inplace(
     py: Python<'_>,
-    mut diff: PyReadwriteArray2<'_, f32>,
-    r: usize,
-    threads: Option<usize>,
+    diff: Bound<'_, PyAny>,
+    #[pyo3(from_py_with = args::r_arg)] r: usize,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<()> {
+    let mut diff = args::writable_f32(&diff, "diff")?;
     let d = diff.as_array_mut();
     run_detached(py, |_| core::enhance_contrast(d, r, threads))
 }
@@ -64,7 +65,12 @@ fn enhance_contrast_inplace(
 /// See `ganloc.evaluation.seqslam.seqslam_velocities`.
 #[pyfunction]
 #[pyo3(signature = (ds, vmin, vmax, v_step=None))]
-fn seqslam_velocities(ds: usize, vmin: f64, vmax: f64, v_step: Option<f64>) -> PyResult<Vec<f64>> {
+fn seqslam_velocities(
+    #[pyo3(from_py_with = args::ds_arg)] ds: usize,
+    #[pyo3(from_py_with = args::vmin_arg)] vmin: f64,
+    #[pyo3(from_py_with = args::vmax_arg)] vmax: f64,
+    #[pyo3(from_py_with = args::v_step_arg)] v_step: Option<f64>,
+) -> PyResult<Vec<f64>> {
     core::velocities(ds, vmin, vmax, v_step).map_err(to_py)
 }
 
@@ -81,24 +87,27 @@ type SearchOut<'py> = (
 /// See `ganloc.evaluation.seqslam.seqslam_search`. Returns (best_index, best_start,
 /// best_velocity, best_score, ratio, valid, length).
 #[pyfunction]
-#[pyo3(signature = (dd, *, ds, velocities, window="centred", r_window=10, border="truncate", scores=None, threads=None))]
+#[pyo3(
+    signature = (dd, *, ds, velocities, window="centred".to_owned(), r_window=10, border="truncate".to_owned(), scores=None, threads=None),
+    text_signature = "(dd, *, ds, velocities, window='centred', r_window=10, border='truncate', scores=None, threads=None)"
+)]
 #[allow(clippy::too_many_arguments)]
 fn seqslam_search<'py>(
     py: Python<'py>,
     dd: PyReadonlyArray2<'py, f32>,
-    ds: usize,
+    #[pyo3(from_py_with = args::ds_arg)] ds: usize,
     velocities: Vec<f64>,
-    window: &str,
-    r_window: usize,
-    border: &str,
-    scores: Option<PyReadwriteArray2<'py, f32>>,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = args::window_arg)] window: String,
+    #[pyo3(from_py_with = args::r_window_arg)] r_window: usize,
+    #[pyo3(from_py_with = args::border_arg)] border: String,
+    scores: Option<Bound<'py, PyAny>>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<SearchOut<'py>> {
     let window: SeqWindow = window.parse().map_err(to_py)?;
     let border: Border = border.parse().map_err(to_py)?;
     let p = SearchParams { ds, velocities, window, r_window, border };
     let d = dd.as_array();
-    let mut scores = scores;
+    let mut scores = scores.filter(|s| !s.is_none()).map(|s| args::writable_f32(&s, "scores")).transpose()?;
     let sv = scores.as_mut().map(|s| s.as_array_mut());
     let mut out = None;
     run_detached(py, |kg| {
@@ -125,8 +134,8 @@ type FlowOut<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<bool>>, Boun
 fn flow_match<'py>(
     py: Python<'py>,
     cost: PyReadonlyArray2<'py, f32>,
-    fan_out: usize,
-    hidden_cost: f64,
+    #[pyo3(from_py_with = args::fan_out_arg)] fan_out: usize,
+    #[pyo3(from_py_with = args::hidden_cost_arg)] hidden_cost: f64,
 ) -> PyResult<FlowOut<'py>> {
     let c = cost.as_array();
     let mut out = None;

@@ -1,9 +1,9 @@
 //! Glue for the SSIM functions of `rust/src/ssim.rs`.
 
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyReadonlyArray3, PyReadwriteArray2};
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::prelude::*;
 
-use super::{run_detached, to_py};
+use super::{args, run_detached, to_py};
 use crate::ssim::{self as core_ssim, Isa, SsimParams, Window};
 
 /// A stack of maps in either float dtype.
@@ -67,25 +67,29 @@ fn fill(
 
 /// See `ganloc.score_matrix`.
 #[pyfunction]
-#[pyo3(signature = (q, db, *, window="gaussian", win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03, out=None, threads=None))]
+#[pyo3(
+    signature = (q, db, *, window="gaussian".to_owned(), win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03, out=None, threads=None),
+    text_signature = "(q, db, *, window='gaussian', win_size=None, sigma=1.5, data_range=1.0, normalize=True, k1=0.01, k2=0.03, out=None, threads=None)"
+)]
 #[allow(clippy::too_many_arguments)]
 fn score_matrix<'py>(
     py: Python<'py>,
     q: Maps3<'py>,
     db: Maps3<'py>,
-    window: &str,
-    win_size: Option<usize>,
-    sigma: f64,
-    data_range: f64,
-    normalize: bool,
-    k1: f64,
-    k2: f64,
-    out: Option<PyReadwriteArray2<'py, f32>>,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = args::window_arg)] window: String,
+    #[pyo3(from_py_with = args::win_size_arg)] win_size: Option<usize>,
+    #[pyo3(from_py_with = args::sigma_arg)] sigma: f64,
+    #[pyo3(from_py_with = args::data_range_arg)] data_range: f64,
+    #[pyo3(from_py_with = args::normalize_arg)] normalize: bool,
+    #[pyo3(from_py_with = args::k1_arg)] k1: f64,
+    #[pyo3(from_py_with = args::k2_arg)] k2: f64,
+    out: Option<Bound<'py, PyAny>>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Option<Bound<'py, PyArray2<f32>>>> {
-    let p = params(window, win_size, sigma, data_range, normalize, k1, k2)?;
-    match out {
-        Some(mut out) => {
+    let p = params(&window, win_size, sigma, data_range, normalize, k1, k2)?;
+    match out.filter(|o| !o.is_none()) {
+        Some(out) => {
+            let mut out = args::writable_f32(&out, "out")?;
             fill(py, &q, &db, &p, threads, out.as_array_mut())?;
             Ok(None)
         }
@@ -100,21 +104,24 @@ fn score_matrix<'py>(
 
 /// See `ganloc.ssim`.
 #[pyfunction]
-#[pyo3(signature = (a, b, *, window="gaussian", win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03))]
+#[pyo3(
+    signature = (a, b, *, window="gaussian".to_owned(), win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03),
+    text_signature = "(a, b, *, window='gaussian', win_size=None, sigma=1.5, data_range=1.0, normalize=True, k1=0.01, k2=0.03)"
+)]
 #[allow(clippy::too_many_arguments)]
 fn ssim(
     py: Python<'_>,
     a: Map2<'_>,
     b: Map2<'_>,
-    window: &str,
-    win_size: Option<usize>,
-    sigma: f64,
-    data_range: f64,
-    normalize: bool,
-    k1: f64,
-    k2: f64,
+    #[pyo3(from_py_with = args::window_arg)] window: String,
+    #[pyo3(from_py_with = args::win_size_arg)] win_size: Option<usize>,
+    #[pyo3(from_py_with = args::sigma_arg)] sigma: f64,
+    #[pyo3(from_py_with = args::data_range_arg)] data_range: f64,
+    #[pyo3(from_py_with = args::normalize_arg)] normalize: bool,
+    #[pyo3(from_py_with = args::k1_arg)] k1: f64,
+    #[pyo3(from_py_with = args::k2_arg)] k2: f64,
 ) -> PyResult<f64> {
-    let p = params(window, win_size, sigma, data_range, normalize, k1, k2)?;
+    let p = params(&window, win_size, sigma, data_range, normalize, k1, k2)?;
     with_view!(Map2, &a, |av| with_view!(Map2, &b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, &p)))).map_err(to_py)
 }
 
