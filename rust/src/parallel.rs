@@ -7,7 +7,9 @@
 //! recently used one is dropped, and its threads exit), so a program that tries many thread
 //! counts does not pile up OS threads.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
 
 use crate::error::{GanlocError, Result};
 
@@ -82,6 +84,60 @@ impl Threads {
     /// Always `false` (a pool has at least one thread); for clippy's `len_without_is_empty`.
     pub fn is_empty(&self) -> bool {
         false
+    }
+}
+
+/// How often [`Threads::install_polled`] asks whether to keep going.
+pub const POLL_INTERVAL: Duration = Duration::from_millis(20);
+
+impl Threads {
+    /// Runs `f(stop)` on this pool while the calling thread calls `keep_going` every
+    /// [`POLL_INTERVAL`] (and once more when `f` is done). When `keep_going` returns `false`,
+    /// `stop` is set; `f` should check it often (every few milliseconds of work) and return
+    /// early, and the call then returns [`GanlocError::Interrupted`].
+    ///
+    /// The calling thread only waits and polls (it need not be a worker), so `keep_going`
+    /// may do things only that thread can, such as checking Python's signals.
+    ///
+    /// # Errors
+    /// [`GanlocError::Interrupted`] when `keep_going` returned `false`.
+    pub fn install_polled<R: Send>(
+        &self,
+        keep_going: &mut dyn FnMut() -> bool,
+        f: impl FnOnce(&AtomicBool) -> R + Send,
+    ) -> Result<R> {
+        let stop = AtomicBool::new(false);
+        let done = AtomicBool::new(false);
+        let mut out = None;
+        let caller = std::thread::current();
+        // The same scope body for the global pool and an own pool (a macro, so that the
+        // closure's scope lifetime is inferred at each use).
+        macro_rules! body {
+            () => {
+                |s| {
+                    let (out, stop, done) = (&mut out, &stop, &done);
+                    s.spawn(move |_| {
+                        *out = Some(f(stop));
+                        done.store(true, Ordering::Release);
+                        caller.unpark();
+                    });
+                    while !done.load(Ordering::Acquire) {
+                        std::thread::park_timeout(POLL_INTERVAL);
+                        if !done.load(Ordering::Acquire) && !stop.load(Ordering::Relaxed) && !keep_going() {
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                    }
+                }
+            };
+        }
+        match &self.0 {
+            None => rayon::in_place_scope(body!()),
+            Some(p) => p.in_place_scope(body!()),
+        }
+        if stop.load(Ordering::Relaxed) || !keep_going() {
+            return Err(GanlocError::Interrupted);
+        }
+        out.ok_or(GanlocError::Interrupted)
     }
 }
 
@@ -188,5 +244,44 @@ mod tests {
         let g = Threads::new(Some(global_size())).expect("valid");
         assert!(g.0.is_none());
         assert_eq!(effective_threads(None), global_size());
+    }
+
+    #[test]
+    fn polled_install_stops_long_work_soon() {
+        let t = Threads::new(Some(2)).expect("valid");
+        let mut polls = 0;
+        let start = std::time::Instant::now();
+        let r = t.install_polled(
+            &mut || {
+                polls += 1;
+                polls < 3
+            },
+            |stop| {
+                // "Work" of up to 20 s that checks `stop` every millisecond.
+                for _ in 0..20_000 {
+                    if stop.load(Ordering::Relaxed) {
+                        return false;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                true
+            },
+        );
+        assert_eq!(r, Err(GanlocError::Interrupted));
+        assert_eq!(polls, 3);
+        assert!(start.elapsed() < Duration::from_secs(5), "{:?}", start.elapsed());
+        // Short work: one final poll, the result comes back.
+        let mut n = 0;
+        assert_eq!(
+            t.install_polled(
+                &mut || {
+                    n += 1;
+                    true
+                },
+                |_| rayon::current_num_threads()
+            ),
+            Ok(2)
+        );
+        assert!(n >= 1);
     }
 }

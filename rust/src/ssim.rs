@@ -25,6 +25,8 @@
 //! Each entry is computed by one thread in a fixed order, so results do not depend on the
 //! number of threads.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use ndarray::{ArrayView2, ArrayView3, ArrayViewMut2, Axis};
 use rayon::prelude::*;
 
@@ -476,11 +478,15 @@ fn run_task<const W: usize, V: Simd>(
     g: Geom,
     kc: &KernelConsts<'_>,
     out: &mut Vec<Lane>,
+    stop: &AtomicBool,
 ) {
     let win = kc.w.len();
     let mut ring = vec![[0.0f32; LANES]; 2 * win * g.wo];
     let mut prod = vec![[0.0f32; LANES]; g.w];
     for q in qs {
+        if stop.load(Ordering::Relaxed) {
+            return;
+        }
         out.push(unit::<W, V>(q, grp, g, kc, &mut ring, &mut prod));
     }
 }
@@ -493,8 +499,9 @@ fn task_avx512<const W: usize>(
     g: Geom,
     kc: &KernelConsts<'_>,
     out: &mut Vec<Lane>,
+    stop: &AtomicBool,
 ) {
-    run_task::<W, x86::Avx512>(qs, grp, g, kc, out);
+    run_task::<W, x86::Avx512>(qs, grp, g, kc, out, stop);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -505,8 +512,9 @@ fn task_avx2<const W: usize>(
     g: Geom,
     kc: &KernelConsts<'_>,
     out: &mut Vec<Lane>,
+    stop: &AtomicBool,
 ) {
-    run_task::<W, x86::Avx2>(qs, grp, g, kc, out);
+    run_task::<W, x86::Avx2>(qs, grp, g, kc, out, stop);
 }
 
 fn task_portable<const W: usize>(
@@ -515,8 +523,9 @@ fn task_portable<const W: usize>(
     g: Geom,
     kc: &KernelConsts<'_>,
     out: &mut Vec<Lane>,
+    stop: &AtomicBool,
 ) {
-    run_task::<W, Portable>(qs, grp, g, kc, out);
+    run_task::<W, Portable>(qs, grp, g, kc, out, stop);
 }
 
 fn dispatch<const W: usize>(
@@ -525,25 +534,35 @@ fn dispatch<const W: usize>(
     grp: &PackedGroup,
     g: Geom,
     kc: &KernelConsts<'_>,
+    stop: &AtomicBool,
 ) -> Vec<Lane> {
     let mut out = Vec::with_capacity(qs.len());
     match isa {
         // SAFETY: `Isa::supported` checked these CPU features before `isa` was chosen.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { task_avx512::<W>(qs, grp, g, kc, &mut out) },
+        Isa::Avx512 => unsafe { task_avx512::<W>(qs, grp, g, kc, &mut out, stop) },
         // SAFETY: as above.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { task_avx2::<W>(qs, grp, g, kc, &mut out) },
-        _ => task_portable::<W>(qs, grp, g, kc, &mut out),
+        Isa::Avx2 => unsafe { task_avx2::<W>(qs, grp, g, kc, &mut out, stop) },
+        _ => task_portable::<W>(qs, grp, g, kc, &mut out, stop),
     }
     out
 }
 
-fn run_units(isa: Isa, qs: &[PackedQuery], grp: &PackedGroup, g: Geom, kc: &KernelConsts<'_>) -> Vec<Lane> {
+/// The scores of the queries `qs` against one group, one [`Lane`] per query; fewer when
+/// `stop` was set (checked before every query).
+fn run_units(
+    isa: Isa,
+    qs: &[PackedQuery],
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    stop: &AtomicBool,
+) -> Vec<Lane> {
     match kc.w.len() {
-        7 => dispatch::<7>(isa, qs, grp, g, kc),
-        11 => dispatch::<11>(isa, qs, grp, g, kc),
-        _ => dispatch::<0>(isa, qs, grp, g, kc),
+        7 => dispatch::<7>(isa, qs, grp, g, kc, stop),
+        11 => dispatch::<11>(isa, qs, grp, g, kc, stop),
+        _ => dispatch::<0>(isa, qs, grp, g, kc, stop),
     }
 }
 
@@ -630,8 +649,11 @@ const QUERY_CHUNK: usize = 8;
 /// `q`: (Q, H, W), `db`: (D, H, W), `out`: (Q, D), any strides. The inputs are packed block
 /// by block, so besides the inputs and `out` the call needs at most about
 /// 2 × [`BLOCK_BUDGET_BYTES`] (plus 50 kB per thread), whatever Q and D.
-/// `keep_going` is called on the calling thread between blocks; when it returns `false` the
-/// call stops with [`GanlocError::Interrupted`] (rows already written stay written).
+/// `keep_going` is called on the calling thread every 20 ms while the workers compute (and
+/// once after each stage); when it returns `false` the workers stop before their next map or
+/// query, and the call returns [`GanlocError::Interrupted`]. `out` then holds the scores of
+/// the (query block × database block) tiles finished before, and its old values elsewhere
+/// (a call whose inputs fit one block of [`BLOCK_BUDGET_BYTES`] writes nothing).
 ///
 /// # Errors
 /// [`GanlocError::Shape`] for mismatched or too small maps or a wrong `out` shape,
@@ -718,41 +740,58 @@ where
         c2: k.c2 as f32,
         inv_area: 1.0 / (g.ho * g.wo) as f64,
     };
-    let pack_queries = |start: usize| -> Vec<PackedQuery> {
+    // Every stage runs polled (`Threads::install_polled`): the calling thread checks
+    // `keep_going` every 20 ms while the workers check `stop` per map and per query, so an
+    // interrupt takes effect within milliseconds, not at the end of a block.
+    let pack_queries = |start: usize, stop: &AtomicBool| -> Option<Vec<PackedQuery>> {
         let end = (start + block).min(nq);
-        pool.install(|| (start..end).into_par_iter().map(|i| pack_query(q.index_axis(Axis(0), i), g, k)).collect())
+        (start..end)
+            .into_par_iter()
+            .map(|i| (!stop.load(Ordering::Relaxed)).then(|| pack_query(q.index_axis(Axis(0), i), g, k)))
+            .collect()
     };
+    let interrupted = || GanlocError::Interrupted;
     // With a single query block, pack it once for every database block.
-    let single = if nq <= block { Some(pack_queries(0)) } else { None };
+    let single = if nq <= block {
+        Some(pool.install_polled(keep_going, |stop| pack_queries(0, stop))?.ok_or_else(interrupted)?)
+    } else {
+        None
+    };
     for d0 in (0..nd).step_by(block) {
         let d1 = (d0 + block).min(nd);
         let starts: Vec<usize> = (d0..d1).step_by(LANES).collect();
-        let groups: Vec<PackedGroup> = pool.install(|| {
-            starts
-                .into_par_iter()
-                .map(|s| pack_group(db.slice(ndarray::s![s..(s + LANES).min(d1), .., ..]), g, k))
-                .collect()
-        });
+        let groups: Vec<PackedGroup> = pool
+            .install_polled(keep_going, |stop| {
+                starts
+                    .into_par_iter()
+                    .map(|s| {
+                        (!stop.load(Ordering::Relaxed))
+                            .then(|| pack_group(db.slice(ndarray::s![s..(s + LANES).min(d1), .., ..]), g, k))
+                    })
+                    .collect::<Option<Vec<_>>>()
+            })?
+            .ok_or_else(interrupted)?;
         for q0 in (0..nq).step_by(block) {
             let owned;
             let qs: &[PackedQuery] = match &single {
                 Some(v) => v,
                 None => {
-                    owned = pack_queries(q0);
+                    owned = pool.install_polled(keep_going, |stop| pack_queries(q0, stop))?.ok_or_else(interrupted)?;
                     &owned
                 }
             };
             let n_chunks = qs.len().div_ceil(QUERY_CHUNK);
-            let results: Vec<Vec<Lane>> = pool.install(|| {
+            // Stopped tasks return fewer rows; the whole block is then discarded.
+            let results: Vec<Vec<Lane>> = pool.install_polled(keep_going, |stop| {
                 (0..groups.len() * n_chunks)
                     .into_par_iter()
                     .map(|t| {
                         let (gi, ci) = (t / n_chunks, t % n_chunks);
                         let chunk = &qs[ci * QUERY_CHUNK..((ci + 1) * QUERY_CHUNK).min(qs.len())];
-                        run_units(isa, chunk, &groups[gi], g, &kc)
+                        run_units(isa, chunk, &groups[gi], g, &kc, stop)
                     })
                     .collect()
-            });
+            })?;
             for (t, lanes) in results.iter().enumerate() {
                 let (gi, ci) = (t / n_chunks, t % n_chunks);
                 let j0 = d0 + gi * LANES;
@@ -763,9 +802,6 @@ where
                         out[[i, j0 + l]] = v;
                     }
                 }
-            }
-            if !keep_going() {
-                return Err(GanlocError::Interrupted);
             }
         }
     }
@@ -1076,11 +1112,27 @@ mod tests {
     }
 
     #[test]
-    fn interruption_stops_between_blocks() {
+    fn interruption_stops_inside_a_block_and_writes_nothing() {
         let a = rand_maps(2, 16, 16, 16);
         let mut out = Array2::<f32>::zeros((2, 2));
         let e = score_matrix_into(a.view(), a.view(), &SsimParams::default(), None, out.view_mut(), &mut || false);
         assert_eq!(e, Err(GanlocError::Interrupted));
+        // One block of 3,000 x 3,000 maps of 32 x 32 (seconds of work even in release): the
+        // first poll, 20 ms in, stops it.
+        let q = rand_maps(3000, 32, 32, 17);
+        let mut out = Array2::<f32>::from_elem((3000, 3000), -7.0);
+        let caller = std::thread::current().id();
+        let mut polls = 0;
+        let start = std::time::Instant::now();
+        let e = score_matrix_into(q.view(), q.view(), &SsimParams::default(), Some(2), out.view_mut(), &mut || {
+            assert_eq!(std::thread::current().id(), caller);
+            polls += 1;
+            polls < 2
+        });
+        let took = start.elapsed();
+        assert_eq!(e, Err(GanlocError::Interrupted));
+        assert!(took < std::time::Duration::from_secs(2), "{took:?}");
+        assert!(out.iter().all(|&v| v == -7.0));
     }
 
     #[test]

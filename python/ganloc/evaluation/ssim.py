@@ -87,7 +87,9 @@ def score_matrix(
             in place and returned. The inputs are packed block by block, so the call needs
             at most about 128 MiB on top of the inputs and ``out`` whatever Q and D: with
             memory-mapped ``q``, ``db`` and ``out``, a database larger than RAM is scored
-            with bounded memory.
+            with bounded memory. Ctrl-C stops the call within tens of milliseconds; ``out``
+            then holds the finished (query block x database block) tiles and its old values
+            elsewhere (nothing is written by a call that fits one block).
         threads: Number of worker threads, 1 ..= 4 x the cores (at least 8); ``None``
             uses all cores (or ``RAYON_NUM_THREADS``).
 
