@@ -47,10 +47,10 @@ import numpy as np
 import torch
 from ganloc.evaluation.pose import PoseErrors, plot_trajectories, pose_table
 from ganloc.models.posenet import PoseNet
+from ganloc.pipeline.stages.pose import compare_on_route
 from ganloc.training.posenet import (
     FeatureCache,
     PoseTrainConfig,
-    compare_on_route,
     fused_feature_fn,
 )
 

@@ -101,12 +101,17 @@ def test_whole_demo_with_tiny_budget_then_resume(tmp_path):
         assert section in md
     summary = json.loads((run_dir / "summary.json").read_text())
     pairs = summary["place_recognition"]["pairs"]
-    assert {m for p in pairs for m in p["results"]} == {"ours", "ssim", "seqslam", "flow"}
+    assert {m for p in pairs for m in p["results"]} == {"ours", "ssim", "seqslam", "flow",
+                                                         "ours_seqslam", "ssim_seqslam"}
     for p in pairs:
         for res in p["results"].values():
             assert 0.0 <= res["max_f1"] <= 1.0
             assert (run_dir / "match" / Path(p["figure"]).name).is_file()
-    assert summary["pose"]["errors"]
+    errors = summary["pose"]["errors"]
+    assert set(errors) == {"rain", "summer (held-out frames)"}
+    for per in errors.values():
+        assert set(per) == {"PoseNet", "PoseNet++", "Ours", "Mean pose", "Retrieval (ours)",
+                            "Retrieval (raw SSIM)"}
     # A second demo never overwrites the first; resuming reuses every finished stage.
     r2 = ganloc("demo", "--preset", "tiny", "--runs-root", str(tmp_path), "--resume",
                 str(run_dir))

@@ -56,7 +56,7 @@ def test_vkitti_paper_config_end_to_end(tmp_path):
     pairs = {(p["database"], p["query"]) for p in summary["place_recognition"]["pairs"]}
     assert pairs == {("overcast", "morning"), ("rain", "morning"), ("overcast", "rain")}
     pose = summary["pose"]
-    assert set(pose["errors"]) == {"morning"}
+    assert set(pose["errors"]) == {"morning", "overcast (held-out frames)"}
     assert pose["train_conditions"]["PoseNet"] == ["overcast"]
     assert pose["train_conditions"]["PoseNet++"] == ["overcast", "rain", "fog", "sunset"]
     for errs in pose["errors"]["morning"].values():

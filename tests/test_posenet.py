@@ -12,13 +12,13 @@ import torch
 from ganloc.evaluation.pose import evaluate_poses, pose_table, rotation_errors
 from ganloc.exceptions import GanlocValueError, NonFiniteError, ParameterError, ShapeError
 from ganloc.models.posenet import PoseNet, PoseNetSpec
+from ganloc.pipeline.stages.pose import compare_on_route
 from ganloc.training.posenet import (
     FeatureCache,
     PoseLoss,
     PoseTrainConfig,
     align_quaternions,
     as_network_input,
-    compare_on_route,
     fused_feature_fn,
     load_posenet,
     pose_statistics,

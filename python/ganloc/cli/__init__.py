@@ -87,11 +87,10 @@ def _run_dir(args: argparse.Namespace, name: str) -> Path:
 
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
-    from ganloc.pipeline import run_pipeline, write_report
-    from ganloc.utils import resolve_device
+    from ganloc.pipeline import run_pipeline, validate, write_report
 
     cfg = _resolve(args)
-    resolve_device(cfg["device"])  # fail before creating anything
+    validate(cfg)  # the whole configuration and the dataset, before creating anything
     run_dir = _run_dir(args, args.run_name).resolve()
     print(f"run directory: {run_dir}", file=sys.stderr)
     summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)

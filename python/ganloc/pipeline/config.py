@@ -120,7 +120,8 @@ DEFAULTS: dict[str, Any] = {
     "experiment": {
         "database": "summer",
         "queries": ["rain", "fog", "night"],
-        "methods": ["ours", "ssim", "seqslam", "flow"],
+        # ganloc.pipeline.stages.match.METHOD_LABELS; *_seqslam: SeqSLAM's search on 1 - S
+        "methods": ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam"],
         "pairs": [],              # explicit [["db", "query"], ...] pairs instead
         "raw_size": [32, 64],     # (h, w) of raw-pixel SSIM, SeqSLAM and HOG inputs
         "seqslam_preset": "openseqslam",
@@ -134,6 +135,9 @@ DEFAULTS: dict[str, Any] = {
         "preset": "cpu-demo",     # ganloc.presets.POSENET
         "image_size": 64,
         "methods": ["PoseNet", "PoseNet++", "Ours"],
+        # baselines without training (ganloc.pipeline.stages.pose.BASELINES)
+        "baselines": ["Mean pose", "Retrieval (ours)", "Retrieval (raw SSIM)"],
+        "holdout_every": 5,       # every 5th place of the first training condition: a test row
         "overrides": {},          # PoseTrainConfig fields on top of the preset
     },
 }
@@ -370,5 +374,8 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     Raises:
         ParameterError: The first problem, naming the table.
     """
+    seed = cfg["seed"]
+    if not 0 <= seed < 2**32:
+        raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
     gan_config(cfg)
     pose_config(cfg)

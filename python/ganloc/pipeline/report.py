@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence, Union
 
-from ganloc.pipeline.experiment import METHOD_LABELS
+from ganloc.pipeline.stages.match import METHOD_LABELS
 
 __all__ = ["f1_table", "write_report"]
 
@@ -192,7 +192,7 @@ def write_report(summary: Mapping[str, Any], run_dir: Union[str, os.PathLike[str
             md.append(blk[1])
             out.append(_md_to_html_table(blk[1]))
         elif kind == "img":
-            path, caption = Path(blk[1]), blk[2]
+            path, caption = d / blk[1], blk[2]  # stage results hold run-relative paths
             if not path.is_file():
                 continue
             rel = os.path.relpath(path, d)

@@ -7,7 +7,6 @@ from ganloc.training.losses import GANLoss
 from ganloc.training.posenet import (
     FeatureCache,
     PoseTrainConfig,
-    compare_on_route,
     load_posenet,
     predict_poses,
     train_posenet,
@@ -24,7 +23,6 @@ __all__ = [
     "ImagePool",
     "PoseTrainConfig",
     "UnpairedSampler",
-    "compare_on_route",
     "load_posenet",
     "predict_poses",
     "train_cyclegan",

@@ -914,6 +914,7 @@ def train_cyclegan(
     resume: Optional[PathLike] = None,
     progress: bool = True,
     reader: Optional[Callable[[Any], np.ndarray]] = None,
+    run_dir: Optional[PathLike] = None,
 ) -> Path:
     """Train (or resume) a multi-condition CycleGAN and return its run directory.
 
@@ -927,21 +928,31 @@ def train_cyclegan(
         resume: A checkpoint to continue from (in its own run directory).
         progress: tqdm bar.
         reader: Optional function path -> (H, W, 3) uint8 RGB for path inputs.
+        run_dir: Train in this directory instead of a new one under ``runs_root``; when it
+            already holds ``checkpoints/latest.pt`` (an interrupted run), training
+            continues from that checkpoint.
 
     Returns:
         The run directory.
     """
+    if resume is None and run_dir is not None and (Path(run_dir) / "checkpoints" /
+                                                   "latest.pt").is_file():
+        resume = Path(run_dir) / "checkpoints" / "latest.pt"
+        logger.info("continuing the interrupted CycleGAN training from %s", resume)
     if resume is not None:
         trainer = CycleGANTrainer.resume(
             resume,
             domain_a,
             domain_b,
+            run_dir=run_dir,
             reader=reader,
             n_iters=config.n_iters,
             n_iters_decay=config.n_iters_decay,
+            device=config.device,
         )
     else:
         trainer = CycleGANTrainer(
-            config, domain_a, domain_b, runs_root=runs_root, name=name, reader=reader
+            config, domain_a, domain_b, run_dir=run_dir, runs_root=runs_root, name=name,
+            reader=reader,
         )
     return trainer.train(progress=progress)

@@ -52,16 +52,13 @@ from ganloc.utils import CheckpointError, load_checkpoint, resolve_device, save_
 from ganloc.utils.budget import POSENET_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 
 __all__ = [
-    "METHODS",
     "PRESETS",
     "FeatureCache",
-    "PoseComparison",
     "PoseLoss",
     "PoseTrainConfig",
     "PoseTrainResult",
     "align_quaternions",
     "as_network_input",
-    "compare_on_route",
     "evaluate_model",
     "fused_feature_fn",
     "load_posenet",
@@ -753,139 +750,3 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
 def evaluate_model(model: PoseNet, inputs: Any, poses: Any, **kwargs: Any) -> PoseErrors:
     """Predict ``inputs`` and compare with ``poses`` (see :func:`predict_poses`)."""
     return evaluate_poses(predict_poses(model, inputs, **kwargs), poses)
-
-
-# ---------------------------------------------------------------------------- comparison
-METHODS = ("PoseNet", "PoseNet++", "Ours")
-
-
-@dataclass
-class PoseComparison:
-    """Result of :func:`compare_on_route`.
-
-    Attributes:
-        gt: Test condition -> (N, 7) ground-truth poses.
-        predictions: Test condition -> method -> (N, 7) predicted poses.
-        errors: Test condition -> method -> errors against ``gt`` (the input format of
-            :func:`ganloc.evaluation.pose.pose_table`).
-        train_conditions: Method -> conditions it was trained on.
-        train_seconds: Method -> training wall time.
-        iterations_per_second: Method -> training speed.
-        parameters: Method -> parameter count of its network.
-        input_shape: Method -> (C, H, W) of its training inputs.
-    """
-
-    gt: dict[str, np.ndarray] = field(default_factory=dict)
-    predictions: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
-    errors: dict[str, dict[str, PoseErrors]] = field(default_factory=dict)
-    train_conditions: dict[str, list[str]] = field(default_factory=dict)
-    train_seconds: dict[str, float] = field(default_factory=dict)
-    iterations_per_second: dict[str, float] = field(default_factory=dict)
-    parameters: dict[str, int] = field(default_factory=dict)
-    input_shape: dict[str, tuple[int, ...]] = field(default_factory=dict)
-
-
-def compare_on_route(route: Any, train_conditions: Sequence[str],
-                     test_conditions: Union[str, Sequence[str]], *,
-                     features: Optional[Callable[[np.ndarray], np.ndarray]] = None,
-                     config: Optional[PoseTrainConfig] = None,
-                     methods: Sequence[str] = METHODS,
-                     ours_conditions: Optional[Sequence[str]] = None,
-                     image_size: Optional[Union[int, tuple[int, int]]] = None,
-                     run_dir: Optional[PathLike] = None) -> PoseComparison:
-    """Train PoseNet, PoseNet++ and "ours" on a route and test on unseen conditions.
-
-    * ``"PoseNet"``: RGB, trained on ``train_conditions[0]`` only;
-    * ``"PoseNet++"``: RGB, trained on all ``train_conditions``;
-    * ``"Ours"``: the frozen extractor's fused maps (``features``), trained on
-      ``ours_conditions`` (default ``train_conditions[:1]``, the paper's "train on
-      overcast, test on morning"); pass all training conditions for an "Ours++".
-
-    Every method uses the same config (architecture, iterations, seed); each trained
-    model is tested on every test condition.
-
-    Args:
-        route: A :class:`ganloc.data.Route` with poses.
-        train_conditions: Conditions with pose labels used for training.
-        test_conditions: One or more unseen test conditions.
-        features: ``images (n, H, W, 3) uint8 -> maps (n, h, w)`` (e.g.
-            ``fused_feature_fn(FeatureExtractor(G_AB))``), wrapped in a
-            :class:`FeatureCache` unless it already is one. Needed for "Ours".
-        config: Training config (default: the "cpu-demo" preset).
-        methods: Which of :data:`METHODS` to run.
-        ours_conditions: Training conditions of "Ours".
-        image_size: Resize images on loading (int or (h, w)); None keeps them.
-        run_dir: Optional parent directory; each method writes ``run_dir/<method>/``.
-
-    Returns:
-        Predictions and errors per test condition and method.
-
-    Raises:
-        ParameterError: Unknown method, no training or test condition, a test condition
-            among the training conditions, or "Ours" without ``features``.
-        GanlocValueError: A condition that the route does not have.
-        DatasetError: The route has no poses.
-    """
-    from ganloc.exceptions import GanlocValueError
-
-    cfg = config if config is not None else PoseTrainConfig.from_preset("cpu-demo")
-    train_conditions = list(train_conditions)
-    tests = [test_conditions] if isinstance(test_conditions, str) else list(test_conditions)
-    if not train_conditions:
-        raise ParameterError("train_conditions: at least one training condition is needed")
-    if not tests:
-        raise ParameterError("test_conditions: at least one test condition is needed")
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ParameterError(f"methods: unknown {unknown}; choose from {list(METHODS)}")
-    ours = list(ours_conditions) if ours_conditions is not None else train_conditions[:1]
-    conds = list(dict.fromkeys(train_conditions + tests + ours))
-    have = tuple(getattr(route, "conditions", ()))
-    missing = [c for c in conds if c not in have]
-    if missing:
-        raise GanlocValueError(f"route {getattr(route, 'name', '?')!r} has no condition(s) "
-                               f"{missing}; it has {list(have)}")
-    leak = [t for t in tests if t in train_conditions or t in ours]
-    if leak:
-        raise ParameterError(f"test_conditions: {leak} also used as training condition(s)")
-    if "Ours" in methods and features is None:
-        raise ParameterError("features: 'Ours' needs a feature function (fused maps)")
-    poses = {c: route.poses(c) for c in conds}  # DatasetError when the route has no poses
-    images: dict[str, np.ndarray] = {}
-
-    def imgs(c: str) -> np.ndarray:
-        if c not in images:
-            images[c] = route.load_images(c, size=image_size)
-        return images[c]
-
-    cache: Optional[FeatureCache] = None
-    if features is not None:
-        cache = features if isinstance(features, FeatureCache) else FeatureCache(
-            features, key="fused", progress=cfg.progress)
-    result = PoseComparison(gt={t: poses[t] for t in tests})
-    plan = {"PoseNet": train_conditions[:1], "PoseNet++": train_conditions, "Ours": ours}
-    for method in methods:
-        tc = plan[method]
-
-        def inp(c: str, method: str = method) -> torch.Tensor:
-            if method == "Ours":
-                assert cache is not None
-                return as_network_input(cache(imgs(c)), f"features[{c}]")
-            return as_network_input(imgs(c), f"images[{c}]")
-
-        x = torch.cat([inp(c) for c in tc])
-        p = np.concatenate([poses[c] for c in tc])
-        logger.info("posenet comparison: %s on %s (%d images, %d channels)", method, tc,
-                    x.shape[0], x.shape[1])
-        rd = Path(run_dir) / method.replace("+", "p") if run_dir is not None else None
-        res = train_posenet(x, p, cfg, run_dir=rd)
-        for t in tests:
-            pred = predict_poses(res.model, inp(t))
-            result.predictions.setdefault(t, {})[method] = pred
-            result.errors.setdefault(t, {})[method] = evaluate_poses(pred, poses[t])
-        result.train_conditions[method] = list(tc)
-        result.train_seconds[method] = res.seconds
-        result.iterations_per_second[method] = res.iterations_per_second
-        result.parameters[method] = sum(int(q.numel()) for q in res.model.parameters())
-        result.input_shape[method] = tuple(int(v) for v in x.shape[1:])
-    return result

@@ -1,0 +1,187 @@
+"""The dataset of a run: loading, filtering, train / evaluation splits, identity.
+
+Used by the pipeline stages and by the up-front validation (:func:`check_data`), which
+reads only file listings, never images, so a configuration mistake is reported before a
+run directory is created.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from ganloc.data.base import Route
+from ganloc.exceptions import ParameterError
+
+__all__ = ["check_conditions", "check_data", "condition_uses", "data_identity", "fingerprint",
+           "gray", "load_dataset", "needed_conditions", "pairs", "split"]
+
+
+def data_identity(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The data-table entries that decide which images a run sees (not how it scores them)."""
+    d = cfg["data"]
+    root = str(Path(d["root"]).expanduser().resolve()) if d["root"] else ""
+    return {"kind": d["kind"], "root": root, "options": d["options"],
+            "conditions": d["conditions"], "dark_threshold": d["dark_threshold"],
+            "max_frames": d["max_frames"]}
+
+
+def load_dataset(cfg: Mapping[str, Any], synth_root: Optional[Path] = None) -> Route:
+    """The configured route, conditions selected, dark frames dropped, subsampled.
+
+    Args:
+        cfg: A resolved configuration.
+        synth_root: For ``data.kind = "synthetic"``: the folder the synth stage wrote.
+
+    Raises:
+        ParameterError: No root for a real dataset, unknown conditions.
+        FileNotFoundError: The dataset root does not exist.
+    """
+    d = cfg["data"]
+    route = _open(cfg, synth_root)
+    if d["dark_threshold"] > 0 and route.aligned:
+        route = route.filter_dark(d["dark_threshold"])
+    n = min(route.n_images(c) for c in route.conditions)
+    if d["max_frames"] and n > d["max_frames"] and route.aligned:
+        route = route.subset(np.linspace(0, n - 1, d["max_frames"]).round().astype(int))
+    return route
+
+
+def _open(cfg: Mapping[str, Any], synth_root: Optional[Path]) -> Route:
+    """The route as listed, conditions selected (reads file listings only)."""
+    from ganloc import data
+
+    d = cfg["data"]
+    kind = d["kind"]
+    if kind == "synthetic":
+        if synth_root is None:
+            raise ParameterError("data.kind='synthetic': the synth stage has not run")
+        route = data.load_folder(synth_root)
+    else:
+        if not d["root"]:
+            raise ParameterError(f"data.root: a dataset root is needed for data.kind={kind!r}")
+        root = Path(d["root"]).expanduser()
+        if not root.exists():
+            raise FileNotFoundError(f"data.root: dataset root not found: {root}")
+        route = data.load_route(kind, root, **d["options"])
+    if d["conditions"]:
+        check_conditions(route.conditions, list(d["conditions"]), "data.conditions")
+        route = route.select(d["conditions"])
+    return route
+
+
+def split(route: Route, rng: Sequence[float], what: str) -> Route:
+    """The frames of an aligned route in the fraction range ``rng = [start, stop)``."""
+    lo, hi = float(rng[0]), float(rng[1])
+    if not 0.0 <= lo < hi <= 1.0:
+        raise ParameterError(f"{what}: expected 0 <= start < stop <= 1, got {list(rng)}")
+    if (lo, hi) == (0.0, 1.0):
+        return route
+    if not route.aligned:
+        raise ParameterError(f"{what}: only aligned routes (same frame count per condition) "
+                             "can be split by frame range")
+    n = route.n_images(route.conditions[0])
+    idx = np.arange(int(round(lo * n)), int(round(hi * n)))
+    if len(idx) < 2:
+        raise ParameterError(f"{what}: {list(rng)} keeps fewer than 2 of {n} frames")
+    return route.subset(idx)
+
+
+def check_conditions(have: Sequence[str], names: Sequence[str], what: str) -> None:
+    """Raise a ParameterError naming ``what`` for a condition not in ``have``."""
+    for c in names:
+        if c not in have:
+            raise ParameterError(f"{what}: unknown condition {c!r}; the dataset has "
+                                 f"{list(have)}")
+
+
+def pairs(cfg: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """The (database, query) condition pairs of place recognition."""
+    e = cfg["experiment"]
+    if e["pairs"]:
+        return [(str(p[0]), str(p[1])) for p in e["pairs"]]
+    return [(e["database"], q) for q in e["queries"]]
+
+
+def needed_conditions(cfg: Mapping[str, Any]) -> list[str]:
+    """The conditions place recognition needs, sorted."""
+    return sorted({c for p in pairs(cfg) for c in p})
+
+
+def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """Every place the configuration names conditions: (setting, names)."""
+    g, f, p = cfg["gan"], cfg["features"], cfg["pose"]
+    uses = [("gan.domain_a / gan.domain_b", [*g["domain_a"], g["domain_b"]]),
+            ("features.select_database / select_query", [f["select_database"],
+                                                          f["select_query"]]),
+            ("experiment pairs", needed_conditions(cfg))]
+    if p["enabled"]:
+        uses.append(("pose.train_conditions / test_conditions",
+                     [*p["train_conditions"], *p["test_conditions"]]))
+    return uses
+
+
+def check_data(cfg: Mapping[str, Any]) -> None:
+    """Validate the dataset part of a configuration without reading any image.
+
+    Real datasets are listed (their loaders read only file names and pose files);
+    synthetic ones are checked against ``synth.conditions``. Every condition the
+    configuration names must exist.
+
+    Raises:
+        ParameterError, FileNotFoundError: The first problem, naming the setting.
+    """
+    d = cfg["data"]
+    if d["kind"] == "synthetic":
+        s = cfg["synth"]
+        for k in ("n_frames",):
+            if not isinstance(s[k], int) or s[k] < 2:
+                raise ParameterError(f"synth.{k}: must be an int >= 2, got {s[k]!r}")
+        sizes = s["size"] if isinstance(s["size"], list) else [s["size"]]
+        if any(not isinstance(v, int) or v < 16 for v in sizes):
+            raise ParameterError(f"synth.size: must be >= 16 pixels, got {s['size']!r}")
+        have = list(d["conditions"] or s["conditions"])
+        check_conditions(s["conditions"], have, "data.conditions")
+    else:
+        have = list(_open(cfg, None).conditions)  # lists files, reads no image
+    for what, names in condition_uses(cfg):
+        check_conditions(have, names, what)
+    for what in ("train_range", "eval_range"):
+        lo, hi = (float(v) for v in d[what])
+        if not 0.0 <= lo < hi <= 1.0:
+            raise ParameterError(f"data.{what}: expected 0 <= start < stop <= 1, "
+                                 f"got {d[what]}")
+
+
+def fingerprint(route: Route) -> str:
+    """A digest of a route's image files (names, sizes, modification times) and poses.
+
+    Changes when any image is added, removed, replaced or touched, so a cached stage
+    computed on other files is never reused.
+    """
+    h = hashlib.blake2b(digest_size=12)
+    for c in route.conditions:
+        h.update(f"\0{c}\0".encode())
+        for p in route.images[c]:
+            h.update(str(p).encode())
+            try:
+                st = Path(p).stat()
+                h.update(f":{st.st_size}:{st.st_mtime_ns}".encode())
+            except (OSError, TypeError):
+                h.update(b":?")
+        if route.has_poses:
+            h.update(np.ascontiguousarray(route.poses(c), dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def gray(images: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, h, w) float32 in [0, 1] (area-resampled grayscale)."""
+    out = np.empty((len(images), *hw), np.float32)
+    for i, im in enumerate(images):
+        g = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
+        out[i] = cv2.resize(g, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) / 255.0
+    return out

@@ -1,0 +1,47 @@
+"""Stage ``extract``: fused feature maps of every evaluation condition."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ganloc.pipeline import dataset
+
+if TYPE_CHECKING:
+    from ganloc.pipeline.stages import Context
+
+NAME = "extract"
+SUMMARY = None
+
+
+def applies(ctx: Context) -> bool:
+    """Always."""
+    return True
+
+
+def _feature_settings(ctx: Context) -> dict[str, Any]:
+    f = ctx.cfg["features"]
+    return {"tap": f["tap"], "out_size": f["out_size"], "image_size": f["image_size"]}
+
+
+def key(ctx: Context) -> dict[str, Any]:
+    """Generator, layer, read-out settings, and the evaluation images of the needed conditions."""
+    return {"gan": ctx.token("train-gan"), "layer": ctx.token("select-layer"),
+            "features": _feature_settings(ctx), "data": ctx.data_key("eval"),
+            "conditions": dataset.needed_conditions(ctx.cfg)}
+
+
+def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
+    """One ``<condition>.npy`` of (N, h, w) float32 maps per condition (written atomically)."""
+    files = {}
+    for c in dataset.needed_conditions(ctx.cfg):
+        maps = ctx.extractor.extract(ctx.eval_route.load_images(c))[ctx.layer]
+        path = stage / f"{c}.npy"
+        tmp = stage / f".{c}.tmp.npy"
+        np.save(tmp, maps)
+        os.replace(tmp, path)
+        files[c] = ctx.runner.rel(path)
+    return {"files": files, "layer": ctx.layer}

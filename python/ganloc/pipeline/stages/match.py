@@ -1,0 +1,147 @@
+"""Stage ``match``: place recognition of every condition pair, every method, one metric path.
+
+Every method's Q x D scores (ours, raw-pixel SSIM) or matches (SeqSLAM, HOG + network
+flow, and SeqSLAM's search on the differences of ours / raw SSIM) go through
+:mod:`ganloc.evaluation.metrics`.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Mapping
+
+import numpy as np
+
+from ganloc._logging import logger
+from ganloc.exceptions import ParameterError
+from ganloc.pipeline import dataset
+
+if TYPE_CHECKING:
+    from ganloc.pipeline.stages import Context
+
+NAME = "match"
+SUMMARY = "place_recognition"
+
+#: Display names of the place-recognition methods (keys of ``summary.json``).
+METHOD_LABELS = {
+    "ours": "Ours (fused-map SSIM)",
+    "ssim": "Raw-pixel SSIM",
+    "seqslam": "SeqSLAM",
+    "flow": "HOG + network flow",
+    "ours_seqslam": "Ours + SeqSLAM search",
+    "ssim_seqslam": "Raw SSIM + SeqSLAM search",
+}
+
+
+def applies(ctx: Context) -> bool:
+    """Always."""
+    return True
+
+
+def key(ctx: Context) -> dict[str, Any]:
+    """The fused maps, the experiment table, the tolerance and the evaluation images."""
+    return {"features": ctx.token("extract"), "experiment": ctx.cfg["experiment"],
+            "tolerance": ctx.cfg["data"]["tolerance"], "data": ctx.data_key("eval")}
+
+
+def check_methods(methods: list[str]) -> None:
+    """Raise a ParameterError for a method name :data:`METHOD_LABELS` does not know."""
+    for m in methods:
+        if m not in METHOD_LABELS:
+            raise ParameterError(f"experiment.methods: unknown {m!r}; choose from "
+                                 f"{list(METHOD_LABELS)}")
+
+
+def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
+    """Evaluate every method on every (database, query) pair; PR figures per pair."""
+    from ganloc.evaluation import metrics
+    from ganloc.viz import plot_pr
+
+    e = ctx.cfg["experiment"]
+    check_methods(list(e["methods"]))
+    tol = ctx.cfg["data"]["tolerance"]
+    route = ctx.eval_route
+    hw = (int(e["raw_size"][0]), int(e["raw_size"][1]))
+    raw: dict[str, np.ndarray] = {}
+
+    def gray(c: str) -> np.ndarray:  # raw images for the baselines, loaded once
+        if c not in raw:
+            raw[c] = dataset.gray(route.load_images(c), hw)
+        return raw[c]
+
+    out: dict[str, Any] = {"pairs": []}
+    for dbc, qc in dataset.pairs(ctx.cfg):
+        lists = route.ground_truth(qc, dbc, None if tol < 0 else tol)
+        gt = metrics.gt_from_lists(lists, route.n_images(dbc))
+        res = evaluate_pair(ctx, qc, dbc, gt, gray)
+        fig = plot_pr({METHOD_LABELS[m]: r for m, r in res.items()},
+                      f"query {qc} vs database {dbc}", stage / f"pr_{dbc}_{qc}.png")
+        out["pairs"].append({"database": dbc, "query": qc, "figure": ctx.runner.rel(fig),
+                             "results": {m: eval_summary(r) for m, r in res.items()}})
+    out["tolerance"] = (route.tolerance if tol < 0 else tol, route.tolerance_unit)
+    return out
+
+
+def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
+                  gray: Callable[[str], np.ndarray]) -> dict[str, Any]:
+    """Every configured method on queries ``qc`` against database ``dbc``.
+
+    Args:
+        ctx: The run context (fused maps of the extract stage, experiment settings).
+        qc: Query condition.
+        dbc: Database condition.
+        gt: Ground truth (:class:`ganloc.evaluation.metrics.GroundTruth`).
+        gray: Condition -> (N, h, w) float32 grayscale images for the pixel baselines.
+
+    Returns:
+        Method -> :class:`ganloc.evaluation.metrics.Evaluation`.
+    """
+    from ganloc import score_matrix
+    from ganloc.evaluation import metrics
+    from ganloc.evaluation.flow import flow_baseline
+    from ganloc.evaluation.seqslam import seqslam, seqslam_on_difference
+
+    e = ctx.cfg["experiment"]
+    feats = ctx.results["extract"]["files"]
+    ks = tuple(int(k) for k in e["ks"])
+    scores: dict[str, np.ndarray] = {}
+
+    def ours() -> np.ndarray:
+        if "ours" not in scores:
+            scores["ours"] = score_matrix(np.load(ctx.runner.path(feats[qc])),
+                                          np.load(ctx.runner.path(feats[dbc])))
+        return scores["ours"]
+
+    def ssim() -> np.ndarray:
+        if "ssim" not in scores:
+            scores["ssim"] = score_matrix(gray(qc), gray(dbc))
+        return scores["ssim"]
+
+    runs: Mapping[str, Callable[[], Any]] = {
+        "ours": lambda: metrics.evaluate(ours(), gt, ks=ks),
+        "ssim": lambda: metrics.evaluate(ssim(), gt, ks=ks),
+        "seqslam": lambda: seqslam(gray(qc), gray(dbc), e["seqslam_preset"]).evaluate(gt),
+        "flow": lambda: flow_baseline(gray(qc), gray(dbc),
+                                      fan_out=e["flow_fan_out"]).evaluate(gt),
+        "ours_seqslam": lambda: seqslam_on_difference(
+            1.0 - ours(), e["seqslam_preset"], overwrite=True).evaluate(gt),
+        "ssim_seqslam": lambda: seqslam_on_difference(
+            1.0 - ssim(), e["seqslam_preset"], overwrite=True).evaluate(gt),
+    }
+    res: dict[str, Any] = {}
+    for m in e["methods"]:
+        t0 = time.perf_counter()
+        res[m] = runs[m]()
+        logger.info("%s vs %s, %s: F1 %.3f (%.1f s)", qc, dbc, m, res[m].max_f1,
+                    time.perf_counter() - t0)
+    return res
+
+
+def eval_summary(r: Any) -> dict[str, Any]:
+    """The JSON form of a :class:`ganloc.evaluation.metrics.Evaluation`."""
+    return {"max_f1": r.max_f1, "f1_threshold": r.f1_threshold, "auc_pr": r.auc_pr,
+            "average_precision": r.average_precision,
+            "recall_at_100_precision": r.recall_at_100_precision,
+            "recall_at_k": {str(k): v for k, v in r.recall_at_k.items()},
+            "n_queries": r.n_queries, "protocol": r.protocol}
