@@ -505,6 +505,43 @@ def test_bad_input_errors() -> None:
         M.pr_from_matches([0, 1, 2], [1.0, 1.0, 1.0], gt, protocol="multi")  # type: ignore[arg-type]
 
 
+def test_big_endian_scores_and_unsigned_indices() -> None:
+    """Issue 16.11: big-endian scores were rejected (score_matrix accepts them); a uint64
+    index 2**64 - 1 silently meant "no match"."""
+    rng = np.random.default_rng(7)
+    s = rng.random((6, 9))
+    gt = M.gt_from_tolerance(6, 9, 1)
+    for dt in (">f8", ">f4"):
+        b = s.astype(dt)
+        assert np.array_equal(M.best_matches(b)[0], M.best_matches(s.astype(dt[1:]))[0])
+        for protocol in ("single", "multi"):
+            want = M.pr_curve(s.astype("=" + dt[1:]), gt, protocol=protocol)
+            got = M.pr_curve(b, gt, protocol=protocol)
+            assert np.array_equal(got.precision, want.precision)
+            assert np.array_equal(got.thresholds, want.thresholds)
+        bc = M.binary_pr_curve(s.ravel() > 0.5, b.ravel())
+        assert np.array_equal(bc.recall, M.binary_pr_curve(s.ravel() > 0.5, s.ravel()).recall)
+    idx = np.array([0, 1, 2, 3, 4, 5], np.uint64)
+    conf = np.ones(6)
+    ok = M.pr_from_matches(idx, conf, gt)
+    assert np.array_equal(ok.outcome, np.ones(6))
+    idx[2] = 2**64 - 1
+    with pytest.raises(ShapeError, match="best_index: query 2: 18446744073709551615 outside"):
+        M.pr_from_matches(idx, conf, gt)
+    with pytest.raises(ShapeError, match="best_index: query 0: 4294967295 outside"):
+        M.pr_from_matches(np.full(6, 2**32 - 1, np.uint32), conf, gt)
+
+
+def test_huge_integer_options_are_parameter_errors() -> None:
+    """Issue 16.11: ``binned=10**30`` was a bare OverflowError."""
+    s = np.random.default_rng(8).random((5, 5))
+    gt = M.gt_from_tolerance(5, 5, 0)
+    with pytest.raises(ParameterError, match="binned: must be a non-negative integer"):
+        M.pr_curve(s, gt, protocol="multi", binned=10**30)
+    with pytest.raises(ParameterError, match="threads"):
+        M.evaluate(s, gt, threads=10**30)
+
+
 def test_zero_denominator_warns_and_gives_zero_recall(caplog: pytest.LogCaptureFixture) -> None:
     s = np.array([[0.0, 1.0], [1.0, 0.0]])  # both best matches wrong
     with caplog.at_level("WARNING", logger="ganloc"):

@@ -216,6 +216,17 @@ def test_ctrl_c_stops_a_one_block_call_within_a_fraction_of_it(rng):
         (dict(out=np.zeros((3, 3), np.float32)), ShapeError, "out: must have shape \\(2, 3\\)"),
         (dict(out=np.zeros((2, 3), np.float64)), ShapeError, "out: expected dtype float32"),
         (dict(out=[[0.0] * 3] * 2), ShapeError, "out: expected a numpy array"),
+        # Issue 16.11: every option is named, with TypeError for a wrong type.
+        (dict(sigma="abc"), TypeError, "sigma: expected a number, got str"),
+        (dict(sigma=None), TypeError, "sigma: expected a number, got NoneType"),
+        (dict(window=None), TypeError, "window: expected a str, got NoneType"),
+        (dict(data_range="1"), TypeError, "data_range: expected a number"),
+        (dict(k2=None), TypeError, "k2: expected a number"),
+        (dict(win_size=5.0), TypeError, "win_size: expected an int"),
+        (dict(win_size=10**30), ParameterError, "win_size: must be a non-negative integer"),
+        (dict(threads=10**30), ParameterError, "threads: must be an integer in 1"),
+        (dict(sigma=0.1), ParameterError, "sigma: must be at least 1/7"),
+        (dict(out=np.zeros((2, 3), ">f4")), ShapeError, "out: expected dtype float32"),
     ],
 )
 def test_bad_input_names_the_argument(kwargs, exc, match):
@@ -224,6 +235,30 @@ def test_bad_input_names_the_argument(kwargs, exc, match):
     args.update(kwargs)
     with pytest.raises(exc, match=match):
         ganloc.score_matrix(args.pop("q"), args.pop("db"), **args)
+
+
+def test_out_sharing_memory_with_an_input_is_named(rng):
+    """Issue 16.11: used to be ``TypeError: The given array is already borrowed``."""
+    q = rng.random((4, 16, 16), dtype=np.float32)
+    db = q.copy()
+    with pytest.raises(ShapeError, match="out: shares memory with an input"):
+        ganloc.score_matrix(q, db, out=q[:, 0, :4])
+    with pytest.raises(ShapeError, match="out: shares memory with an input"):
+        ganloc.score_matrix(q, db, out=db[0, :4, :4])
+    out = np.zeros((4, 4), np.float32)
+    ganloc.score_matrix(q, db, out=out)
+    assert np.array_equal(out, ganloc.score_matrix(q, db))
+
+
+def test_ssim_errors_name_a_and_b(rng):
+    """Issue 16.11: ssim's errors said ``q``."""
+    a = rng.random((8, 8))
+    with pytest.raises(ShapeError, match="^a: maps of \\(8, 8\\) are smaller"):
+        ganloc.ssim(a, a)
+    with pytest.raises(NonFiniteError, match="^b: "):
+        ganloc.ssim(rng.random((16, 16)), np.full((16, 16), np.inf))
+    with pytest.raises(TypeError, match="sigma: expected a number"):
+        ganloc.ssim(a, a, sigma="abc")
 
 
 def test_readonly_out_and_non_finite_values(rng):

@@ -217,6 +217,19 @@ def test_search_options_and_errors(rng: np.random.Generator) -> None:
         a.score_matrix()
 
 
+def test_huge_integer_options_are_parameter_errors(rng: np.random.Generator) -> None:
+    """Issue 16.11: ``ds=10**30`` was a bare OverflowError."""
+    dd = rng.random((20, 20)).astype(np.float32)
+    with pytest.raises(ParameterError, match="ds: must be a non-negative integer"):
+        ss.seqslam_search(dd, ds=10**30)
+    with pytest.raises(ParameterError, match="r_window: must be a non-negative integer"):
+        ss.seqslam_search(dd, ds=4, r_window=10**30)
+    with pytest.raises(ParameterError, match="r: must be a non-negative integer"):
+        ss.enhance_contrast(dd, 10**30)
+    with pytest.raises(ParameterError, match="threads: must be an integer in 1"):
+        ss.sad_matrix(dd[None], dd[None], threads=10**30)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(1, 25), st.integers(14, 60), st.integers(0, 8), st.integers(0, 12),
        st.sampled_from(["centred", "causal"]), st.integers(0, 2**31 - 1))

@@ -64,7 +64,7 @@ def pr_scan_rows(
     threads: Optional[int] = None,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]: ...
 def pr_matches_curve(
-    best_index: npt.NDArray[np.int64],
+    best_index: npt.NDArray[np.int64] | npt.NDArray[np.uint64],
     confidence: npt.NDArray[np.float64],
     gt: _GtArgs,
     *,

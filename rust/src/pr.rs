@@ -43,4 +43,6 @@ pub use binned_sweep::{binary_sweep_binned, multi_sweep_binned, Binned};
 pub use gt::{Csr, GroundTruth, Label};
 pub use keys::{key, key32, radix_sort, unkey, unkey32, RadixKey};
 pub use rows::{best_matches, scan_rows, RowScan, Score};
-pub use sweep::{binary_sweep, classify_matches, curve_from_sorted, multi_sweep, MatchOutcome, PrCurve, Sweep};
+pub use sweep::{
+    binary_sweep, classify_matches, curve_from_sorted, index_error, multi_sweep, MatchOutcome, PrCurve, Sweep,
+};

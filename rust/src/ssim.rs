@@ -188,6 +188,17 @@ impl SsimParams {
                             format!("gives a window wider than any map ({})", self.sigma),
                         ));
                     }
+                    if r < 1.0 {
+                        return Err(GanlocError::parameter(
+                            "sigma",
+                            format!(
+                                "must be at least 1/7 (0.1429) when win_size=None: the default window, \
+                                 2 * int(3.5 * sigma + 0.5) + 1, would be 1 x 1; pass win_size >= 3 \
+                                 for a smaller sigma, got {}",
+                                self.sigma
+                            ),
+                        ));
+                    }
                     2 * (r as usize) + 1
                 }
                 Window::Uniform => 7,
@@ -611,25 +622,25 @@ fn check_values<T: Copy + Into<f64> + Sync>(x: ArrayView3<'_, T>, arg: &'static 
 }
 
 /// Validates the shapes of a score-matrix call and returns the resolved kernel and map size.
+/// `names` are the arguments as the caller knows them (`("q", "db")` or `("a", "b")`).
 fn check_inputs<TQ, TD>(
     q: &ArrayView3<'_, TQ>,
     db: &ArrayView3<'_, TD>,
     params: &SsimParams,
+    names: (&'static str, &'static str),
 ) -> Result<(SsimKernel, Geom)> {
+    let (nq, nd) = names;
     let k = params.kernel()?;
     let (_, h, w) = q.dim();
     let (_, hd, wdb) = db.dim();
     if (h, w) != (hd, wdb) {
         return Err(GanlocError::shape(
-            "db",
-            format!("maps must have the same (H, W) as q: q has ({h}, {w}), db has ({hd}, {wdb})"),
+            nd,
+            format!("maps must have the same (H, W) as {nq}: {nq} has ({h}, {w}), {nd} has ({hd}, {wdb})"),
         ));
     }
     if h < k.win || w < k.win {
-        return Err(GanlocError::shape(
-            "q",
-            format!("maps of ({h}, {w}) are smaller than the {0} x {0} window", k.win),
-        ));
+        return Err(GanlocError::shape(nq, format!("maps of ({h}, {w}) are smaller than the {0} x {0} window", k.win)));
     }
     let g = Geom::new(h, w, k.win);
     Ok((k, g))
@@ -694,7 +705,7 @@ where
     if !isa.supported() {
         return Err(GanlocError::parameter("isa", format!("{} is not supported by this CPU", isa.name())));
     }
-    let (k, g) = check_inputs(&q, &db, params)?;
+    let (k, g) = check_inputs(&q, &db, params, ("q", "db"))?;
     let (nq, nd) = (q.dim().0, db.dim().0);
     if out.dim() != (nq, nd) {
         return Err(GanlocError::shape("out", format!("must have shape ({nq}, {nd}), got {:?}", out.dim())));
@@ -839,7 +850,7 @@ where
 {
     let qa = a.insert_axis(Axis(0));
     let qb = b.insert_axis(Axis(0));
-    let (k, g) = check_inputs(&qa, &qb, params)?;
+    let (k, g) = check_inputs(&qa, &qb, params, ("a", "b"))?;
     check_values(qa, "a", &k)?;
     check_values(qb, "b", &k)?;
     let sa = map_stats(a, g, &k);
@@ -1099,6 +1110,16 @@ mod tests {
         let mut out = Array2::<f32>::zeros((3, 2));
         let e = score_matrix_into(a.view(), a.view(), &p, None, out.view_mut(), &mut || true).expect_err("shape");
         assert!(matches!(e, GanlocError::Shape { arg: "out", .. }));
+        // The single-pair path names its own arguments.
+        let e = ssim_f64(small.index_axis(Axis(0), 0), small.index_axis(Axis(0), 1), &p).expect_err("small");
+        assert!(matches!(e, GanlocError::Shape { arg: "a", .. }), "{e}");
+        let e = ssim_f64(a.index_axis(Axis(0), 0), other.index_axis(Axis(0), 0), &p).expect_err("shape");
+        assert!(matches!(e, GanlocError::Shape { arg: "b", .. }) && e.to_string().contains("as a:"), "{e}");
+        // A sigma too small for the default window is blamed on sigma, not win_size.
+        let e = SsimParams { sigma: 0.1, ..p.clone() }.kernel().expect_err("sigma");
+        assert!(matches!(e, GanlocError::Parameter { arg: "sigma", .. }), "{e}");
+        assert!(SsimParams { sigma: 1.0 / 7.0 + 1e-12, ..p.clone() }.kernel().is_ok());
+        assert!(SsimParams { sigma: 0.1, win_size: Some(3), ..p.clone() }.kernel().is_ok());
     }
 
     #[test]

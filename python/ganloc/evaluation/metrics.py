@@ -501,7 +501,7 @@ def _as_scores(x: Any, name: str, ndim: int) -> npt.NDArray[np.floating[Any]]:
     if x is None or isinstance(x, (str, bytes)):
         raise TypeError(f"{name}: expected a float32 or float64 array, got {type(x).__name__}")
     a = np.asarray(x)
-    if a.dtype not in (np.float32, np.float64):
+    if a.dtype.kind != "f" or a.dtype.itemsize not in (4, 8):  # either byte order
         raise TypeError(f"{name}: expected dtype float32 or float64, got {a.dtype} "
                         f"(convert with .astype(np.float64))")
     if a.ndim != ndim:
@@ -623,8 +623,12 @@ def pr_from_matches(
         raise ShapeError(f"confidence: must have the shape of best_index {bi.shape}, "
                          f"got {cf.shape}")
     g = _resolve_gt(gt, soft, None)
+    # uint64 goes to the core as is: its values beyond int64 are errors, not "no match".
+    idx: Union[_I64, npt.NDArray[np.uint64]] = (
+        np.ascontiguousarray(bi, dtype=np.uint64) if bi.dtype.kind == "u" and bi.dtype.itemsize == 8
+        else np.ascontiguousarray(bi, dtype=np.int64))
     raw, outcome = _core.pr_matches_curve(
-        np.ascontiguousarray(bi, dtype=np.int64), np.ascontiguousarray(cf, dtype=np.float64),
+        idx, np.ascontiguousarray(cf, dtype=np.float64),
         g._core_args(), higher_is_better=bool(higher_is_better), protocol=protocol)
     curve = _make_curve(raw, protocol, higher_is_better, n_ignored=int(np.sum(outcome == -2)),
                         outcome=outcome)

@@ -326,6 +326,12 @@ impl MatchOutcome {
     }
 }
 
+/// The error for a predicted index `b` of query `q` outside `-1..n_db` (`b` as given, which
+/// may be an unsigned value beyond `i64`).
+pub fn index_error(q: usize, b: &dyn std::fmt::Display, n_db: usize) -> GanlocError {
+    GanlocError::shape("best_index", format!("query {q}: {b} outside -1..{n_db} (-1 = no match)"))
+}
+
 /// Labels each query's predicted match: correct when `(q, best_index[q])` is a hard pair,
 /// ignored when it is a soft-only pair, no prediction when `best_index[q] == -1` (its
 /// confidence is then not read, NaN allowed), wrong otherwise.
@@ -362,10 +368,7 @@ pub fn classify_matches(
             continue;
         }
         if b < -1 || b as u64 >= gt.n_db as u64 {
-            return Err(GanlocError::shape(
-                "best_index",
-                format!("query {q}: {b} outside -1..{} (-1 = no match)", gt.n_db),
-            ));
+            return Err(index_error(q, &b, gt.n_db));
         }
         let label = gt.label(q, b as usize);
         if label == Label::Ignored {

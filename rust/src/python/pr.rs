@@ -23,6 +23,28 @@ enum Scores1<'py> {
     F64(PyReadonlyArray1<'py, f64>),
 }
 
+/// Predicted database indices: int64, or uint64 (whose values beyond `i64` are errors, not
+/// wrapped to "no match").
+#[derive(FromPyObject)]
+enum Indices<'py> {
+    I64(PyReadonlyArray1<'py, i64>),
+    U64(PyReadonlyArray1<'py, u64>),
+}
+
+impl Indices<'_> {
+    fn to_i64(&self, n_db: usize) -> crate::Result<Vec<i64>> {
+        match self {
+            Indices::I64(a) => Ok(a.as_array().to_vec()),
+            Indices::U64(a) => a
+                .as_array()
+                .iter()
+                .enumerate()
+                .map(|(q, &b)| i64::try_from(b).map_err(|_| pr::index_error(q, &b, n_db)))
+                .collect(),
+        }
+    }
+}
+
 /// `(n_q, n_db, hard_indptr, hard_indices, soft_indptr, soft_indices)`, int64 contiguous.
 type GtArgs<'py> = (
     usize,
@@ -130,14 +152,14 @@ fn pr_scan_rows<'py>(
 )]
 fn pr_matches_curve<'py>(
     py: Python<'py>,
-    best_index: PyReadonlyArray1<'py, i64>,
+    best_index: Indices<'py>,
     confidence: PyReadonlyArray1<'py, f64>,
     gt: GtArgs<'py>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::protocol_arg)] protocol: String,
 ) -> PyResult<(CurveTuple<'py>, Bound<'py, PyArray1<i8>>)> {
     let g = gt_view(&gt)?;
-    let b = best_index.as_array();
+    let b = best_index.to_i64(g.n_db).map_err(to_py)?;
     let c = confidence.as_array();
     let vpr = match protocol.as_str() {
         "single" => false,
@@ -151,7 +173,6 @@ fn pr_matches_curve<'py>(
     };
     let (curve, outcome) = py
         .detach(|| -> crate::Result<_> {
-            let b = b.to_vec();
             let c = c.to_vec();
             let m = pr::classify_matches(&b, &c, &g, higher_is_better)?;
             let curve = if vpr { m.vprbench_curve(higher_is_better) } else { m.single_curve(higher_is_better) };
