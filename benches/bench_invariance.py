@@ -52,6 +52,7 @@ import torch.nn.functional as F
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import patch_normalize, seqslam, seqslam_on_difference
+from ganloc.features import FeatureExtractor, fused_score_matrix, select_layer
 from ganloc.features.fusion import layer_names, tap_index
 from ganloc.models.cyclegan import ResnetGenerator, define_G, load_generator
 from ganloc.training import CycleGANConfig, CycleGANTrainer
@@ -97,7 +98,7 @@ VARIANTS: dict[str, tuple[str, list[str], str, dict[str, Any]]] = {
 
 #: Read-out variants: (fusion, normalisation) plus the special ones.
 READOUTS = ["sum/minmax", "sum/zscore", "sum/patch", "zsum/minmax", "fitted/minmax",
-            "top2/minmax", "swap/minmax", "translate"]
+            "fittedK/minmax", "top2/minmax", "swap/minmax", "translate"]
 
 
 # ----------------------------------------------------------------------------- data
@@ -295,6 +296,22 @@ def evaluate_model(g_a: ResnetGenerator, g_b: ResnetGenerator, data: dict[str, A
     out: dict[str, Any] = {}
     sel_f1: dict[str, dict[str, float]] = {}
     for ro in READOUTS:
+        if ro == "fittedK/minmax":  # the package's path: select_layer(fusion="fitted")
+            sel = select_layer(g_a, data["sel"]["summer"], data["sel"]["winter"],
+                               layers=layers, image_size=None, out_size=(32, 64),
+                               progress=False, device="cpu", fusion="fitted",
+                               n_maps=(1, 2, 4))
+            fx = FeatureExtractor(g_a, layers=(sel.best_layer,), image_size=None,
+                                  out_size=(32, 64), device="cpu",
+                                  weights={sel.best_layer: np.asarray(sel.weights)})
+            q = fx.extract(data["eval"]["winter"])[sel.best_layer]
+            d = fx.extract(data["eval"]["summer"])[sel.best_layer]
+            s = fused_score_matrix(q, d)
+            out[ro] = {"layer": f"{sel.best_layer} K={sel.n_maps}", "f1": f1(s, gt_eval),
+                       "select_f1": sel.f1[sel.best_layer]}
+            out["ours_fitted_seqslam"] = float(
+                seqslam_on_difference(1.0 - s).evaluate(gt_eval).max_f1)
+            continue
         if ro == "translate":
             tq = translate(g_b, data["eval"]["winter"])
             s = ganloc.score_matrix(tq, raw["eval_summer"])
@@ -365,9 +382,10 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         f"SeqSLAM search on raw-SSIM differences {base.get('ssim_seqslam', nan):.3f}.",
         "",
         "| training variant | train it | train s | shipped read-out (layer) | z-score | "
-        "patch norm | Σ std. channels | fitted weights | best 2 layers | G_AB / G_BA encoders | "
-        "translate, then match | ours + SeqSLAM |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "patch norm | Σ std. channels | fitted weights, 1 map | fitted, K maps (layer, K) | "
+        "best 2 layers | G_AB / G_BA encoders | translate, then match | ours + SeqSLAM | "
+        "ours fitted + SeqSLAM |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v in VARIANTS:
         rs = by.get(v)
@@ -377,13 +395,19 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             return _stat([r["readouts"][ro]["f1"] for r in rs])
 
         layers = sorted({r["readouts"]["sum/minmax"]["layer"] for r in rs})
+        kl = sorted({r["readouts"].get("fittedK/minmax", {}).get("layer", "?") for r in rs})
+        fk = [r["readouts"]["fittedK/minmax"]["f1"] for r in rs if "fittedK/minmax"
+              in r["readouts"]]
+        fks = [r["readouts"]["ours_fitted_seqslam"] for r in rs
+               if "ours_fitted_seqslam" in r["readouts"]]
         lines.append(
             f"| {VARIANTS[v][0]} | {rs[0]['iterations']} | "
             f"{np.median([r['train_seconds'] for r in rs]):.0f} | "
             f"{col('sum/minmax')} ({', '.join(layers)}) | {col('sum/zscore')} | "
             f"{col('sum/patch')} | {col('zsum/minmax')} | {col('fitted/minmax')} | "
+            f"{_stat(fk)} ({', '.join(kl)}) | "
             f"{col('top2/minmax')} | {col('swap/minmax')} | {col('translate')} | "
-            f"{_stat([r['readouts']['ours_seqslam'] for r in rs])} |")
+            f"{_stat([r['readouts']['ours_seqslam'] for r in rs])} | {_stat(fks)} |")
     return "\n".join(lines)
 
 

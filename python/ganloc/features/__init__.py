@@ -21,6 +21,7 @@ from ganloc.features.fusion import (
     tap_index,
 )
 from ganloc.features.layer_selection import LayerSelection, select_layer
+from ganloc.features.weights import fit_fusion_weights, fused_score_matrix
 
 __all__ = [
     "DEFAULT_TAP",
@@ -28,8 +29,10 @@ __all__ = [
     "TAPS",
     "FeatureExtractor",
     "LayerSelection",
+    "fit_fusion_weights",
     "fuse",
     "fused_features",
+    "fused_score_matrix",
     "layer_names",
     "output_sizes",
     "select_layer",

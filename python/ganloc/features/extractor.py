@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 import os
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -74,6 +74,10 @@ class FeatureExtractor:
             then differ from float32 by about 1 %, see benches/README.md). The fused sums
             and the resizing are always float32.
         progress: Show a tqdm bar over batches.
+        weights: Optional layer -> (C,) or (C, K) channel weights
+            (:func:`ganloc.features.fit_fusion_weights`, beyond the paper): those layers are
+            fused as ``sum_c W[c, k] z_c`` of the per-image standardised channels, giving
+            (N, h, w) maps for (C,) weights and (N, K, h, w) for (C, K).
 
     The default call ``FeatureExtractor(G_AB)`` gives the paper's feature: conv3, fused,
     64 x 64, from 256 x 256 inputs.
@@ -101,6 +105,7 @@ class FeatureExtractor:
         channels_last: bool = False,
         amp: str = "none",
         progress: bool = False,
+        weights: Optional[Mapping[str, Any]] = None,
     ) -> None:
         if not isinstance(generator, ResnetGenerator):
             raise TypeError(
@@ -137,6 +142,21 @@ class FeatureExtractor:
             raise ParameterError(f"amp: must be 'none' or 'bf16', got {amp!r}")
         self.amp = amp
         self.progress = bool(progress)
+        self.weights: dict[str, torch.Tensor] = {}
+        self._squeeze: set[str] = set()
+        layer_info = generator.layers()
+        for name, w in (weights or {}).items():
+            if name not in layers:
+                raise ParameterError(f"weights: layer {name!r} is not among layers {layers}")
+            t = torch.as_tensor(np.asarray(w, dtype=np.float32))
+            if t.ndim == 1:
+                self._squeeze.add(name)
+                t = t[:, None]
+            c = layer_info[name].channels
+            if t.ndim != 2 or t.shape[0] != c or t.shape[1] < 1 or not torch.isfinite(t).all():
+                raise ShapeError(f"weights[{name!r}]: expected finite ({c},) or ({c}, K) "
+                                 f"weights, got shape {tuple(t.shape)}")
+            self.weights[name] = t.to(self.device)
         g = copy.deepcopy(generator).to(self.device).eval()
         g.requires_grad_(False)
         if self.channels_last:
@@ -189,20 +209,18 @@ class FeatureExtractor:
         with torch.inference_mode():
             if self.amp == "bf16":
                 with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16):
-                    maps = fused_features(self.generator, x, self.layers, self.tap)
+                    maps = fused_features(self.generator, x, self.layers, self.tap,
+                                          self.weights)
             else:
-                maps = fused_features(self.generator, x, self.layers, self.tap)
-            if self.out_size is not None:
-                for k, m in maps.items():
-                    if tuple(m.shape[-2:]) != self.out_size:
-                        shrink = m.shape[-2] > self.out_size[0] or m.shape[-1] > self.out_size[1]
-                        maps[k] = F.interpolate(
-                            m[:, None],
-                            size=self.out_size,
-                            mode="bilinear",
-                            align_corners=False,
-                            antialias=shrink,
-                        )[:, 0]
+                maps = fused_features(self.generator, x, self.layers, self.tap, self.weights)
+            for k, m in maps.items():
+                m = m.float()
+                m4 = m if m.ndim == 4 else m[:, None]
+                if self.out_size is not None and tuple(m.shape[-2:]) != self.out_size:
+                    shrink = m.shape[-2] > self.out_size[0] or m.shape[-1] > self.out_size[1]
+                    m4 = F.interpolate(m4, size=self.out_size, mode="bilinear",
+                                       align_corners=False, antialias=shrink)
+                maps[k] = m4[:, 0] if (m.ndim == 3 or k in self._squeeze) else m4
         return maps
 
     # ------------------------------------------------------------------ arrays

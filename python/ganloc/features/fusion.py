@@ -51,9 +51,10 @@ Fusion (Eq. 4): ``f_fus = sum_i f_i`` over the channel axis, giving an (N, h, w)
 
 from __future__ import annotations
 
-from typing import Literal, Mapping, Sequence
+from typing import Literal, Mapping, Optional, Sequence
 
 import torch
+import torch.nn.functional as F
 
 from ganloc.exceptions import ParameterError
 from ganloc.models.cyclegan import ResnetGenerator
@@ -64,6 +65,7 @@ __all__ = [
     "TAPS",
     "Tap",
     "fuse",
+    "fuse_weighted",
     "fused_features",
     "layer_names",
     "output_sizes",
@@ -125,8 +127,27 @@ def fuse(x: torch.Tensor) -> torch.Tensor:
     return x.sum(dim=1, dtype=torch.float32)
 
 
+def fuse_weighted(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Fitted fusion: ``sum_c W[c, k] z_c`` of the per-image standardised channels ``z``.
+
+    Args:
+        x: (N, C, h, w) activations.
+        weights: (C, K) channel weights (:func:`ganloc.features.fit_fusion_weights`).
+
+    Returns:
+        (N, K, h, w) float32 maps (each channel standardised over (h, w) per image first,
+        i.e. an affine-free instance norm, so the weights act on shapes, not gains).
+    """
+    z = F.instance_norm(x.float(), eps=1e-5)
+    return torch.einsum("nchw,ck->nkhw", z, weights.to(z.device, torch.float32))
+
+
 def fused_features(
-    generator: ResnetGenerator, x: torch.Tensor, layers: Sequence[str], tap: str = DEFAULT_TAP
+    generator: ResnetGenerator,
+    x: torch.Tensor,
+    layers: Sequence[str],
+    tap: str = DEFAULT_TAP,
+    weights: Optional[Mapping[str, torch.Tensor]] = None,
 ) -> dict[str, torch.Tensor]:
     """Run ``generator`` up to the deepest requested layer and fuse the tapped outputs.
 
@@ -139,9 +160,11 @@ def fused_features(
         x: Images, (N, 3, H, W) in [-1, 1], on the generator's device.
         layers: Layer names.
         tap: Tap point, see the module docstring.
+        weights: Optional layer -> (C, K) channel weights: those layers are fused by
+            :func:`fuse_weighted` (K maps) instead of Eq. 4's plain sum.
 
     Returns:
-        Layer name -> (N, h, w) float32 fused map.
+        Layer name -> (N, h, w) float32 fused map, or (N, K, h, w) for weighted layers.
 
     Raises:
         ParameterError: Unknown layer/tap or empty ``layers``.
@@ -156,12 +179,13 @@ def fused_features(
     last = max(wanted)
     out: dict[str, torch.Tensor] = {}
     h = x
+    weights = weights or {}
     for i, module in enumerate(generator.model):
         h = module(h)
         if i in wanted:
             f = fuse(h)
             for name in wanted[i]:
-                out[name] = f
+                out[name] = fuse_weighted(h, weights[name]) if name in weights else f
         if i == last:
             break
     return {name: out[name] for name in layers}

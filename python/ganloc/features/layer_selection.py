@@ -45,6 +45,10 @@ class LayerSelection:
         out_dir: Where the figures went (``None``: not written).
         files: Written files by role (``"bar_chart"``, ``"overview"``, ``"grid:<layer>"``,
             ``"json"``).
+        fusion: ``"sum"`` (Eq. 4) or ``"fitted"`` (:mod:`ganloc.features.weights`).
+        n_maps: Fused maps per image of the best layer (1 for ``"sum"``).
+        weights: ``"fitted"``: the best layer's (C, n_maps) weights as nested lists.
+        f1_by_maps: ``"fitted"``: K -> layer -> max F1 for every candidate K.
     """
 
     best_layer: str
@@ -55,6 +59,10 @@ class LayerSelection:
     n_places: int
     out_dir: Optional[Path] = None
     files: dict[str, Path] = field(default_factory=dict)
+    fusion: str = "sum"
+    n_maps: int = 1
+    weights: Optional[list[list[float]]] = None
+    f1_by_maps: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict."""
@@ -66,7 +74,57 @@ class LayerSelection:
             "tap": self.tap,
             "n_places": self.n_places,
             "files": {k: str(v) for k, v in self.files.items()},
+            "fusion": self.fusion,
+            "n_maps": self.n_maps,
+            "weights": self.weights,
+            "f1_by_maps": self.f1_by_maps,
         }
+
+
+def _select_fitted(generator: ResnetGenerator, images_a: Any, images_b: Any,
+                   names: Sequence[str], n_maps: Sequence[int], tap: str, out_size: SizeLike,
+                   image_size: SizeLike, device: Optional[str], batch_size: int,
+                   tolerance: int) -> tuple[LayerSelection, dict[str, np.ndarray],
+                                            dict[str, np.ndarray]]:
+    """Fitted fusion: per layer, fit weights for max(K), score every K, keep the best."""
+    from ganloc.features.weights import fit_fusion_weights, fused_score_matrix
+
+    ks = sorted({int(k) for k in n_maps})
+    if not ks or ks[0] < 1:
+        raise ParameterError(f"n_maps: expected positive integers, got {list(n_maps)}")
+    f1: dict[str, float] = {}
+    thr: dict[str, float] = {}
+    r1: dict[str, float] = {}
+    by_k: dict[str, dict[str, float]] = {str(k): {} for k in ks}
+    chosen: dict[str, int] = {}
+    weights: dict[str, np.ndarray] = {}
+    maps_a: dict[str, np.ndarray] = {}
+    maps_b: dict[str, np.ndarray] = {}
+    for name in names:
+        c = generator.layers()[name].channels
+        kmax = min(ks[-1], c)
+        w = fit_fusion_weights(generator, images_a, images_b, [name], n_maps=kmax, tap=tap,
+                               image_size=image_size, device=device,
+                               batch_size=batch_size)[name]
+        fx = FeatureExtractor(generator, layers=(name,), tap=tap, out_size=out_size,
+                              image_size=image_size, device=device, batch_size=batch_size,
+                              weights={name: w})
+        ma, mb = fx.extract(images_a)[name], fx.extract(images_b)[name]
+        best_k = None
+        for k in (k for k in ks if k <= kmax):
+            ev = _evaluate(fused_score_matrix(mb[:, :k], ma[:, :k]), tolerance)
+            by_k[str(k)][name] = ev[0]
+            if best_k is None or ev[0] > f1[name]:
+                best_k, (f1[name], thr[name], r1[name]) = k, ev
+        assert best_k is not None
+        chosen[name], weights[name] = best_k, w[:, :best_k]
+        maps_a[name], maps_b[name] = ma[:, 0], mb[:, 0]  # first map, for the figures
+        logger.info("layer %-7s fitted, K=%d: max F1 %.4f  recall@1 %.4f", name, best_k,
+                    f1[name], r1[name])
+    best = max(names, key=lambda k: (f1[k], -list(names).index(k)))
+    res = LayerSelection(best, f1, thr, r1, tap, len(images_a), fusion="fitted",
+                         n_maps=chosen[best], weights=weights[best].tolist(), f1_by_maps=by_k)
+    return res, maps_a, maps_b
 
 
 def _evaluate(scores: np.ndarray, tolerance: int) -> tuple[float, float, float]:
@@ -94,6 +152,8 @@ def select_layer(
     device: Optional[str] = None,
     batch_size: int = 8,
     progress: bool = True,
+    fusion: str = "sum",
+    n_maps: Sequence[int] = (1,),
 ) -> LayerSelection:
     """Rank the generator's layers by the max F1 of SSIM place matching (Fig. 5).
 
@@ -116,6 +176,11 @@ def select_layer(
         device: Torch device (``None`` = auto).
         batch_size: Images per forward pass.
         progress: tqdm bars.
+        fusion: ``"sum"``: Eq. 4's channel sum (the paper). ``"fitted"`` (beyond the paper):
+            per layer, channel weights fitted on these same pairs
+            (:func:`ganloc.features.fit_fusion_weights`), each candidate K of ``n_maps``
+            scored, and the (layer, K) with the highest F1 wins.
+        n_maps: Candidate numbers of fitted maps per image (``"fitted"`` only).
 
     Returns:
         A :class:`LayerSelection` with ``best_layer`` and the per-layer F1.
@@ -144,19 +209,27 @@ def select_layer(
         batch_size=batch_size,
         progress=progress,
     )
-    maps_a = fx.extract(images_a)
-    maps_b = fx.extract(images_b)
     from ganloc.evaluation.ssim import score_matrix
 
     f1: dict[str, float] = {}
     thr: dict[str, float] = {}
     r1: dict[str, float] = {}
-    for name in names:
-        s = score_matrix(maps_b[name], maps_a[name])
-        f1[name], thr[name], r1[name] = _evaluate(s, int(tolerance))
-        logger.info("layer %-7s max F1 %.4f  recall@1 %.4f", name, f1[name], r1[name])
-    best = max(names, key=lambda k: (f1[k], -names.index(k)))
-    res = LayerSelection(best, f1, thr, r1, tap, n_a)
+    if fusion == "sum":
+        maps_a = fx.extract(images_a)
+        maps_b = fx.extract(images_b)
+        for name in names:
+            s = score_matrix(maps_b[name], maps_a[name])
+            f1[name], thr[name], r1[name] = _evaluate(s, int(tolerance))
+            logger.info("layer %-7s max F1 %.4f  recall@1 %.4f", name, f1[name], r1[name])
+        best = max(names, key=lambda k: (f1[k], -names.index(k)))
+        res = LayerSelection(best, f1, thr, r1, tap, n_a)
+    elif fusion == "fitted":
+        res, maps_a, maps_b = _select_fitted(generator, images_a, images_b, names, n_maps,
+                                             tap, out_size, image_size, device, batch_size,
+                                             int(tolerance))
+    else:
+        raise ParameterError(f"fusion: must be 'sum' or 'fitted', got {fusion!r}")
+    best, f1 = res.best_layer, res.f1
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -184,7 +257,7 @@ def select_layer(
         jp = out / "layer_selection.json"
         res.files["json"] = jp
         jp.write_text(json.dumps(res.to_dict(), indent=2))
-    logger.info("best layer: %s (F1 %.4f)", best, f1[best])
+    logger.info("best layer: %s (F1 %.4f)", best, res.f1[best])
     return res
 
 

@@ -116,6 +116,10 @@ DEFAULTS: dict[str, Any] = {
         "image_size": 128,
         "select_database": "summer",
         "select_query": "winter",
+        # "sum": the paper's channel sum (Eq. 4); "fitted": channel weights fitted on the
+        # select_* pairs, n_maps candidate maps per image (ganloc.features.weights)
+        "fusion": "sum",
+        "n_maps": [1, 2, 4],
     },
     "experiment": {
         "database": "summer",

@@ -23,6 +23,8 @@ from functools import cached_property, partial
 from types import ModuleType
 from typing import TYPE_CHECKING, Any, Mapping, Optional
 
+import numpy as np
+
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import dataset
 from ganloc.pipeline.runner import StageRunner
@@ -113,9 +115,13 @@ class Context:
         from ganloc.features import FeatureExtractor
 
         f = self.cfg["features"]
+        sel = self.results[select_layer.NAME]
+        weights = None
+        if sel.get("fusion") == "fitted":
+            weights = {self.layer: np.asarray(sel["weights"], dtype=np.float32)}
         return FeatureExtractor(self.generator, layers=(self.layer,), tap=f["tap"],
                                 out_size=f["out_size"], image_size=f["image_size"],
-                                device=self.device)
+                                device=self.device, weights=weights)
 
 
 def run_stages(ctx: Context, stop_after: Optional[str] = None) -> dict[str, Any]:

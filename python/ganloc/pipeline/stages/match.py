@@ -101,6 +101,7 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
     from ganloc.evaluation import metrics
     from ganloc.evaluation.flow import flow_baseline
     from ganloc.evaluation.seqslam import seqslam, seqslam_on_difference
+    from ganloc.features import fused_score_matrix
 
     e = ctx.cfg["experiment"]
     feats = ctx.results["extract"]["files"]
@@ -109,8 +110,8 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
 
     def ours() -> np.ndarray:
         if "ours" not in scores:
-            scores["ours"] = score_matrix(np.load(ctx.runner.path(feats[qc])),
-                                          np.load(ctx.runner.path(feats[dbc])))
+            scores["ours"] = fused_score_matrix(np.load(ctx.runner.path(feats[qc])),
+                                                np.load(ctx.runner.path(feats[dbc])))
         return scores["ours"]
 
     def ssim() -> np.ndarray:

@@ -176,8 +176,8 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
     """
     import torch
 
-    from ganloc import score_matrix
     from ganloc.evaluation.pose import evaluate_poses
+    from ganloc.features import fused_score_matrix
     from ganloc.pipeline.dataset import gray
     from ganloc.training.posenet import (
         FeatureCache,
@@ -292,7 +292,7 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
                     return gray(imgs(c)[idx], raw_size)
             ref = enc(db, db_idx)
             for label, c, idx in test_sets:
-                best = score_matrix(enc(c, idx), ref).argmax(axis=1)
+                best = fused_score_matrix(enc(c, idx), ref).argmax(axis=1)
                 record(b, label, poses[db][db_idx][best])
         result.train_conditions[b] = list(tc)
     return result

@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ganloc.exceptions import ParameterError
+
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
 
@@ -29,12 +31,16 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
 
     f = ctx.cfg["features"]
     if f["layer"] != "auto":
+        if f["fusion"] != "sum":
+            raise ParameterError("features.fusion='fitted' needs features.layer='auto' (the "
+                                 "weights are fitted during layer selection)")
         return {"best_layer": f["layer"], "selected": False}
     route = ctx.train_route
     sel = select_layer(ctx.generator, route.load_images(f["select_database"]),
                        route.load_images(f["select_query"]), tap=f["tap"],
                        out_size=f["out_size"], image_size=f["image_size"], out_dir=stage,
-                       device=ctx.device, labels=(f["select_database"], f["select_query"]))
+                       device=ctx.device, labels=(f["select_database"], f["select_query"]),
+                       fusion=f["fusion"], n_maps=f["n_maps"])
     res = sel.to_dict()
     if "files" in res:
         res["files"] = {k: ctx.runner.rel(v) for k, v in res["files"].items()}
