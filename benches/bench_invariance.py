@@ -348,15 +348,24 @@ def baselines(data: dict[str, Any], raw: dict[str, np.ndarray]) -> dict[str, flo
 
 
 # ----------------------------------------------------------------------------- report
-def load_results() -> list[dict[str, Any]]:
-    return json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+def load_results(path: Path = RESULTS) -> list[dict[str, Any]]:
+    return json.loads(path.read_text()) if path.exists() else []
 
 
-def save_results(rows: list[dict[str, Any]]) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS.with_suffix(".tmp")
+def all_results() -> list[dict[str, Any]]:
+    """Rows of every results file (parallel runs write their own), newest per variant/seed."""
+    rows: dict[tuple[str, int], dict[str, Any]] = {}
+    for f in sorted(RESULTS.parent.glob("invariance*.json"), key=lambda p: p.stat().st_mtime):
+        for r in load_results(f):
+            rows[(r["variant"], r["seed"])] = r
+    return list(rows.values())
+
+
+def save_results(rows: list[dict[str, Any]], path: Path = RESULTS) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(rows, indent=1))
-    tmp.replace(RESULTS)
+    tmp.replace(path)
 
 
 def _stat(vals: list[float]) -> str:
@@ -430,10 +439,13 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("runs/bench_invariance"))
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--results", type=Path, default=RESULTS,
+                    help="results file of this run (benches/results/invariance*.json are "
+                         "merged for the tables)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = load_results()
+    rows = load_results(args.results)
     if not args.report_only:
         data = load_data()
         raw = {f"{s}_{c}": gray(data[s][c]) for s in ("sel", "eval") for c in ("summer", "winter")}
@@ -451,13 +463,13 @@ def main() -> None:
                        "eval_seconds": time.perf_counter() - t0 - 0.0}
                 rows = [r for r in rows if not (r["variant"] == v and r["seed"] == seed)]
                 rows.append(row)
-                save_results(rows)
-                write_readme(rows)
+                save_results(rows, args.results)
+                write_readme(all_results())
                 print(f"{v} seed {seed}: " + ", ".join(
                     f"{k} {x['f1']:.3f}" for k, x in ro.items() if isinstance(x, dict)
                     and "f1" in x) + f", ours+seq {ro['ours_seqslam']:.3f}", flush=True)
-    write_readme(rows)
-    print(markdown(rows))
+    write_readme(all_results())
+    print(markdown(all_results()))
 
 
 if __name__ == "__main__":

@@ -257,11 +257,6 @@ class SyntheticScene:
         x, y, c, sn = self.centre(s)
         return s, -(px - x) * sn + (py - y) * c
 
-    def zone_at(self, s: float) -> str:
-        """Zone kind (town, suburb, forest, field, industrial) at arclength ``s``."""
-        k = int(np.searchsorted(self.zone_start, s, side="right") - 1)
-        return self.zone_kind[max(0, k)]
-
     # -- geometry
     def _build_objects(self, rng: np.random.Generator, s_end: float) -> None:
         faces: list[tuple[np.ndarray, int, tuple[float, float, float], int, int, bool]] = []
@@ -302,7 +297,7 @@ class SyntheticScene:
                     if windows and (facing_road or rng.random() < 0.5):
                         seg = np.linalg.norm(a1 - a0)
                         d = (a1 - a0) / max(seg, 1e-9)
-                        nvec = np.array([d[1], -d[0]]) * side * (1 if a in (0, 1) else 1)
+                        nvec = np.array([d[1], -d[0]]) * side
                         # outward normal: away from footprint centre
                         mid = (a0 + a1) / 2
                         outward = mid - cen[:2]
@@ -805,11 +800,6 @@ def _lamp_light(scene: SyntheticScene, gs: np.ndarray, gl: np.ndarray) -> np.nda
         d2 = (gs - s_l) ** 2 + (gl - l_head) ** 2
         near = d2 < 200
         out[near] += np.exp(-d2[near] / 30.0)
-    return out
-
-
-def _project(pts_w: np.ndarray, r_wc: np.ndarray, cam: np.ndarray) -> np.ndarray:
-    out: np.ndarray = (pts_w - cam) @ r_wc
     return out
 
 

@@ -29,18 +29,19 @@ Tap points (``tap``):
 
 Why ``"conv"``: measured, not assumed. ``benches/bench_cyclegan.py layers`` trains a small
 CycleGAN (``cpu`` preset) on real Nordland summer -> winter frames and ranks the layers per
-tap by the max F1 of SSIM place matching on 400 held-out place pairs (tolerance 1). In two
-runs (seed 0 / 1500 iterations, seed 1 / 3000 iterations) conv3 scored F1 0.153 / 0.450
-pre-norm, 0.140 / 0.399 post-norm and only 0.068 / 0.111 post-ReLU; pre- and post-norm
-were close at every layer (pre-norm ahead at conv3, the paper's layer, in both runs), while
-the post-ReLU sums (non-negative, dominated by whichever channels fire strongly, e.g.
-bright sky) were far behind at conv1-conv3. The
-pre-norm map keeps each channel's own gain, which instance norm would equalise, and its
-sum equals one convolution (the summed kernel) of the previous layer's non-linear
-activations, so it is a learned, smooth structure map; SSIM's per-map min-max
-normalisation removes the global brightness/contrast offsets it still carries. The numbers
-are in benches/README.md; rerun :func:`ganloc.features.select_layer` with ``tap=...`` to
-check on your own data.
+tap by the max F1 of SSIM place matching on held-out place pairs; pre-norm and post-norm
+were close at every layer (pre-norm ahead at conv3, the paper's layer), while the post-ReLU
+sums (non-negative, dominated by whichever channels fire strongly, e.g. bright sky) were
+far behind at conv1-conv3. The numbers are in benches/README.md. The pre-norm map keeps
+each channel's own gain, which instance norm would equalise, and its sum equals one
+convolution (the summed kernel) of the previous layer's non-linear activations, so it is a
+learned, smooth structure map; SSIM's per-map min-max normalisation removes the global
+brightness/contrast offsets it still carries. Rerun :func:`ganloc.features.select_layer`
+with ``tap=...`` to check on your own data.
+
+Beyond the paper, :func:`fuse_weighted` replaces the plain sum by channel weights fitted on
+the layer-selection pairs (:mod:`ganloc.features.weights`); benches/README.md
+("Invariance study") measures what it changes.
 
 Residual blocks have no norm/ReLU after their sum ``x + conv_block(x)``; for them every tap
 is the block output. For ``uconv3`` (the output conv, no norm) ``"conv"`` is the pre-Tanh
