@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ganloc._logging import logger
+from ganloc.data._safe_npy import read_npy
 from ganloc.data.base import DatasetError, DatasetNotFoundError, PathLike, Route
 from ganloc.data.folder import list_images
 from ganloc.exceptions import GanlocValueError
@@ -335,8 +336,14 @@ def load_nordland_lists(
 
 
 def _npy_names(path: Path) -> list[str]:
-    arr = np.load(path, allow_pickle=False)
-    return [str(x) for x in np.asarray(arr).ravel()]
+    arr = read_npy(path, "image-name file")  # VPR-Bench stores them as object arrays
+    out = []
+    for i, x in enumerate(arr.ravel()):
+        if not isinstance(x, str):
+            raise DatasetError(f"{path}, entry {i}: expected an image name, got "
+                               f"{type(x).__name__}")
+        out.append(x)
+    return out
 
 
 def load_vprbench_nordland(
@@ -351,12 +358,17 @@ def load_vprbench_nordland(
     """Load VPR-Bench-style Nordland: ``root/ref/*.jpg``, ``root/query/*.jpg`` and ``*_gt.npy``.
 
     The ground truth is explicit: entry k of ``Nordland_gt.npy`` lists the positive ref
-    indices of query k (either as a list, or as ``[k, list]``). It is an object array, so it
-    is loaded with ``allow_pickle=True`` — only load files you trust.
+    indices of query k (either as a list, or as ``[k, list]``). VPR-Bench stores it (and the
+    image-name files) as NumPy object arrays, i.e. pickles; ganloc never unpickles them: the
+    pickle is parsed opcode by opcode and only lists, tuples, numbers, strings and NumPy
+    arrays are rebuilt, so a file naming any other callable (``os.system``, ...) is refused
+    with a :class:`DatasetError` and nothing in it runs. A plain integer ``.npy`` (one row of
+    indices per query) works as well.
 
     Args:
         root: Folder with ``ref/`` and ``query/`` (and optionally the .npy files).
-        gt: Ground-truth file (default ``root/Nordland_gt.npy`` or the only ``*gt*.npy``).
+        gt: Ground-truth file (default ``root/Nordland_gt.npy``, else the only ``*gt*.npy``
+            in ``root``; several candidates are an error asking for ``gt``).
         db_images: Optional ``Nordland_dbImages.npy`` (names like ``ref/0000000.jpg``);
             default: the sorted files of ``ref/``.
         q_images: Optional ``Nordland_qImages.npy``; default the sorted files of ``query/``.
@@ -389,19 +401,23 @@ def load_vprbench_nordland(
     db = names(db_images, "Nordland_dbImages.npy", "ref")
     q = names(q_images, "Nordland_qImages.npy", "query")
     if gt is None:
-        cands = [rootp / "Nordland_gt.npy"] + sorted(rootp.glob("*gt*.npy"))
-        gt_path = next((c for c in cands if c.is_file()), None)
-        if gt_path is None:
-            raise DatasetNotFoundError(f"VPR-Bench ground truth not found in {rootp} "
-                                       "(Nordland_gt.npy)")
+        gt_path = rootp / "Nordland_gt.npy"
+        if not gt_path.is_file():
+            cands = sorted(c for c in rootp.glob("*gt*.npy") if c.is_file())
+            if not cands:
+                raise DatasetNotFoundError(f"VPR-Bench ground truth not found in {rootp} "
+                                           "(Nordland_gt.npy)")
+            if len(cands) > 1:
+                raise DatasetError(f"VPR-Bench ground truth: several candidates in {rootp} "
+                                   f"({', '.join(c.name for c in cands[:4])}); pass gt=")
+            gt_path = cands[0]
     else:
         gt_path = Path(gt)
         if not gt_path.is_file():
             raise DatasetNotFoundError(f"ground-truth file not found: {gt_path}")
-    try:
-        raw = np.load(gt_path, allow_pickle=True)
-    except (ValueError, OSError) as e:
-        raise DatasetError(f"{gt_path}: cannot read ground truth ({e})") from None
+    raw = read_npy(gt_path, "ground truth")
+    if raw.ndim == 0:
+        raise DatasetError(f"{gt_path}: ground truth is a scalar, expected one entry per query")
     if len(raw) != len(q):
         raise DatasetError(f"{gt_path}: {len(raw)} ground-truth entries for {len(q)} queries")
     lists = []
@@ -411,12 +427,16 @@ def load_vprbench_nordland(
                 and np.ndim(item[0]) == 0 and np.ndim(item[1]) == 1):
             item = item[1]
         try:
-            a = np.asarray(item, dtype=np.int64).ravel()
-        except (TypeError, ValueError):
-            raise DatasetError(f"{gt_path}, entry {k}: not a list of indices") from None
+            a = np.asarray(item).ravel()
+        except (TypeError, ValueError, OverflowError):
+            a = np.array([None])
+        integral = a.dtype.kind in "iu" or a.size == 0 or (
+            a.dtype.kind == "f" and bool(np.all(np.isfinite(a) & (a == np.round(a)))))
+        if not integral:  # 1.5 or "3" would silently become another index
+            raise DatasetError(f"{gt_path}, entry {k}: not a list of integer indices")
         if a.size and (a.min() < 0 or a.max() >= len(db)):
             raise DatasetError(f"{gt_path}, entry {k}: index outside [0, {len(db)})")
-        lists.append(a)
+        lists.append(a.astype(np.int64))
     return Route("nordland-vprbench", {ref_season: db, query_season: q},
                  explicit_gt={(query_season, ref_season): lists}, gt_mode="explicit",
                  roles={"database": ref_season, "query": query_season},
