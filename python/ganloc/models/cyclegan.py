@@ -34,7 +34,12 @@ import torch
 from torch import nn
 
 from ganloc.exceptions import ParameterError, ShapeError
-from ganloc.utils.checkpoint import CheckpointError, load_checkpoint
+from ganloc.utils.checkpoint import (
+    CheckpointError,
+    check_finite_tensors,
+    load_checkpoint,
+    verify_digest,
+)
 
 __all__ = [
     "GeneratorLayer",
@@ -365,6 +370,12 @@ def load_generator(
     an in-memory state_dict. Width, block count and channel numbers are read from the
     weights. Files are read with ``torch.load(weights_only=True)``.
 
+    Integrity: a ganloc training checkpoint must carry its digest and match it (flipped
+    bytes anywhere in its tensors are a :class:`CheckpointError`); files without one
+    (official ``*_net_G_A.pth``, the bare ``latest_net_G_A.pth`` ganloc exports next to its
+    checkpoints) cannot be verified that way, so any NaN or Inf in the generator's weights
+    is rejected, naming the file and the tensor.
+
     Args:
         source: Path of the file, or a state_dict / checkpoint dict.
         key: Which generator to take from a ganloc training checkpoint (``"G_A"`` = the
@@ -376,15 +387,23 @@ def load_generator(
 
     Raises:
         FileNotFoundError: The file does not exist.
-        CheckpointError: Unreadable file, or the weights do not form a generator.
+        CheckpointError: Unreadable file, a ganloc checkpoint whose digest is missing or
+            does not match, non-finite weights, or weights that do not form a generator.
     """
+    from ganloc.training.cyclegan import CHECKPOINT_FORMAT
+
     where = str(source) if not isinstance(source, Mapping) else "state_dict"
     obj: Mapping[str, Any] = (
         load_checkpoint(source, map_location) if not isinstance(source, Mapping) else source
     )
+    if obj.get("format") == CHECKPOINT_FORMAT or "digest" in obj:
+        # a file the trainer wrote always has its digest; an in-memory trainer.state_dict()
+        # has none yet
+        verify_digest(obj, where, required=not isinstance(source, Mapping))
     if key in obj and isinstance(obj[key], Mapping):
         obj = obj[key]
     sd = _clean_state_dict(obj)
+    check_finite_tensors(sd, where)
     input_nc, output_nc, ngf, n_blocks = _infer_generator_shape(sd, where)
     dropout = any(k.endswith("conv_block.6.weight") for k in sd)
     g = ResnetGenerator(input_nc, output_nc, ngf, n_blocks, use_dropout=dropout)

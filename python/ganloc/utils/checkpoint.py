@@ -17,7 +17,8 @@ import torch
 
 from ganloc.exceptions import GanlocValueError
 
-__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
+__all__ = ["CheckpointError", "check_finite_tensors", "load_checkpoint", "save_checkpoint",
+           "verify_digest"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -83,3 +84,48 @@ def load_checkpoint(
     if not isinstance(obj, dict):
         raise CheckpointError(f"{p}: expected a dict checkpoint, got {type(obj).__name__}")
     return obj
+
+
+def verify_digest(state: Mapping[str, Any], where: str, *, required: bool = True) -> None:
+    """Check the ``"digest"`` entry of a ganloc training checkpoint against its contents.
+
+    ``torch.load`` does not verify tensor payloads, so flipped bytes inside a tensor load
+    silently; :meth:`ganloc.training.CycleGANTrainer.save` stores a BLAKE2b digest of the
+    whole state (every key but ``"digest"``), which this recomputes.
+
+    Args:
+        state: The loaded checkpoint dict.
+        where: How to name the checkpoint in errors (its path).
+        required: Whether a missing digest is an error (every checkpoint ganloc's trainer
+            writes has one); ``False`` skips the check when there is none.
+
+    Raises:
+        CheckpointError: The digest is missing (when ``required``) or does not match.
+    """
+    from ganloc.training.cyclegan import _digest  # the layout the trainer writes
+
+    if "digest" not in state:
+        if required:
+            raise CheckpointError(f"{where}: no checksum (digest) in a ganloc training "
+                                  "checkpoint: incomplete or altered file")
+        return
+    if _digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]:
+        raise CheckpointError(f"{where}: checksum mismatch, the checkpoint is corrupted")
+
+
+def check_finite_tensors(tensors: Mapping[str, Any], where: str) -> None:
+    """Reject floating-point tensors holding NaN or Inf (e.g. a corrupted weights file).
+
+    Args:
+        tensors: A state_dict (name -> tensor; other values are ignored).
+        where: How to name the file in errors.
+
+    Raises:
+        CheckpointError: Naming the file and the first non-finite tensor.
+    """
+    for name, t in tensors.items():
+        if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()):
+            bad = int((~torch.isfinite(t.detach())).sum())
+            if bad:
+                raise CheckpointError(f"{where}: tensor {name!r} holds {bad} non-finite "
+                                      f"value(s) (NaN/Inf) of {t.numel()}: corrupted weights")
