@@ -10,13 +10,23 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+import tempfile
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, NoReturn, Optional, Sequence
 
 __all__ = ["main"]
 
 _FMT = argparse.ArgumentDefaultsHelpFormatter
+_MAX_IMAGE_SIDE = 4096  # --image-size / --out-size: 16 x the paper's 256 (memory grows as side**2)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with ganloc's one-line ``ganloc: error: ...`` (exit 2) for bad arguments."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"ganloc: error: {message} (see {self.prog} --help)\n")
 
 
 def _config_args(p: argparse.ArgumentParser, default_preset: Optional[str]) -> None:
@@ -129,51 +139,120 @@ def _load_images(folder: Path) -> Any:
 def _cmd_extract(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from ganloc.exceptions import ParameterError
     from ganloc.features import FeatureExtractor
     from ganloc.models.cyclegan import load_generator
 
     if not args.images.is_dir():
         raise FileNotFoundError(f"--images: folder not found: {args.images}")
+    for opt, v in (("--image-size", args.image_size), ("--out-size", args.out_size)):
+        if not 1 <= v <= _MAX_IMAGE_SIDE:
+            raise ParameterError(f"{opt}: must be in 1..={_MAX_IMAGE_SIDE} pixels, got {v}")
+    _check_out(args.out)
     gen = load_generator(args.checkpoint)
     fx = FeatureExtractor(gen, layers=(args.layer,), tap=args.tap, out_size=args.out_size,
                           image_size=args.image_size, device=args.device, progress=True)
-    maps = fx.extract(_load_images(args.images))[args.layer]
-    np.save(args.out, maps)
-    print(f"{args.out}: {maps.shape[0]} fused {args.layer} maps of {maps.shape[1:]}")
+    try:
+        maps = fx.extract(_load_images(args.images))[args.layer]
+    except RuntimeError as e:  # torch's allocators: CPU "can't allocate memory", CUDA OOM
+        if "memory" not in str(e).lower():
+            raise
+        raise MemoryError(f"out of memory extracting at --image-size {args.image_size}; "
+                          "use a smaller --image-size or another --device") from e
+    out = _save_npy(args.out, np.asarray(maps, dtype=np.float32))
+    print(f"{out}: {maps.shape[0]} fused {args.layer} maps of {maps.shape[1:]}")
     return 0
 
 
-def _load_npy(path: Path, what: str) -> Any:
+def _check_out(path: Path) -> None:
+    """Fail before any work when ``--out`` cannot be written."""
+    if path.is_dir():
+        raise IsADirectoryError(f"--out: {path} is a directory, expected a .npy file name")
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"--out: folder not found: {path.parent}")
+
+
+def _save_npy(path: Path, arr: Any) -> Path:
+    """Write ``arr`` to exactly ``path`` (no ``.npy`` appended) atomically.
+
+    The array goes to a temporary file in the same folder, is flushed to disk and then
+    renamed over ``path``, so an interrupted write never leaves a truncated file under the
+    final name.
+    """
     import numpy as np
+
+    _check_out(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.save(f, arr, allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _load_npy(path: Path, what: str, ndims: tuple[int, ...], shape: str) -> Any:
+    """A float32/float64 array of ``ndims`` dimensions from a .npy file, in native byte order.
+
+    Raises:
+        FileNotFoundError: No such file.
+        GanlocValueError: Empty file, a .npz archive, or not a readable .npy file.
+        TypeError: Another dtype (ints, bools, float16, complex, objects) or ndim.
+    """
+    import numpy as np
+
+    from ganloc.exceptions import GanlocValueError
 
     if not path.is_file():
         raise FileNotFoundError(f"{what}: file not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if not head:
+        raise GanlocValueError(f"{what}: {path} is empty (0 bytes), not a NumPy .npy file")
+    if head.startswith(b"PK"):
+        raise GanlocValueError(f"{what}: {path} is a .npz archive, not a .npy file; save "
+                               f"{shape} with np.save")
     try:
-        return np.load(path, allow_pickle=False)
-    except ValueError as e:
-        raise ValueError(f"{what}: {path} is not a NumPy .npy file: {e}") from e
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, EOFError, OSError) as e:
+        raise GanlocValueError(f"{what}: {path} is not a readable NumPy .npy file: {e}") from e
+    if not isinstance(arr, np.ndarray):
+        raise GanlocValueError(f"{what}: {path} is not a NumPy .npy array")
+    if arr.dtype.kind != "f" or arr.dtype.itemsize not in (4, 8):
+        raise TypeError(f"{what}: {path} holds {arr.dtype} values; expected float32 or "
+                        "float64 (convert with .astype(np.float32))")
+    if arr.ndim not in ndims:
+        raise TypeError(f"{what}: {path} has shape {arr.shape}; expected {shape}")
+    if not arr.dtype.isnative:
+        arr = arr.astype(arr.dtype.newbyteorder("="))
+    return arr
 
 
 def _cmd_match(args: argparse.Namespace) -> int:
-    import numpy as np
-
     import ganloc
 
-    q = _load_npy(args.queries, "queries")
-    db = _load_npy(args.database, "database")
+    q = _load_npy(args.queries, "queries", (2, 3), "(Q, H, W) maps (or one (H, W) map)")
+    db = _load_npy(args.database, "database", (2, 3), "(D, H, W) maps (or one (H, W) map)")
+    _check_out(args.out)
     s = ganloc.score_matrix(q, db, window=args.window, threads=args.threads)
-    np.save(args.out, s)
-    print(f"{args.out}: ({s.shape[0]}, {s.shape[1]}) SSIM score matrix")
+    out = _save_npy(args.out, s)
+    print(f"{out}: ({s.shape[0]}, {s.shape[1]}) SSIM score matrix")
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from ganloc.evaluation import metrics
 
-    s = _load_npy(args.scores, "scores")
-    if s.ndim != 2:
-        raise ValueError(f"scores: expected a (Q, D) matrix, got shape {s.shape}")
-    gt = metrics.gt_from_tolerance(s.shape[0], s.shape[1], args.tolerance)
+    s = _load_npy(args.scores, "scores", (2,), "a (Q, D) score matrix")
+    if s.shape[0] == 0 or s.shape[1] == 0:
+        raise ValueError(f"scores: {args.scores} is an empty {s.shape} matrix")
+    # any tolerance >= max(Q, D) - 1 matches every pair: clamp huge values (2**63, ...)
+    tolerance = args.tolerance if args.tolerance < 0 else min(args.tolerance, max(s.shape))
+    gt = metrics.gt_from_tolerance(s.shape[0], s.shape[1], tolerance)
     r = metrics.evaluate(s, gt, higher_is_better=not args.lower_is_better,
                          protocol=args.protocol, ks=tuple(args.k))
     print(f"protocol {r.protocol}, tolerance ±{args.tolerance} frames, {r.n_queries} queries")
@@ -204,7 +283,7 @@ def _cmd_eval_pose(args: argparse.Namespace) -> int:
 def _parser() -> argparse.ArgumentParser:
     from ganloc import __version__
 
-    p = argparse.ArgumentParser(prog="ganloc", description=__doc__, formatter_class=_FMT)
+    p = _Parser(prog="ganloc", description=__doc__, formatter_class=_FMT)
     p.add_argument("--version", action="version", version=f"ganloc {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -249,7 +328,8 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--checkpoint", type=Path, required=True,
                     help="ganloc CycleGAN checkpoint or official latest_net_G_A.pth")
     sp.add_argument("--images", type=Path, required=True, help="folder of images")
-    sp.add_argument("--out", type=Path, required=True, help="output .npy, (N, h, w) float32")
+    sp.add_argument("--out", type=Path, required=True,
+                    help="output .npy, (N, h, w) float32, written under exactly this name")
     sp.add_argument("--layer", default="conv3", help="layer to tap (conv1..uconv3)")
     sp.add_argument("--tap", default="conv", choices=["relu", "norm", "conv"],
                     help="tap point (conv = before instance norm, the default)")
@@ -262,7 +342,8 @@ def _parser() -> argparse.ArgumentParser:
                         formatter_class=_FMT)
     sp.add_argument("queries", type=Path, help="(Q, H, W) .npy")
     sp.add_argument("database", type=Path, help="(D, H, W) .npy")
-    sp.add_argument("--out", type=Path, required=True, help="output (Q, D) .npy")
+    sp.add_argument("--out", type=Path, required=True,
+                    help="output (Q, D) float32 .npy, written under exactly this name")
     sp.add_argument("--window", default="gaussian", choices=["gaussian", "uniform"],
                     help="SSIM window")
     sp.add_argument("--threads", type=int, default=None, help="worker threads (default all)")
@@ -291,8 +372,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the ``ganloc`` command line.
 
-    Mistakes a user can make (missing files, bad configuration, unknown conditions, a GPU
-    asked for but absent) print one ``ganloc: error: ...`` line and exit with status 2.
+    Mistakes a user can make (bad arguments, missing or malformed files, input arrays of
+    the wrong dtype or shape, bad configuration, unknown conditions, a GPU asked for but
+    absent) print one ``ganloc: error: ...`` line and exit with status 2 (``-v`` shows the
+    traceback instead).
 
     Args:
         argv: Arguments without the program name; ``None`` reads ``sys.argv``.
@@ -310,7 +393,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print("ganloc: interrupted (finished stages are kept; rerun with --resume RUN_DIR)",
               file=sys.stderr)
         return 130
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, TypeError, MemoryError) as e:
+        # TypeError: a wrong dtype / shape of an input file, as the core reports it
         if args.verbose:
             raise
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
