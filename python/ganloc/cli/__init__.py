@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, NoReturn, Optional, Sequence
 
@@ -181,17 +179,11 @@ def _save_npy(path: Path, arr: Any) -> Path:
     """
     import numpy as np
 
+    from ganloc.utils.checkpoint import atomic_file
+
     _check_out(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, arr, allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as f:
+        np.save(f, arr, allow_pickle=False)
     return path
 
 

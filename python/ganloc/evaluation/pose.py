@@ -22,6 +22,7 @@ from typing import Any, Literal, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.utils.checkpoint import atomic_file
 
 __all__ = [
     "PoseErrors",
@@ -319,17 +320,31 @@ def plot_trajectories(gt: Any, predictions: Mapping[str, Any],
         dpi: Raster resolution.
 
     Returns:
-        The written path.
+        The written path (exactly ``path``; written atomically: a temporary file in the
+        same folder, then a rename).
 
     Raises:
+        TypeError: ``path`` is not a str or path.
         ShapeError, NonFiniteError, ParameterError: Invalid poses (see
-            :func:`check_poses`), mismatched counts, or an invalid ``plane``.
+            :func:`check_poses`), mismatched counts, an invalid ``plane``, or a ``path``
+            that is a directory or lacks a known image suffix.
     """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"path: expected a file path, got {type(path).__name__}")
+    out = Path(path)
+    if out.is_dir():
+        raise ParameterError(f"path: {out} is a directory; expected an image file name, "
+                             f"e.g. {out / 'trajectories.png'}")
+    formats = Figure().canvas.get_supported_filetypes()
+    fmt = out.suffix[1:].lower()
+    if fmt not in formats:
+        raise ParameterError(f"path: {out} needs an image suffix ({', '.join(sorted(formats))}); "
+                             f"got {out.suffix or 'none'!r}")
     g = check_poses(gt, "gt")
     preds = {}
     for name, p in predictions.items():
@@ -354,8 +369,8 @@ def plot_trajectories(gt: Any, predictions: Mapping[str, Any],
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
+    with atomic_file(out) as f:
+        fig.savefig(f, format=fmt, dpi=dpi)
     return out
 

@@ -213,6 +213,8 @@ def _images(x: Any, name: str) -> npt.NDArray[Any]:
         a = a[..., 0]
     if a.ndim not in (3, 4) or (a.ndim == 4 and a.shape[-1] not in (3, 4)):
         raise ShapeError(f"{name}: expected (N, H, W) or (N, H, W, 3) images, got shape {a.shape}")
+    if a.shape[1] == 0 or a.shape[2] == 0:
+        raise ShapeError(f"{name}: images must be at least 1 x 1 pixels, got shape {a.shape}")
     if a.dtype.kind == "f":
         if a.size and not np.isfinite(a).all():
             from ganloc.exceptions import NonFiniteError
@@ -548,8 +550,8 @@ def seqslam(
         [5, 6, 7]
     """
     p = _params(preset, overrides)
-    qa = preprocess(query_images, p)
-    da = preprocess(db_images, p)
+    qa = preprocess(_images(query_images, "query_images"), p)  # errors name the argument
+    da = preprocess(_images(db_images, "db_images"), p)
     diff = sad_matrix(qa, da, threads=threads)
     return seqslam_on_difference(diff, p, return_scores=return_scores, threads=threads,
                                  overwrite=True)
