@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 import pytest
 from ganloc.data import DatasetError, load_route, load_vprbench_nordland
-from ganloc.data._safe_npy import read_npy
 
 
 def _dataset(root: Path, n_ref: int = 10, n_query: int = 4) -> Path:
@@ -133,6 +132,8 @@ def test_several_gt_candidates_are_an_error(tmp_path: Path) -> None:
 
 
 def test_hostile_streams_are_errors(tmp_path: Path) -> None:
+    from ganloc.data._safe_npy import read_npy
+
     p = tmp_path / "x_gt.npy"
     lst: list[Any] = [1]
     for _ in range(60):                      # 2**60 items through memo references
