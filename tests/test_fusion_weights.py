@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
 from ganloc.exceptions import ParameterError, ShapeError
 from ganloc.features import (
     FeatureExtractor,
