@@ -71,6 +71,82 @@ def test_real_nordland_frames_match_skimage(nordland_root):
     np.testing.assert_allclose(got, _skimage_matrix(winter, summer), atol=TOL, rtol=0)
 
 
+@pytest.fixture(scope="module")
+def nordland_64x64(nordland_root):
+    """Every shared Nordland frame of both seasons, 64 x 32 grayscale resized bilinearly to
+    64 x 64 (as the issue's report), float32 in [0, 1]; read in place, never copied."""
+    import cv2
+
+    names = sorted(p.name for p in (nordland_root / "summer").glob("images-*.png"))
+    names = [n for n in names if (nordland_root / "winter" / n).is_file()]
+    out = {}
+    for season in ("summer", "winter"):
+        frames = load_nordland(nordland_root, season, names)
+        out[season] = np.stack([cv2.resize(f, (64, 64), interpolation=cv2.INTER_LINEAR)
+                                for f in frames])
+    return out
+
+
+def _pair_scores(a, b, window):
+    """score_matrix entry [i, i] of ``a`` against ``b``, in blocks of 16 x 16."""
+    return np.concatenate([np.diag(ganloc.score_matrix(a[i:i + 16], b[i:i + 16], window=window))
+                           for i in range(0, len(a), 16)])
+
+
+@pytest.mark.parametrize("window", ["uniform", "gaussian"])
+@pytest.mark.parametrize("family", ["summer-summer", "winter-winter", "summer-winter",
+                                    "winter-summer"])
+def test_every_nordland_frame_pair_family_is_exact(nordland_64x64, window, family):
+    """Issue 16.12: window="uniform" differed from scikit-image by up to 2.8e-5 on these frames
+    (the float32 cross term: f32 weights not summing to 1, and a per-tap rounding of large
+    products on flat regions such as a saturated sky). Every frame, paired with itself or the
+    other season at the same place (offset 0), its neighbour (1) and a frame 7 places on."""
+    qs, ds = family.split("-")
+    a, b = nordland_64x64[qs], nordland_64x64[ds]
+    worst = 0.0
+    for off in (0, 1, 7):
+        aa, bb = a[:len(a) - off], b[off:]
+        got = _pair_scores(aa, bb, window).astype(np.float64)
+        want = np.array([ganloc.ssim(x, y, window=window) for x, y in zip(aa, bb)])
+        worst = max(worst, float(np.abs(got - want).max()))
+        # The float64 reference itself against scikit-image, on every 97th pair.
+        sub = slice(0, None, 97)
+        sk = _skimage_matrix(aa[sub], bb[sub], window).diagonal()
+        np.testing.assert_allclose(want[sub], sk, atol=1e-10, rtol=0)
+    assert worst <= TOL, worst
+
+
+def _plateaus(n, levels, noise, seed):
+    """Maps of random rectangular plateaus at ``levels`` plus Gaussian noise of std ``noise``."""
+    r = np.random.default_rng(seed)
+    rows, cols = np.arange(64)[:, None] // 16, np.arange(64)[None, :] // 21
+    maps = [np.asarray(levels)[r.integers(0, len(levels), (4, 4))][rows, cols] for _ in range(n)]
+    return np.stack(maps) + noise * r.standard_normal((n, 64, 64))
+
+
+@pytest.mark.parametrize("window", ["uniform", "gaussian"])
+@pytest.mark.parametrize("noise", [0.0, 1e-7, 1e-5, 1e-3])
+@pytest.mark.parametrize(("levels", "normalize", "data_range"), [
+    ((0.0, 1.0), True, 1.0),                  # two levels far from the map's mean
+    ((0.13, 0.57, 0.91), True, 1.0),
+    ((1000.0, 1000.3, 1000.9), False, 1.0),  # large means, low contrast, no normalisation
+    ((0.0, 255.0), False, 255.0),
+])
+def test_nearly_constant_plateaus_far_from_the_mean_are_exact(window, noise, levels, normalize,
+                                                              data_range):
+    """Issue 16.12: the adversarial kind of map (nearly constant regions, large offsets from
+    the mean), where the float32 cross term is a small difference of large products."""
+    scale = 1.0 if normalize else data_range
+    q = _plateaus(4, levels, noise * scale, 1)
+    db = np.concatenate([q, _plateaus(14, levels, noise * scale, 2)])  # identical pairs too
+    for dtype in (np.float32, np.float64):
+        qd, dd = q.astype(dtype), db.astype(dtype)
+        got = ganloc.score_matrix(qd, dd, window=window, normalize=normalize,
+                                  data_range=data_range)
+        want = _skimage_matrix(qd, dd, window, normalize=normalize, data_range=data_range)
+        np.testing.assert_allclose(got, want, atol=TOL, rtol=0)
+
+
 def test_single_maps_strides_and_dtypes(rng):
     big = rng.random((8, 50, 90))
     q = big[::2, :, ::2]  # non-contiguous float64

@@ -89,9 +89,10 @@ pub(crate) trait Simd: Copy {
     const SHIFT_IN_REGISTERS: bool = false;
     /// Lanes 1..16 of `self`, then lane 0 of `hi`: the 16 values one position later.
     fn next1(self, hi: Self) -> Self;
-    /// `self / b` (the SIMD flavours refine a reciprocal estimate with Newton steps: a
-    /// relative error of about 1e-7, like a division, at a fraction of its cost).
-    fn div(self, b: Self) -> Self;
+    /// `acc + self / b` (the SIMD flavours refine a reciprocal estimate with Newton steps, the
+    /// last one fused with the addition: a relative error of about 1e-7, like a division, at a
+    /// fraction of its cost).
+    fn div_add(self, b: Self, acc: Self) -> Self;
 }
 
 #[derive(Clone, Copy)]
@@ -135,8 +136,8 @@ impl Simd for Portable {
         Self(std::array::from_fn(|l| if l + 1 < LANES { self.0[l + 1] } else { hi.0[0] }))
     }
     #[inline(always)]
-    fn div(self, b: Self) -> Self {
-        Self(std::array::from_fn(|l| self.0[l] / b.0[l]))
+    fn div_add(self, b: Self, acc: Self) -> Self {
+        Self(std::array::from_fn(|l| acc.0[l] + self.0[l] / b.0[l]))
     }
 }
 
@@ -197,12 +198,12 @@ pub(crate) mod x86 {
             }
         }
         #[inline(always)]
-        fn div(self, b: Self) -> Self {
+        fn div_add(self, b: Self, acc: Self) -> Self {
             unsafe {
-                // rcp14 (2^-14) + one Newton step.
+                // self · r (2 − b r) + acc with r = rcp14(b): one Newton step, fused.
                 let r = _mm512_rcp14_ps(b.0);
-                let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(b.0, r, _mm512_set1_ps(2.0)));
-                Self(_mm512_mul_ps(self.0, r))
+                let t = _mm512_fnmadd_ps(b.0, r, _mm512_set1_ps(2.0));
+                Self(_mm512_fmadd_ps(_mm512_mul_ps(self.0, r), t, acc.0))
             }
         }
     }
@@ -259,17 +260,17 @@ pub(crate) mod x86 {
             }
         }
         #[inline(always)]
-        fn div(self, b: Self) -> Self {
+        fn div_add(self, b: Self, acc: Self) -> Self {
             unsafe {
-                // rcp (2^-12) + two Newton steps.
+                // Two Newton steps, the last one fused with the addition.
                 let two = _mm256_set1_ps(2.0);
-                let f = |n: __m256, d: __m256| {
+                let f = |n: __m256, d: __m256, a: __m256| {
                     let r = _mm256_rcp_ps(d);
                     let r = _mm256_mul_ps(r, _mm256_fnmadd_ps(d, r, two));
-                    let r = _mm256_mul_ps(r, _mm256_fnmadd_ps(d, r, two));
-                    _mm256_mul_ps(n, r)
+                    let t = _mm256_fnmadd_ps(d, r, two);
+                    _mm256_fmadd_ps(_mm256_mul_ps(n, r), t, a)
                 };
-                Self([f(self.0[0], b.0[0]), f(self.0[1], b.0[1])])
+                Self([f(self.0[0], b.0[0], acc.0[0]), f(self.0[1], b.0[1], acc.0[1])])
             }
         }
     }

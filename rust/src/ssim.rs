@@ -15,12 +15,27 @@
 //!
 //! Everything that depends on one map only (μ, σ², the min–max normalisation) is computed once
 //! per map in `f64`. Only the cross term `w * ab` depends on the pair; it is computed in `f32`
-//! on maps centred on their own mean (which keeps the cancellation in `σab` small), 16 database
-//! maps at a time with the database index in the SIMD lanes: the product, the horizontal and
-//! the vertical pass are pure lane-wise FMAs without shuffles, and the vertical pass streams
-//! through a ring buffer of `win` rows, so the working set of one (query, 16 maps) unit stays
-//! in L1/L2. The kernel is compiled three times (AVX-512, AVX2 + FMA, portable) and chosen at
-//! run time, so the build stays portable.
+//! on maps centred on their own mean, 16 database maps at a time with the database index in
+//! the SIMD lanes: the product, the horizontal and the vertical pass are pure lane-wise FMAs
+//! without shuffles, and the vertical pass streams through ring buffers of rows, so the working
+//! set of one (query, 16 maps) unit stays in L1/L2. The kernel is compiled three times
+//! (AVX-512, AVX2 + FMA, portable) and chosen at run time, so the build stays portable.
+//!
+//! # Precision of the cross term
+//! `σab = n (w * a'b' − Sa Sb)` (`a'`, `b'` the centred maps, `Sa`, `Sb` their local means) is a
+//! small difference of large terms wherever both maps are nearly constant far from their
+//! means (a saturated sky, plateaus): there `f32` rounding is amplified by `1 / C2`, and being
+//! the same at every pixel of the region it does not average out. Three things keep the error
+//! below 1e-5 (measured: ≤ 3e-6 on every pair family of the real Nordland frames, ≤ 7e-6 on
+//! adversarial plateau maps, against 2.8e-5 before):
+//!
+//! * both passes run in *difference form* ([`diff_coefficients`]): they sum the differences of
+//!   neighbouring values (small on smooth regions) and add the large centre value last, so a
+//!   pass costs about one rounding instead of one per tap;
+//! * `Sa`, `Sb` are computed (in `f64`, from the `f32` centred maps) with the window the
+//!   kernel's `f32` coefficients realise exactly, which sums to 1: the subtraction cancels
+//!   exactly on flat windows instead of leaving `(W² − 1) Sa Sb` for weights of sum `W ≠ 1`;
+//! * a window on which the query map is constant has `σab = 0` exactly, and is given that.
 //!
 //! Each entry is computed by one thread in a fixed order, so results do not depend on the
 //! number of threads.
@@ -113,7 +128,11 @@ pub const MAX_SCALED_VALUE: f64 = 1e8;
 #[derive(Clone, Debug)]
 pub struct SsimKernel {
     w64: Vec<f64>,
-    w32: Vec<f32>,
+    /// The `f32` coefficients of the kernel's passes in difference form (see
+    /// [`diff_coefficients`]; entry 0 is unused), and the 1-D window they realise exactly, in
+    /// `f64` (it sums to 1, and is `w64` within `f32` rounding).
+    coef32: Vec<f32>,
+    w_kernel: Vec<f64>,
     win: usize,
     cov_norm: f64,
     /// `k1²` and `k2²`: the constants of the maps divided by `data_range`.
@@ -226,8 +245,10 @@ impl SsimParams {
             Window::Gaussian => 1.0,
             Window::Uniform => np / (np - 1.0),
         };
+        let (coef32, w_kernel) = diff_coefficients(&w64);
         Ok(SsimKernel {
-            w32: w64.iter().map(|&v| v as f32).collect(),
+            coef32,
+            w_kernel,
             w64,
             win,
             cov_norm,
@@ -237,6 +258,35 @@ impl SsimParams {
             normalize: self.normalize,
         })
     }
+}
+
+/// The kernel filters in *difference form*: with `R = win / 2` and `D(x) = p(x) − p(x − 1)`,
+///
+/// ```text
+/// Σ_k w[k] p(c + k) = p(c + R) + Σ_{m=1}^{win−1} coef[m] D(c + m),
+/// coef[m] = Σ_{k ≥ m} w[k] (m > R),   coef[m] = −Σ_{k < m} w[k] (m ≤ R)
+/// ```
+///
+/// (for weights summing to 1). The terms summed are differences of neighbouring values, small
+/// wherever the map is smooth, and the large centre value is added once, so the `f32` error of
+/// a pass is about one rounding of the result instead of one per tap: on nearly constant
+/// regions far from the map's mean (where the covariance is a small difference of large
+/// products) this keeps the cross term accurate. Returns the `f32` coefficients (entry 0
+/// unused) and the window they realise exactly, `w'[j] = [j = R] + coef[j] − coef[j + 1]`
+/// (`coef[0] = coef[win] = 0`), which sums to exactly 1 and is `w` within `f32` rounding.
+fn diff_coefficients(w: &[f64]) -> (Vec<f32>, Vec<f64>) {
+    let win = w.len();
+    let r = win / 2;
+    let coef: Vec<f32> = (0..win)
+        .map(|m| match m {
+            0 => 0.0,
+            m if m > r => w[m..].iter().sum::<f64>() as f32,
+            m => -(w[..m].iter().sum::<f64>()) as f32,
+        })
+        .collect();
+    let c = |j: usize| if j < win { f64::from(coef[j]) } else { 0.0 };
+    let eff = (0..win).map(|j| f64::from(u8::from(j == r)) + c(j) - c(j + 1)).collect();
+    (coef, eff)
 }
 
 /// Map sizes shared by every map of one computation.
@@ -266,33 +316,100 @@ struct MapStats {
     var: Vec<f64>,
 }
 
+/// What the `f32` kernel reads of one map: the centred map rounded to `f32`, and its local
+/// sums under the kernel's own window (`SsimKernel::w_kernel`), in `f64`. The cross term
+/// subtracts products of these sums, so the rounding of the weights and of the centred values
+/// cancels instead of biasing every covariance by about `(W² − 1) μa μb` (with `f32` weights
+/// of sum `W ≠ 1`, the cause of errors up to 2.8e-5 on real frames).
+#[inline(always)]
+fn kernel_view(s: &MapStats, g: Geom, k: &SsimKernel) -> (Vec<f32>, Vec<f64>) {
+    let c32: Vec<f32> = s.centered.iter().map(|&v| v as f32).collect();
+    let c64: Vec<f64> = c32.iter().map(|&v| f64::from(v)).collect();
+    let sums = filter_valid(&c64, g, &k.w_kernel);
+    (c32, sums)
+}
+
 /// Valid-region separable filter of a row-major `h × w` map. For each output the taps are
-/// summed in order `k = 0..win` (the loops are arranged so the compiler vectorises across
-/// columns without changing that order).
+/// summed in order `k = 0..win`, in registers, eight outputs at a time (which the compiler
+/// vectorises without changing that order).
+#[inline(always)]
 fn filter_valid(x: &[f64], g: Geom, w: &[f64]) -> Vec<f64> {
+    const B: usize = 8;
     let mut hz = vec![0.0; g.h * g.wo];
     for (row, out) in x.chunks_exact(g.w).zip(hz.chunks_exact_mut(g.wo)) {
-        for (k, &wk) in w.iter().enumerate() {
-            for (o, &v) in out.iter_mut().zip(&row[k..k + g.wo]) {
-                *o += wk * v;
+        let mut c = 0;
+        for dst in out.as_chunks_mut::<B>().0 {
+            let mut acc = [0.0f64; B];
+            for (k, &wk) in w.iter().enumerate() {
+                let src = &row[c + k..c + k + B];
+                for j in 0..B {
+                    acc[j] += wk * src[j];
+                }
             }
+            *dst = acc;
+            c += B;
+        }
+        for (c, o) in out.iter_mut().enumerate().skip(c) {
+            *o = w.iter().enumerate().fold(0.0, |a, (k, &wk)| a + wk * row[c + k]);
         }
     }
     let mut out = vec![0.0; g.ho * g.wo];
     for (o, dst) in out.chunks_exact_mut(g.wo).enumerate() {
-        for (k, &wk) in w.iter().enumerate() {
-            for (d, &v) in dst.iter_mut().zip(&hz[(o + k) * g.wo..(o + k + 1) * g.wo]) {
-                *d += wk * v;
+        let mut c = 0;
+        for d in dst.as_chunks_mut::<B>().0 {
+            let mut acc = [0.0f64; B];
+            for (k, &wk) in w.iter().enumerate() {
+                let src = &hz[(o + k) * g.wo + c..(o + k) * g.wo + c + B];
+                for j in 0..B {
+                    acc[j] += wk * src[j];
+                }
             }
+            *d = acc;
+            c += B;
+        }
+        for (c, d) in dst.iter_mut().enumerate().skip(c) {
+            *d = w.iter().enumerate().fold(0.0, |a, (k, &wk)| a + wk * hz[(o + k) * g.wo + c]);
         }
     }
     out
 }
 
+/// The sum in eight interleaved partial sums (vectorises; any fixed order would do).
+#[inline(always)]
+fn sum8(x: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v;
+        }
+    }
+    acc.iter().sum::<f64>() + rest.iter().sum::<f64>()
+}
+
+/// Minimum and maximum (exact in any order; eight lanes, so it vectorises).
+#[inline(always)]
+fn min_max(x: &[f64]) -> (f64, f64) {
+    let (mut lo, mut hi) = ([f64::INFINITY; 8], [f64::NEG_INFINITY; 8]);
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for ((l, h), &v) in lo.iter_mut().zip(hi.iter_mut()).zip(c) {
+            *l = l.min(v);
+            *h = h.max(v);
+        }
+    }
+    let lo = lo.iter().chain(rest).fold(f64::INFINITY, |a, &b| a.min(b));
+    let hi = hi.iter().chain(rest).fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    (lo, hi)
+}
+
+#[inline(always)]
 fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> MapStats {
     let mut x: Vec<f64> = map.iter().map(|&v| v.into()).collect();
     if k.normalize {
-        let (lo, hi) = x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let (lo, hi) = min_max(&x);
         if hi > lo {
             let span = hi - lo;
             x.iter_mut().for_each(|v| *v = (*v - lo) / span);
@@ -305,7 +422,7 @@ fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKerne
     if k.data_range != 1.0 {
         x.iter_mut().for_each(|v| *v /= k.data_range);
     }
-    let mean = x.iter().sum::<f64>() / x.len() as f64;
+    let mean = sum8(&x) / x.len() as f64;
     let mu = filter_valid(&x, g, &k.w64);
     let sq: Vec<f64> = x.iter().map(|v| v * v).collect();
     let exx = filter_valid(&sq, g, &k.w64);
@@ -314,60 +431,159 @@ fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKerne
     MapStats { centered: x, mean, mu, var }
 }
 
-/// A query map, packed for the kernel: the centred map and per valid pixel
-/// `[2 μa, 2 n (μa − ca), μa², σa²]`.
+/// A query map, packed for the kernel: the centred map `a'` and per valid pixel
+/// `[2 μa, 2 μa / W², Sa / W², μa², σa², 2 n / W² (0 on a flat window)]`, `Sa` the local sum
+/// of `a'` under the kernel's window ([`kernel_view`]) and `W²` the sum of its 2-D weights.
 struct PackedQuery {
     a: Vec<f32>,
-    px: Vec<[f32; 4]>,
+    px: Vec<[f32; 5]>,
 }
 
+#[inline(always)]
 fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
     let s = map_stats(map, g, k);
+    let (a, sum32) = kernel_view(&s, g, k);
+    let two_cn = 2.0 * k.cov_norm;
+    let flat = flat_windows(&a, g, k.win);
     let px =
         s.mu.iter()
             .zip(&s.var)
-            .map(|(&m, &v)| [(2.0 * m) as f32, (2.0 * k.cov_norm * (m - s.mean)) as f32, (m * m) as f32, v as f32])
+            .zip(&sum32)
+            .zip(&flat)
+            .map(|(((&m, &v), &sa), &f)| {
+                let cross = if f { 0.0 } else { two_cn };
+                [(2.0 * m) as f32, -sa as f32, (m * m) as f32, v as f32, cross as f32]
+            })
             .collect();
-    PackedQuery { a: s.centered.iter().map(|&v| v as f32).collect(), px }
+    PackedQuery { a, px }
 }
 
-/// Up to [`LANES`] database maps, interleaved lane-wise: centred maps (`h·w` lanes), per valid
-/// pixel `[μb, μb² + C1, σb² + C2]`, and the means subtracted.
+/// Whether each valid window of `x` (row-major `h × w`) holds a single value. There the
+/// covariance with any map is exactly 0, and the kernel uses that instead of its `f32` cross
+/// term, whose rounding would otherwise be the same at every pixel of a flat region (a
+/// saturated sky, say) and bias the mean.
+#[inline(always)]
+fn flat_windows(x: &[f32], g: Geom, win: usize) -> Vec<bool> {
+    // Separable running minimum and maximum (loops across columns, which vectorise).
+    let mut lo = vec![f32::INFINITY; g.h * g.wo];
+    let mut hi = vec![f32::NEG_INFINITY; g.h * g.wo];
+    for ((row, l), h) in x.chunks_exact(g.w).zip(lo.chunks_exact_mut(g.wo)).zip(hi.chunks_exact_mut(g.wo)) {
+        for k in 0..win {
+            for ((l, h), &v) in l.iter_mut().zip(h.iter_mut()).zip(&row[k..k + g.wo]) {
+                *l = l.min(v);
+                *h = h.max(v);
+            }
+        }
+    }
+    let mut vlo = vec![f32::INFINITY; g.ho * g.wo];
+    let mut vhi = vec![f32::NEG_INFINITY; g.ho * g.wo];
+    for (o, (l, h)) in vlo.chunks_exact_mut(g.wo).zip(vhi.chunks_exact_mut(g.wo)).enumerate() {
+        for k in 0..win {
+            let r = (o + k) * g.wo..(o + k + 1) * g.wo;
+            for (((l, h), &a), &b) in l.iter_mut().zip(h.iter_mut()).zip(&lo[r.clone()]).zip(&hi[r]) {
+                *l = l.min(a);
+                *h = h.max(b);
+            }
+        }
+    }
+    vlo.iter().zip(&vhi).map(|(l, h)| l == h).collect()
+}
+
+/// Up to [`LANES`] database maps, interleaved lane-wise: centred maps `b'` (`h·w` lanes), per
+/// valid pixel `[Sb, μb² + C1, σb² + C2]` (`Sb` the kernel-weight local sum of `b'`), and the
+/// means subtracted.
 struct PackedGroup {
     b: Vec<Lane>,
     st: Vec<[Lane; 3]>,
     mean: Lane,
 }
 
+#[inline(always)]
 fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
-    let mut grp =
-        PackedGroup { b: vec![[0.0; LANES]; g.h * g.w], st: vec![[[0.0; LANES]; 3]; g.ho * g.wo], mean: [0.0; LANES] };
-    // Padding lanes keep an all-zero map (μ = σ = 0): finite, and discarded.
-    for l in 0..LANES {
-        grp.st.iter_mut().for_each(|p| {
-            p[1][l] = k.c1 as f32;
-            p[2][l] = k.c2 as f32;
-        });
+    let n = maps.dim().0.min(LANES);
+    // A plain loop (not an iterator adapter's closure), so that this code is inlined into the
+    // `#[target_feature]` wrapper `pack_group_isa` and vectorised for its instruction set.
+    let mut per = Vec::with_capacity(n);
+    for m in maps.axis_iter(Axis(0)).take(LANES) {
+        let s = map_stats(m, g, k);
+        let (b, sums) = kernel_view(&s, g, k);
+        per.push((s, b, sums));
     }
-    for (l, map) in maps.axis_iter(Axis(0)).enumerate() {
-        let s = map_stats(map, g, k);
-        grp.mean[l] = s.mean as f32;
-        for (dst, &v) in grp.b.iter_mut().zip(&s.centered) {
-            dst[l] = v as f32;
-        }
-        for ((dst, &m), &v) in grp.st.iter_mut().zip(&s.mu).zip(&s.var) {
-            dst[0][l] = m as f32;
-            dst[1][l] = (m * m + k.c1) as f32;
-            dst[2][l] = (v + k.c2) as f32;
-        }
+    // Interleaved pixel by pixel (contiguous writes). Padding lanes keep an all-zero map
+    // (μ = σ = 0): finite, and discarded.
+    let b = (0..g.h * g.w).map(|p| std::array::from_fn(|l| if l < n { per[l].1[p] } else { 0.0 })).collect();
+    let (c1, c2) = (k.c1 as f32, k.c2 as f32);
+    let st = (0..g.ho * g.wo)
+        .map(|p| {
+            let mut e = [[0.0f32; LANES], [c1; LANES], [c2; LANES]];
+            for (l, (s, _, sums)) in per.iter().enumerate() {
+                e[0][l] = sums[p] as f32;
+                e[1][l] = (s.mu[p] * s.mu[p] + k.c1) as f32;
+                e[2][l] = (s.var[p] + k.c2) as f32;
+            }
+            e
+        })
+        .collect();
+    let mean = std::array::from_fn(|l| if l < n { per[l].0.mean as f32 } else { 0.0 });
+    PackedGroup { b, st, mean }
+}
+
+/// [`pack_query`] compiled for `isa` (the per-map `f64` filters vectorise across columns;
+/// the results are the same for every `isa`: no operation is reordered).
+fn pack_query_isa<T: Copy + Into<f64>>(isa: Isa, map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn avx512<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
+        pack_query(map, g, k)
     }
-    grp
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn avx2<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
+        pack_query(map, g, k)
+    }
+    match isa {
+        // SAFETY: `isa` was checked with `Isa::supported`.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { avx512(map, g, k) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { avx2(map, g, k) },
+        _ => pack_query(map, g, k),
+    }
+}
+
+/// [`pack_group`] compiled for `isa` (as [`pack_query_isa`]).
+fn pack_group_isa<T: Copy + Into<f64> + Sync>(
+    isa: Isa,
+    maps: ArrayView3<'_, T>,
+    g: Geom,
+    k: &SsimKernel,
+) -> PackedGroup {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn avx512<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
+        pack_group(maps, g, k)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn avx2<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
+        pack_group(maps, g, k)
+    }
+    match isa {
+        // SAFETY: `isa` was checked with `Isa::supported`.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { avx512(maps, g, k) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { avx2(maps, g, k) },
+        _ => pack_group(maps, g, k),
+    }
 }
 
 /// Per-call constants of the kernel.
 struct KernelConsts<'a> {
-    w: &'a [f32],
-    two_cn: f32,
+    /// Difference-form coefficients of the horizontal pass (see [`diff_coefficients`]).
+    coef: &'a [f32],
     c1: f32,
     c2: f32,
     inv_area: f64,
@@ -376,74 +592,136 @@ struct KernelConsts<'a> {
 /// Output columns computed together: independent FMA chains hide the FMA latency.
 const CB: usize = 8;
 
-/// `Σ_k w[k] src[k·stride + c + j]` for the `N` outputs `j` starting at column `c`.
+/// The vertical pass in difference form: `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[offs[m] + c + j]`.
 #[inline(always)]
-fn taps<const N: usize, V: Simd>(w: &[f32], src: &[Lane], stride: usize, c: usize) -> [V; N] {
+fn taps_rows<const N: usize, V: Simd>(
+    coef: &[f32],
+    diff: &[Lane],
+    offs: &[usize],
+    c: usize,
+    centre: &[Lane],
+) -> [V; N] {
     let mut acc = [V::splat(0.0); N];
-    for (k, &wk) in w.iter().enumerate() {
-        let wv = V::splat(wk);
-        let s = &src[k * stride + c..k * stride + c + N];
+    for (&cm, &off) in coef.iter().zip(offs).skip(1) {
+        let cv = V::splat(cm);
+        let s = &diff[off + c..off + c + N];
         for j in 0..N {
-            acc[j] = wv.fma(V::load(&s[j]), acc[j]);
+            acc[j] = cv.fma(V::load(&s[j]), acc[j]);
         }
+    }
+    let ctr = &centre[c..c + N];
+    for j in 0..N {
+        acc[j] = acc[j].add(V::load(&ctr[j]));
     }
     acc
 }
 
-/// The SSIM formula for one valid pixel of 16 pairs, given the cross term `v = w * (a'b')`.
+/// One filter pass in difference form for the `N` outputs `j` starting at column `c`:
+/// `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[m·stride + c + j]` (see [`diff_coefficients`]); the
+/// small terms are summed first and the centre value added last.
 #[inline(always)]
-fn ssim_pixel<V: Simd>(v: V, qpx: &[f32; 4], gst: &[Lane; 3], mean_b: V, kc: &KernelConsts<'_>) -> V {
-    let [qa2, qb, qa_sq, qvar] = *qpx;
-    let mub = V::load(&gst[0]);
-    let a1 = V::splat(qa2).fma(mub, V::splat(kc.c1));
-    let t = V::splat(kc.two_cn).fma(v, V::splat(kc.c2));
-    let a2 = V::splat(-qb).fma(mub.sub(mean_b), t);
+fn taps<const N: usize, V: Simd>(coef: &[f32], diff: &[Lane], stride: usize, c: usize, centre: &[Lane]) -> [V; N] {
+    let mut acc = [V::splat(0.0); N];
+    for (m, &cm) in coef.iter().enumerate().skip(1) {
+        let cv = V::splat(cm);
+        let s = &diff[m * stride + c..m * stride + c + N];
+        for j in 0..N {
+            acc[j] = cv.fma(V::load(&s[j]), acc[j]);
+        }
+    }
+    let ctr = &centre[c..c + N];
+    for j in 0..N {
+        acc[j] = acc[j].add(V::load(&ctr[j]));
+    }
+    acc
+}
+
+/// The SSIM formula for one valid pixel of 16 pairs, given the cross term `v = w * (a'b')`
+/// of the kernel weights `w` (sum `W²`).
+///
+/// With `Sa`, `Sb` the kernel-weight local sums of `a'`, `b'`, the covariance of the
+/// normalised window `w / W²` is `(v − Sa Sb / W²) / W²`: the subtraction is one FMA on values
+/// rounded once each (no `f32` weight or mean enters it), and `2 n / W²` scales only the
+/// difference. The luminance term uses `μb = Sb / W² + mean_b` (well conditioned).
+#[inline(always)]
+fn ssim_pixel<V: Simd>(v: V, qpx: &[f32; 5], gst: &[Lane; 3], mean_b: V, kc: &KernelConsts<'_>, acc: V) -> V {
+    let [qa2, neg_sa, qa_sq, qvar, two_cn] = *qpx;
+    let sb = V::load(&gst[0]);
+    let a1 = V::splat(qa2).fma(sb.add(mean_b), V::splat(kc.c1));
+    let cov = V::splat(neg_sa).fma(sb, v);
+    let a2 = V::splat(two_cn).fma(cov, V::splat(kc.c2));
     let den = V::splat(qa_sq).add(V::load(&gst[1])).mul(V::splat(qvar).add(V::load(&gst[2])));
-    a1.mul(a2).div(den)
+    a1.mul(a2).div_add(den, acc)
 }
 
 /// Mean SSIM of one query against the maps of one group. `W` is the window side when known
-/// at compile time (0: use `kc.w.len()`), so the common windows get fully unrolled loops.
+/// at compile time (0: use `kc.coef.len()`), so the common windows get fully unrolled loops.
 ///
-/// `ring` holds `2 win` rows of the horizontal pass: row `r` is stored at slots `r % win`
-/// and `r % win + win`, so the `win` rows output row `o` needs are contiguous.
+/// Per input row `r`: the products `p = a'·b'` and their differences along the row
+/// (`prod`, `diff`), then the horizontal pass in difference form, stored in `hrow` (slot
+/// `r % win`) and, as its difference from row `r − 1`, in `ring`, where row `r` sits at
+/// slots `r % win` and `r % win + win`, so the `win` difference rows output row `o` needs
+/// are contiguous; the vertical pass adds them to the centre row of `hrow`.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn unit<const W: usize, V: Simd>(
     q: &PackedQuery,
     grp: &PackedGroup,
     g: Geom,
     kc: &KernelConsts<'_>,
     ring: &mut [Lane],
+    hring: &mut [Lane],
+    offs: &mut [usize],
     prod: &mut [Lane],
+    diff: &mut [Lane],
 ) -> Lane {
-    let win = if W > 0 { W } else { kc.w.len() };
-    let w = &kc.w[..win];
+    let win = if W > 0 { W } else { kc.coef.len() };
+    let coef = &kc.coef[..win];
+    let half = win / 2;
     let (wd, wo) = (g.w, g.wo);
     let mean_b = V::load(&grp.mean);
     let mut total = [0.0f64; LANES];
     for r in 0..g.h {
-        // Product of the query row with the group's rows, then the horizontal pass.
+        // Products of the query row with the group's rows, and their differences.
         let arow = &q.a[r * wd..(r + 1) * wd];
         let brow = &grp.b[r * wd..(r + 1) * wd];
-        for ((p, &a), b) in prod[..wd].iter_mut().zip(arow).zip(brow) {
-            V::splat(a).mul(V::load(b)).store(p);
+        let mut prev = V::splat(arow[0]).mul(V::load(&brow[0]));
+        prev.store(&mut prod[0]);
+        for (((p, d), &a), b) in prod[1..wd].iter_mut().zip(&mut diff[1..wd]).zip(&arow[1..]).zip(&brow[1..]) {
+            let cur = V::splat(a).mul(V::load(b));
+            cur.store(p);
+            cur.sub(prev).store(d);
+            prev = cur;
         }
-        let (lo, hi) = ring.split_at_mut(win * wo);
-        let slot = r % win;
-        let (lo, hi) = (&mut lo[slot * wo..(slot + 1) * wo], &mut hi[slot * wo..(slot + 1) * wo]);
+        // Horizontal pass into slot r % win of `hring`, its difference from row r − 1 into
+        // the same slot of `ring`.
+        let hn = half + 1;
+        let (slot, prev) = (r % hn, (r + hn - 1) % hn);
+        let (hcur, hprev) = if prev < slot {
+            let (a, b) = hring.split_at_mut(slot * wo);
+            (&mut b[..wo], &a[prev * wo..(prev + 1) * wo])
+        } else {
+            let (a, b) = hring.split_at_mut(prev * wo);
+            (&mut a[slot * wo..(slot + 1) * wo], &b[..wo])
+        };
+        let dslot = r % (win - 1);
+        let drow = &mut ring[dslot * wo..(dslot + 1) * wo];
+        let centre = &prod[half..half + wo];
         let mut c = 0;
-        while c + CB <= wo {
-            let acc = taps::<CB, V>(w, prod, 1, c);
-            for (j, a) in acc.iter().enumerate() {
-                a.store(&mut lo[c + j]);
-                a.store(&mut hi[c + j]);
+        for ((h, hp), d) in
+            hcur.as_chunks_mut::<CB>().0.iter_mut().zip(hprev.as_chunks::<CB>().0).zip(drow.as_chunks_mut::<CB>().0)
+        {
+            let acc = taps::<CB, V>(coef, diff, 1, c, centre);
+            for j in 0..CB {
+                acc[j].store(&mut h[j]);
+                acc[j].sub(V::load(&hp[j])).store(&mut d[j]);
             }
             c += CB;
         }
         while c < wo {
-            let [a] = taps::<1, V>(w, prod, 1, c);
-            a.store(&mut lo[c]);
-            a.store(&mut hi[c]);
+            let [a] = taps::<1, V>(coef, diff, 1, c, centre);
+            a.store(&mut hcur[c]);
+            a.sub(V::load(&hprev[c])).store(&mut drow[c]);
             c += 1;
         }
         if r + 1 < win {
@@ -451,22 +729,27 @@ fn unit<const W: usize, V: Simd>(
         }
         // Vertical pass for output row o, fused with the SSIM formula.
         let o = r + 1 - win;
-        let rows = &ring[(o % win) * wo..(o % win + win) * wo];
+        for (m, off) in offs.iter_mut().enumerate() {
+            *off = ((o + m) % (win - 1)) * wo; // entry 0 (row o) is not read
+        }
+        let offs = &offs[..win];
+        let rows = &ring[..(win - 1) * wo];
+        let cs = (o + half) % hn;
+        let centre = &hring[cs * wo..(cs + 1) * wo];
         let qpx = &q.px[o * wo..(o + 1) * wo];
         let gst = &grp.st[o * wo..(o + 1) * wo];
         let mut row_acc = [V::splat(0.0); 2];
         let mut c = 0;
-        while c + CB <= wo {
-            let v = taps::<CB, V>(w, rows, wo, c);
+        for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
+            let v = taps_rows::<CB, V>(coef, rows, offs, c, centre);
             for (j, vj) in v.into_iter().enumerate() {
-                let s = ssim_pixel(vj, &qpx[c + j], &gst[c + j], mean_b, kc);
-                row_acc[j % 2] = row_acc[j % 2].add(s);
+                row_acc[j % 2] = ssim_pixel(vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
             }
             c += CB;
         }
         while c < wo {
-            let [v] = taps::<1, V>(w, rows, wo, c);
-            row_acc[0] = row_acc[0].add(ssim_pixel(v, &qpx[c], &gst[c], mean_b, kc));
+            let [v] = taps_rows::<1, V>(coef, rows, offs, c, centre);
+            row_acc[0] = ssim_pixel(v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
             c += 1;
         }
         let mut lanes = [0.0f32; LANES];
@@ -491,14 +774,17 @@ fn run_task<const W: usize, V: Simd>(
     out: &mut Vec<Lane>,
     stop: &AtomicBool,
 ) {
-    let win = kc.w.len();
-    let mut ring = vec![[0.0f32; LANES]; 2 * win * g.wo];
+    let win = kc.coef.len();
+    let mut ring = vec![[0.0f32; LANES]; (win - 1) * g.wo];
+    let mut hring = vec![[0.0f32; LANES]; (win / 2 + 1) * g.wo];
+    let mut offs = vec![0usize; win];
     let mut prod = vec![[0.0f32; LANES]; g.w];
+    let mut diff = vec![[0.0f32; LANES]; g.w];
     for q in qs {
         if stop.load(Ordering::Relaxed) {
             return;
         }
-        out.push(unit::<W, V>(q, grp, g, kc, &mut ring, &mut prod));
+        out.push(unit::<W, V>(q, grp, g, kc, &mut ring, &mut hring, &mut offs, &mut prod, &mut diff));
     }
 }
 
@@ -570,7 +856,7 @@ fn run_units(
     kc: &KernelConsts<'_>,
     stop: &AtomicBool,
 ) -> Vec<Lane> {
-    match kc.w.len() {
+    match kc.coef.len() {
         7 => dispatch::<7>(isa, qs, grp, g, kc, stop),
         11 => dispatch::<11>(isa, qs, grp, g, kc, stop),
         _ => dispatch::<0>(isa, qs, grp, g, kc, stop),
@@ -585,13 +871,19 @@ fn check_values<T: Copy + Into<f64> + Sync>(x: ArrayView3<'_, T>, arg: &'static 
         .into_par_iter()
         .enumerate()
         .map(|(n, m)| {
-            let mut max_abs = 0.0f64;
-            for ((r, c), &v) in m.indexed_iter() {
-                let v: f64 = v.into();
-                if !v.is_finite() {
-                    return Err((n, r, c, v));
+            // Fast pass without branches (vectorises); the slow one only locates a bad value.
+            let (mut max_abs, mut bad) = (0.0f64, false);
+            for row in m.rows() {
+                for &v in row {
+                    let v: f64 = v.into();
+                    bad |= !v.is_finite();
+                    max_abs = max_abs.max(v.abs());
                 }
-                max_abs = max_abs.max(v.abs());
+            }
+            if bad {
+                if let Some(((r, c), &v)) = m.indexed_iter().find(|(_, &v)| !v.into().is_finite()) {
+                    return Err((n, r, c, v.into()));
+                }
             }
             Ok(max_abs)
         })
@@ -744,13 +1036,7 @@ where
 {
     let (nq, nd) = (q.dim().0, db.dim().0);
     let block = block_len(g);
-    let kc = KernelConsts {
-        w: &k.w32,
-        two_cn: (2.0 * k.cov_norm) as f32,
-        c1: k.c1 as f32,
-        c2: k.c2 as f32,
-        inv_area: 1.0 / (g.ho * g.wo) as f64,
-    };
+    let kc = KernelConsts { coef: &k.coef32, c1: k.c1 as f32, c2: k.c2 as f32, inv_area: 1.0 / (g.ho * g.wo) as f64 };
     // Every stage runs polled (`Threads::install_polled`): the calling thread checks
     // `keep_going` every 20 ms while the workers check `stop` per map and per query, so an
     // interrupt takes effect within milliseconds, not at the end of a block.
@@ -758,7 +1044,7 @@ where
         let end = (start + block).min(nq);
         (start..end)
             .into_par_iter()
-            .map(|i| (!stop.load(Ordering::Relaxed)).then(|| pack_query(q.index_axis(Axis(0), i), g, k)))
+            .map(|i| (!stop.load(Ordering::Relaxed)).then(|| pack_query_isa(isa, q.index_axis(Axis(0), i), g, k)))
             .collect()
     };
     let interrupted = || GanlocError::Interrupted;
@@ -777,7 +1063,7 @@ where
                     .into_par_iter()
                     .map(|s| {
                         (!stop.load(Ordering::Relaxed))
-                            .then(|| pack_group(db.slice(ndarray::s![s..(s + LANES).min(d1), .., ..]), g, k))
+                            .then(|| pack_group_isa(isa, db.slice(ndarray::s![s..(s + LANES).min(d1), .., ..]), g, k))
                     })
                     .collect::<Option<Vec<_>>>()
             })?
