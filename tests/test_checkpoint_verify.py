@@ -124,3 +124,29 @@ def test_extract_cli_rejects_corrupted_checkpoint(run: Path, tmp_path: Path,
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "checksum mismatch" in err[0]
     assert not (tmp_path / "m.npy").exists()
+
+
+def test_posenet_checkpoint_digest_and_finite(tmp_path):
+    """PoseNet files carry a digest too: flipped bytes and NaN weights are rejected."""
+    from ganloc.models.posenet import PoseNet, PoseNetSpec
+    from ganloc.training.posenet import load_posenet, save_posenet
+
+    model = PoseNet(PoseNetSpec(in_channels=1, width=0.125, aux_heads=False, input_size=32))
+    path = save_posenet(tmp_path / "p.pt", model)
+    assert load_posenet(path) is not None
+    state = load_checkpoint(path)
+    name = next(k for k, v in state["model"].items() if v.is_floating_point() and v.numel() > 4)
+    flipped = dict(state)
+    flipped["model"] = dict(state["model"])
+    t = flipped["model"][name].clone()
+    t.view(torch.int32)[0] ^= 1  # one mantissa bit: finite, silently wrong
+    flipped["model"][name] = t
+    torch.save(flipped, tmp_path / "flipped.pt")
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_posenet(tmp_path / "flipped.pt")
+    nan = {k: v for k, v in flipped.items() if k != "digest"}
+    nan["model"] = dict(state["model"])
+    nan["model"][name] = torch.full_like(state["model"][name], float("nan"))
+    torch.save(nan, tmp_path / "nan.pt")
+    with pytest.raises(CheckpointError, match="non-finite"):
+        load_posenet(tmp_path / "nan.pt")

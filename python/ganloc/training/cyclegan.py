@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import hashlib
 import itertools
 import json
 import os
@@ -54,7 +53,12 @@ from ganloc.training.image_pool import ImagePool
 from ganloc.training.losses import GANLoss
 from ganloc.training.sampling import UnpairedSampler, center_view
 from ganloc.utils.budget import CYCLEGAN_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
-from ganloc.utils.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ganloc.utils.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    state_digest,
+)
 from ganloc.utils.rundir import new_run_dir, resolve_device
 
 __all__ = ["LOSS_COLUMNS", "CycleGANTrainer", "train_cyclegan"]
@@ -124,35 +128,6 @@ def _set_rng_state(st: Mapping[str, Any]) -> None:
     random.setstate((p["version"], tuple(int(v) for v in p["state"].tolist()), None))
     if "cuda" in st and torch.cuda.is_available() and len(st["cuda"]) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(st["cuda"])
-
-
-def _digest(obj: Any, h: Optional[Any] = None) -> str:
-    """BLAKE2b digest of a nested state (tensor bytes, dtypes, shapes, keys and scalars).
-
-    The zip container of ``torch.save`` does not verify tensor payloads when loading, so
-    flipped bytes inside a tensor would load silently; the digest catches them.
-    """
-    top = h is None
-    if h is None:
-        h = hashlib.blake2b(digest_size=16)
-    if isinstance(obj, torch.Tensor):
-        t = obj.detach().cpu().contiguous()
-        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    elif isinstance(obj, Mapping):
-        h.update(b"{")
-        for k, v in obj.items():
-            h.update(repr(k).encode())
-            _digest(v, h)
-        h.update(b"}")
-    elif isinstance(obj, (list, tuple)):
-        h.update(b"[")
-        for v in obj:
-            _digest(v, h)
-        h.update(b"]")
-    else:
-        h.update(repr(obj).encode())
-    return h.hexdigest() if top else ""
 
 
 def _encoder_activations(gen: ResnetGenerator, x: torch.Tensor,
@@ -631,7 +606,7 @@ class CycleGANTrainer:
             )
         if (
             "digest" in state
-            and _digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]
+            and state_digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]
         ):
             raise CheckpointError(f"{where}: checksum mismatch, the checkpoint is corrupted")
         if int(state.get("version", -1)) > CHECKPOINT_VERSION:
@@ -671,7 +646,7 @@ class CycleGANTrainer:
         """Write the full state atomically (default ``run_dir/checkpoints/latest.pt``)."""
         dest = Path(path) if path is not None else self.run_dir / "checkpoints" / "latest.pt"
         state = self.state_dict()
-        state["digest"] = _digest(state)
+        state["digest"] = state_digest(state)
         save_checkpoint(dest, state)
         logger.debug("checkpoint %s (iteration %d)", dest, self.iteration)
         return dest

@@ -50,6 +50,7 @@ from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
 from ganloc.models.posenet import PoseNet, PoseNetSpec
 from ganloc.utils import CheckpointError, load_checkpoint, resolve_device, save_checkpoint
 from ganloc.utils.budget import POSENET_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
+from ganloc.utils.checkpoint import check_finite_tensors, state_digest, verify_digest
 
 __all__ = [
     "PRESETS",
@@ -475,6 +476,7 @@ def save_posenet(path: PathLike, model: PoseNet, extra: Optional[Mapping[str, An
              "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
     if extra:
         state.update(extra)
+    state["digest"] = state_digest(state)
     return save_checkpoint(path, state)
 
 
@@ -488,6 +490,8 @@ def load_posenet(path: PathLike, device: Optional[str] = "cpu") -> PoseNet:
     ckpt = load_checkpoint(path)
     if ckpt.get("kind") != _CKPT_KIND or "spec" not in ckpt or "model" not in ckpt:
         raise CheckpointError(f"{path}: not a ganloc PoseNet checkpoint")
+    verify_digest(ckpt, str(path), required=False)  # files before the digest have none
+    check_finite_tensors(ckpt["model"], str(path))
     try:
         model = PoseNet(PoseNetSpec.from_dict(ckpt["spec"]))
         model.load_state_dict(ckpt["model"])
@@ -645,6 +649,8 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
         ck = load_checkpoint(ckpt_path)
         if ck.get("kind") != _CKPT_KIND or "optimizer" not in ck:
             raise CheckpointError(f"{ckpt_path}: not a PoseNet training checkpoint")
+        verify_digest(ck, str(ckpt_path), required=False)
+        check_finite_tensors(ck["model"], str(ckpt_path))
         if ck["spec"] != model.spec.to_dict():
             raise CheckpointError(f"{ckpt_path}: architecture differs from the config "
                                   f"({ck['spec']} vs {model.spec.to_dict()})")
@@ -671,7 +677,7 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
     def checkpoint(it: int) -> None:
         if ckpt_path is None or log_path is None:
             return
-        save_checkpoint(ckpt_path, {
+        state = {
             "kind": _CKPT_KIND, "version": _CKPT_VERSION, "spec": model.spec.to_dict(),
             "config": cfg.to_dict(), "model": {k: v.detach().cpu()
                                                for k, v in model.state_dict().items()},
@@ -679,7 +685,9 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
             "optimizer": opt.state_dict(), "iteration": it, "n_train": n,
             "perm": perm, "cursor": cursor, "sampler_rng": gen.get_state(),
             "torch_rng": torch.get_rng_state(),
-        })
+        }
+        state["digest"] = state_digest(state)
+        save_checkpoint(ckpt_path, state)
         _write_log(log_path, log)
 
     if rd is not None:

@@ -8,19 +8,20 @@ code. RNG states are stored as uint8 tensors, image pools as stacked tensors.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import secrets
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any, BinaryIO, Union
+from typing import Any, BinaryIO, Optional, Union
 
 import torch
 
 from ganloc.exceptions import GanlocValueError
 
 __all__ = ["CheckpointError", "atomic_file", "check_finite_tensors", "load_checkpoint",
-           "save_checkpoint", "verify_digest"]
+           "save_checkpoint", "state_digest", "verify_digest"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -124,6 +125,35 @@ def load_checkpoint(
     return obj
 
 
+def state_digest(obj: Any, h: Optional[Any] = None) -> str:
+    """BLAKE2b digest of a nested state (tensor bytes, dtypes, shapes, keys and scalars).
+
+    The zip container of ``torch.save`` does not verify tensor payloads when loading, so
+    flipped bytes inside a tensor would load silently; the digest catches them.
+    """
+    top = h is None
+    if h is None:
+        h = hashlib.blake2b(digest_size=16)
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, Mapping):
+        h.update(b"{")
+        for k, v in obj.items():
+            h.update(repr(k).encode())
+            state_digest(v, h)
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[")
+        for v in obj:
+            state_digest(v, h)
+        h.update(b"]")
+    else:
+        h.update(repr(obj).encode())
+    return h.hexdigest() if top else ""
+
+
 def verify_digest(state: Mapping[str, Any], where: str, *, required: bool = True) -> None:
     """Check the ``"digest"`` entry of a ganloc training checkpoint against its contents.
 
@@ -140,14 +170,12 @@ def verify_digest(state: Mapping[str, Any], where: str, *, required: bool = True
     Raises:
         CheckpointError: The digest is missing (when ``required``) or does not match.
     """
-    from ganloc.training.cyclegan import _digest  # the layout the trainer writes
-
     if "digest" not in state:
         if required:
             raise CheckpointError(f"{where}: no checksum (digest) in a ganloc training "
                                   "checkpoint: incomplete or altered file")
         return
-    if _digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]:
+    if state_digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]:
         raise CheckpointError(f"{where}: checksum mismatch, the checkpoint is corrupted")
 
 
