@@ -98,7 +98,7 @@ VARIANTS: dict[str, tuple[str, list[str], str, dict[str, Any]]] = {
 
 #: Read-out variants: (fusion, normalisation) plus the special ones.
 READOUTS = ["sum/minmax", "sum/zscore", "sum/patch", "zsum/minmax", "fitted/minmax",
-            "fittedK/minmax", "top2/minmax", "swap/minmax", "translate"]
+            "fittedK/minmax", "fittedK3/minmax", "top2/minmax", "swap/minmax", "translate"]
 
 
 # ----------------------------------------------------------------------------- data
@@ -296,21 +296,29 @@ def evaluate_model(g_a: ResnetGenerator, g_b: ResnetGenerator, data: dict[str, A
     out: dict[str, Any] = {}
     sel_f1: dict[str, dict[str, float]] = {}
     for ro in READOUTS:
-        if ro == "fittedK/minmax":  # the package's path: select_layer(fusion="fitted")
-            sel = select_layer(g_a, data["sel"]["summer"], data["sel"]["winter"],
-                               layers=layers, image_size=None, out_size=(32, 64),
-                               progress=False, device="cpu", fusion="fitted",
-                               n_maps=(1, 2, 4))
-            fx = FeatureExtractor(g_a, layers=(sel.best_layer,), image_size=None,
+        if ro.startswith("fittedK"):  # the package's path: select_layer(fusion="fitted")
+            combine = 3 if ro.startswith("fittedK3") else 1
+            if "fitted_selection" not in out:
+                sel = select_layer(g_a, data["sel"]["summer"], data["sel"]["winter"],
+                                   layers=layers, image_size=None, out_size=(32, 64),
+                                   progress=False, device="cpu", fusion="fitted",
+                                   n_maps=(1, 2, 4), combine=3)
+                out["fitted_selection"] = {"f1_by_maps": sel.f1_by_maps,
+                                           "layers": {k: v["n_maps"]
+                                                      for k, v in sel.layers.items()}}
+            chosen = list(sel.layers)[:combine]
+            fx = FeatureExtractor(g_a, layers=tuple(chosen), image_size=None,
                                   out_size=(32, 64), device="cpu",
-                                  weights={sel.best_layer: np.asarray(sel.weights)})
-            q = fx.extract(data["eval"]["winter"])[sel.best_layer]
-            d = fx.extract(data["eval"]["summer"])[sel.best_layer]
-            s = fused_score_matrix(q, d)
-            out[ro] = {"layer": f"{sel.best_layer} K={sel.n_maps}", "f1": f1(s, gt_eval),
-                       "select_f1": sel.f1[sel.best_layer]}
-            out["ours_fitted_seqslam"] = float(
-                seqslam_on_difference(1.0 - s).evaluate(gt_eval).max_f1)
+                                  weights={ly: np.asarray(sel.layers[ly]["weights"])
+                                           for ly in chosen})
+            mq, md = fx.extract(data["eval"]["winter"]), fx.extract(data["eval"]["summer"])
+            groups = [sel.layers[ly]["n_maps"] for ly in chosen]
+            s = fused_score_matrix(np.concatenate([mq[ly] for ly in chosen], 1),
+                                   np.concatenate([md[ly] for ly in chosen], 1), groups=groups)
+            out[ro] = {"layer": "+".join(f"{ly} K={k}" for ly, k in zip(chosen, groups)),
+                       "f1": f1(s, gt_eval)}
+            key = "ours_fitted_seqslam" if combine == 1 else "ours_fitted3_seqslam"
+            out[key] = float(seqslam_on_difference(1.0 - s).evaluate(gt_eval).max_f1)
             continue
         if ro == "translate":
             tq = translate(g_b, data["eval"]["winter"])
@@ -392,9 +400,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         "",
         "| training variant | train it | train s | shipped read-out (layer) | z-score | "
         "patch norm | Σ std. channels | fitted weights, 1 map | fitted, K maps (layer, K) | "
-        "best 2 layers | G_AB / G_BA encoders | translate, then match | ours + SeqSLAM | "
-        "ours fitted + SeqSLAM |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "**fitted, 3 best layers** | best 2 layers | G_AB / G_BA encoders | "
+        "translate, then match | ours + SeqSLAM | ours fitted-3 + SeqSLAM |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v in VARIANTS:
         rs = by.get(v)
@@ -407,14 +415,16 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         kl = sorted({r["readouts"].get("fittedK/minmax", {}).get("layer", "?") for r in rs})
         fk = [r["readouts"]["fittedK/minmax"]["f1"] for r in rs if "fittedK/minmax"
               in r["readouts"]]
-        fks = [r["readouts"]["ours_fitted_seqslam"] for r in rs
-               if "ours_fitted_seqslam" in r["readouts"]]
+        fk3 = [r["readouts"]["fittedK3/minmax"]["f1"] for r in rs
+               if "fittedK3/minmax" in r["readouts"]]
+        fks = [r["readouts"]["ours_fitted3_seqslam"] for r in rs
+               if "ours_fitted3_seqslam" in r["readouts"]]
         lines.append(
             f"| {VARIANTS[v][0]} | {rs[0]['iterations']} | "
             f"{np.median([r['train_seconds'] for r in rs]):.0f} | "
             f"{col('sum/minmax')} ({', '.join(layers)}) | {col('sum/zscore')} | "
             f"{col('sum/patch')} | {col('zsum/minmax')} | {col('fitted/minmax')} | "
-            f"{_stat(fk)} ({', '.join(kl)}) | "
+            f"{_stat(fk)} ({', '.join(kl)}) | **{_stat(fk3)}** | "
             f"{col('top2/minmax')} | {col('swap/minmax')} | {col('translate')} | "
             f"{_stat([r['readouts']['ours_seqslam'] for r in rs])} | {_stat(fks)} |")
     return "\n".join(lines)

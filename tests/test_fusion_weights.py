@@ -123,3 +123,32 @@ def test_select_layer_fitted(gen, pairs):
     with pytest.raises(ParameterError, match="fusion"):
         select_layer(gen, a, b, layers=("conv1",), image_size=32, device="cpu",
                      progress=False, fusion="magic")
+
+
+def test_select_layer_combines_the_best_layers(gen, pairs):
+    a, b = pairs
+    res = select_layer(gen, a, b, layers=("conv1", "conv2", "conv3"), image_size=32,
+                       out_size=16, device="cpu", progress=False, fusion="fitted",
+                       n_maps=(1, 2), combine=2)
+    assert len(res.layers) == 2 and next(iter(res.layers)) == res.best_layer
+    f1s = [v["f1"] for v in res.layers.values()]
+    assert f1s == sorted(f1s, reverse=True)
+    assert f1s[1] >= min(res.f1.values())
+    for ly, v in res.layers.items():
+        assert np.asarray(v["weights"]).shape == (gen.layers()[ly].channels, v["n_maps"])
+    with pytest.raises(ParameterError, match="combine"):
+        select_layer(gen, a, b, layers=("conv1",), image_size=32, device="cpu",
+                     progress=False, fusion="fitted", combine=0)
+
+
+def test_grouped_scores_weigh_layers_equally():
+    import ganloc
+
+    rng = np.random.default_rng(5)
+    q = rng.random((4, 3, 16, 16), dtype=np.float32)
+    db = rng.random((6, 3, 16, 16), dtype=np.float32)
+    s = [ganloc.score_matrix(q[:, k], db[:, k]) for k in range(3)]
+    got = fused_score_matrix(q, db, groups=[1, 2])
+    np.testing.assert_allclose(got, (s[0] + (s[1] + s[2]) / 2) / 2, rtol=1e-6)
+    with pytest.raises(ShapeError, match="groups"):
+        fused_score_matrix(q, db, groups=[1, 1])

@@ -49,6 +49,8 @@ class LayerSelection:
         n_maps: Fused maps per image of the best layer (1 for ``"sum"``).
         weights: ``"fitted"``: the best layer's (C, n_maps) weights as nested lists.
         f1_by_maps: ``"fitted"``: K -> layer -> max F1 for every candidate K.
+        layers: ``"fitted"``: the ``combine`` best layers (best first) and, per layer,
+            ``{"n_maps": K, "weights": (C, K) nested lists, "f1": ...}``.
     """
 
     best_layer: str
@@ -63,6 +65,7 @@ class LayerSelection:
     n_maps: int = 1
     weights: Optional[list[list[float]]] = None
     f1_by_maps: dict[str, dict[str, float]] = field(default_factory=dict)
+    layers: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict."""
@@ -78,13 +81,15 @@ class LayerSelection:
             "n_maps": self.n_maps,
             "weights": self.weights,
             "f1_by_maps": self.f1_by_maps,
+            "layers": self.layers,
         }
 
 
 def _select_fitted(generator: ResnetGenerator, images_a: Any, images_b: Any,
                    names: Sequence[str], n_maps: Sequence[int], tap: str, out_size: SizeLike,
                    image_size: SizeLike, device: Optional[str], batch_size: int,
-                   tolerance: int) -> tuple[LayerSelection, dict[str, np.ndarray],
+                   tolerance: int, combine: int = 1
+                   ) -> tuple[LayerSelection, dict[str, np.ndarray],
                                             dict[str, np.ndarray]]:
     """Fitted fusion: per layer, fit weights for max(K), score every K, keep the best."""
     from ganloc.features.weights import fit_fusion_weights, fused_score_matrix
@@ -121,9 +126,13 @@ def _select_fitted(generator: ResnetGenerator, images_a: Any, images_b: Any,
         maps_a[name], maps_b[name] = ma[:, 0], mb[:, 0]  # first map, for the figures
         logger.info("layer %-7s fitted, K=%d: max F1 %.4f  recall@1 %.4f", name, best_k,
                     f1[name], r1[name])
-    best = max(names, key=lambda k: (f1[k], -list(names).index(k)))
+    ranked = sorted(names, key=lambda k: (-f1[k], list(names).index(k)))
+    best = ranked[0]
+    top = {ly: {"n_maps": chosen[ly], "weights": weights[ly].tolist(), "f1": f1[ly]}
+           for ly in ranked[:combine]}
     res = LayerSelection(best, f1, thr, r1, tap, len(images_a), fusion="fitted",
-                         n_maps=chosen[best], weights=weights[best].tolist(), f1_by_maps=by_k)
+                         n_maps=chosen[best], weights=weights[best].tolist(), f1_by_maps=by_k,
+                         layers=top)
     return res, maps_a, maps_b
 
 
@@ -154,6 +163,7 @@ def select_layer(
     progress: bool = True,
     fusion: str = "sum",
     n_maps: Sequence[int] = (1,),
+    combine: int = 1,
 ) -> LayerSelection:
     """Rank the generator's layers by the max F1 of SSIM place matching (Fig. 5).
 
@@ -181,6 +191,8 @@ def select_layer(
             (:func:`ganloc.features.fit_fusion_weights`), each candidate K of ``n_maps``
             scored, and the (layer, K) with the highest F1 wins.
         n_maps: Candidate numbers of fitted maps per image (``"fitted"`` only).
+        combine: ``"fitted"``: also report the ``combine`` best layers (each with its own
+            K and weights) in ``layers``, for features that average their scores.
 
     Returns:
         A :class:`LayerSelection` with ``best_layer`` and the per-layer F1.
@@ -224,9 +236,11 @@ def select_layer(
         best = max(names, key=lambda k: (f1[k], -names.index(k)))
         res = LayerSelection(best, f1, thr, r1, tap, n_a)
     elif fusion == "fitted":
+        if isinstance(combine, bool) or not isinstance(combine, int) or combine < 1:
+            raise ParameterError(f"combine: must be an integer >= 1, got {combine!r}")
         res, maps_a, maps_b = _select_fitted(generator, images_a, images_b, names, n_maps,
                                              tap, out_size, image_size, device, batch_size,
-                                             int(tolerance))
+                                             int(tolerance), combine)
     else:
         raise ParameterError(f"fusion: must be 'sum' or 'fitted', got {fusion!r}")
     best, f1 = res.best_layer, res.f1

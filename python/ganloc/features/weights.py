@@ -123,14 +123,17 @@ def fit_fusion_weights(generator: ResnetGenerator, images_a: Any, images_b: Any,
     return out
 
 
-def fused_score_matrix(q: np.ndarray, db: np.ndarray, **options: Any) -> np.ndarray:
+def fused_score_matrix(q: np.ndarray, db: np.ndarray, groups: Optional[Sequence[int]] = None,
+                       **options: Any) -> np.ndarray:
     """SSIM score matrix of fused maps, one map or K maps per image.
 
     (N, h, w) maps: :func:`ganloc.score_matrix`; (N, K, h, w): the mean over K of the K
-    maps' score matrices.
+    maps' score matrices. With ``groups`` (map counts per layer, summing to K, e.g. the
+    fitted maps of several combined layers), the mean over layers of each layer's mean, so
+    every layer weighs the same whatever its number of maps.
 
     Raises:
-        ShapeError: ``q`` and ``db`` differ in K.
+        ShapeError: ``q`` and ``db`` differ in K, or ``groups`` does not sum to K.
     """
     from ganloc.evaluation.ssim import score_matrix
 
@@ -140,10 +143,18 @@ def fused_score_matrix(q: np.ndarray, db: np.ndarray, **options: Any) -> np.ndar
     if q.ndim != 4 or db.ndim != 4 or q.shape[1] != db.shape[1]:
         raise ShapeError(f"q, db: expected (N, K, h, w) maps with the same K, got {q.shape} "
                          f"and {db.shape}")
-    total = score_matrix(q[:, 0], db[:, 0], **options)
-    for k in range(1, q.shape[1]):
-        total += score_matrix(q[:, k], db[:, k], **options)
-    return total / np.float32(q.shape[1])
+    sizes = list(groups) if groups is not None else [q.shape[1]]
+    if sum(sizes) != q.shape[1] or min(sizes) < 1:
+        raise ShapeError(f"groups: {sizes} must be positive and sum to K = {q.shape[1]}")
+    total = np.zeros((q.shape[0], db.shape[0]), np.float32)
+    start = 0
+    for g in sizes:
+        part = score_matrix(q[:, start], db[:, start], **options)
+        for k in range(start + 1, start + g):
+            part += score_matrix(q[:, k], db[:, k], **options)
+        total += part / np.float32(g)
+        start += g
+    return total / np.float32(len(sizes))
 
 
 def as_weights(obj: Mapping[str, Any]) -> dict[str, np.ndarray]:

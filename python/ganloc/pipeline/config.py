@@ -120,6 +120,7 @@ DEFAULTS: dict[str, Any] = {
         # select_* pairs, n_maps candidate maps per image (ganloc.features.weights)
         "fusion": "sum",
         "n_maps": [1, 2, 4],
+        "combine": 1,             # "fitted": average the scores of this many best layers
     },
     "experiment": {
         "database": "summer",

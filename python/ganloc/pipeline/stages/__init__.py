@@ -109,19 +109,46 @@ class Context:
         """The fused-feature layer chosen by the select-layer stage."""
         return str(self.results[select_layer.NAME]["best_layer"])
 
+    @property
+    def feature_layers(self) -> list[str]:
+        """The layers the features read: the best one, or the ``features.combine`` best."""
+        sel = self.results[select_layer.NAME]
+        return list(sel.get("layers") or {}) or [self.layer]
+
+    @property
+    def feature_groups(self) -> Optional[list[int]]:
+        """Maps per combined layer (fitted fusion), None for one (N, h, w) map per image."""
+        sel = self.results[select_layer.NAME]
+        if sel.get("fusion") != "fitted":
+            return None
+        return [int(sel["layers"][ly]["n_maps"]) for ly in self.feature_layers]
+
     @cached_property
     def extractor(self) -> FeatureExtractor:
-        """The fused-feature extractor at :attr:`layer`."""
+        """The fused-feature extractor of :attr:`feature_layers`."""
         from ganloc.features import FeatureExtractor
 
         f = self.cfg["features"]
         sel = self.results[select_layer.NAME]
         weights = None
         if sel.get("fusion") == "fitted":
-            weights = {self.layer: np.asarray(sel["weights"], dtype=np.float32)}
-        return FeatureExtractor(self.generator, layers=(self.layer,), tap=f["tap"],
-                                out_size=f["out_size"], image_size=f["image_size"],
-                                device=self.device, weights=weights)
+            weights = {ly: np.asarray(sel["layers"][ly]["weights"], dtype=np.float32)
+                       for ly in self.feature_layers}
+        return FeatureExtractor(self.generator, layers=tuple(self.feature_layers),
+                                tap=f["tap"], out_size=f["out_size"],
+                                image_size=f["image_size"], device=self.device, weights=weights)
+
+    def features(self, images: Any) -> np.ndarray:
+        """The fused features of ``images``.
+
+        Returns:
+            (N, h, w) maps, or (N, K, h, w) stacked over the combined layers' fitted maps
+            (:attr:`feature_groups` gives each layer's K).
+        """
+        maps = self.extractor.extract(images)
+        if self.feature_groups is None:
+            return maps[self.layer]
+        return np.concatenate([maps[ly] for ly in self.feature_layers], axis=1)
 
 
 def run_stages(ctx: Context, stop_after: Optional[str] = None) -> dict[str, Any]:

@@ -38,10 +38,11 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     """One ``<condition>.npy`` of (N, h, w) float32 maps per condition (written atomically)."""
     files = {}
     for c in dataset.needed_conditions(ctx.cfg):
-        maps = ctx.extractor.extract(ctx.eval_route.load_images(c))[ctx.layer]
+        maps = ctx.features(ctx.eval_route.load_images(c))
         path = stage / f"{c}.npy"
         tmp = stage / f".{c}.tmp.npy"
         np.save(tmp, maps)
         os.replace(tmp, path)
         files[c] = ctx.runner.rel(path)
-    return {"files": files, "layer": ctx.layer}
+    return {"files": files, "layer": ctx.layer, "layers": ctx.feature_layers,
+            "groups": ctx.feature_groups}

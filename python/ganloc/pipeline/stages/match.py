@@ -111,7 +111,8 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
     def ours() -> np.ndarray:
         if "ours" not in scores:
             scores["ours"] = fused_score_matrix(np.load(ctx.runner.path(feats[qc])),
-                                                np.load(ctx.runner.path(feats[dbc])))
+                                                np.load(ctx.runner.path(feats[dbc])),
+                                                groups=ctx.results["extract"].get("groups"))
         return scores["ours"]
 
     def ssim() -> np.ndarray:

@@ -58,13 +58,13 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     """Train and evaluate every method; Table 3, trajectories (Fig. 8) and network sizes."""
     from ganloc.evaluation.pose import plot_trajectories, pose_table
     from ganloc.pipeline.config import pose_config
-    from ganloc.training.posenet import fused_feature_fn
 
     p = ctx.cfg["pose"]
     conf = pose_config(ctx.cfg, ctx.device)
     full = ctx.full
     cmp = compare_on_route(full, p["train_conditions"], p["test_conditions"],
-                           features=fused_feature_fn(ctx.extractor, ctx.layer), config=conf,
+                           features=ctx.features, feature_groups=ctx.feature_groups,
+                           config=conf,
                            methods=p["methods"], baselines=p["baselines"],
                            image_size=p["image_size"],
                            raw_size=tuple(ctx.cfg["experiment"]["raw_size"]),
@@ -123,6 +123,7 @@ def mean_pose(poses: np.ndarray) -> np.ndarray:
 def compare_on_route(route: Route, train_conditions: Sequence[str],
                      test_conditions: Union[str, Sequence[str]], *,
                      features: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                     feature_groups: Optional[Sequence[int]] = None,
                      config: Optional[PoseTrainConfig] = None,
                      methods: Sequence[str] = METHODS,
                      baselines: Sequence[str] = (),
@@ -151,7 +152,10 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
         features: ``images (n, H, W, 3) uint8 -> maps (n, h, w)`` (e.g.
             ``fused_feature_fn(FeatureExtractor(G_AB))``), wrapped in a
             :class:`~ganloc.training.posenet.FeatureCache` unless it already is one.
-            Needed for "Ours" and "Retrieval (ours)".
+            Needed for "Ours" and "Retrieval (ours)". (N, K, h, w) maps are K input
+            channels of "Ours".
+        feature_groups: Maps per combined layer of (N, K, h, w) features, for the
+            retrieval scores (:func:`ganloc.features.fused_score_matrix`).
         config: Training config (default: the "cpu-demo" preset).
         methods: Which of :data:`METHODS` to train.
         baselines: Which of :data:`BASELINES` to add.
@@ -292,7 +296,8 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
                     return gray(imgs(c)[idx], raw_size)
             ref = enc(db, db_idx)
             for label, c, idx in test_sets:
-                best = fused_score_matrix(enc(c, idx), ref).argmax(axis=1)
+                groups = feature_groups if b == "Retrieval (ours)" else None
+                best = fused_score_matrix(enc(c, idx), ref, groups=groups).argmax(axis=1)
                 record(b, label, poses[db][db_idx][best])
         result.train_conditions[b] = list(tc)
     return result

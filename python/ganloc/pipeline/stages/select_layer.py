@@ -40,7 +40,7 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
                        route.load_images(f["select_query"]), tap=f["tap"],
                        out_size=f["out_size"], image_size=f["image_size"], out_dir=stage,
                        device=ctx.device, labels=(f["select_database"], f["select_query"]),
-                       fusion=f["fusion"], n_maps=f["n_maps"])
+                       fusion=f["fusion"], n_maps=f["n_maps"], combine=f["combine"])
     res = sel.to_dict()
     if "files" in res:
         res["files"] = {k: ctx.runner.rel(v) for k, v in res["files"].items()}
