@@ -26,7 +26,7 @@
 //! small difference of large terms wherever both maps are nearly constant far from their
 //! means (a saturated sky, plateaus): there `f32` rounding is amplified by `1 / C2`, and being
 //! the same at every pixel of the region it does not average out. Three things keep the error
-//! below 1e-5 (measured: ≤ 3e-6 on every pair family of the real Nordland frames, ≤ 7e-6 on
+//! below 1e-5 (measured: ≤ 3.9e-6 on every pair family of the real Nordland frames, ≤ 7e-6 on
 //! adversarial plateau maps, against 2.8e-5 before):
 //!
 //! * both passes run in *difference form* ([`diff_coefficients`]): they sum the differences of
