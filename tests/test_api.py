@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import ganloc
 import ganloc._core as core
+import pytest
 
 
 def test_all_names_exist():
@@ -32,3 +35,12 @@ def test_typing_files_ship():
 def test_kernel_and_threads_are_reported():
     assert core.simd_kernel() in {"avx512", "avx2", "portable"}
     assert core.default_threads() >= 1
+
+
+def test_core_stub_matches_the_built_extension():
+    """``_core.pyi`` cannot drift from the extension: mypy's stubtest compares every name,
+    signature, default and class (issue 15.4). Skipped where mypy is not installed."""
+    pytest.importorskip("mypy.stubtest")
+    r = subprocess.run([sys.executable, "-m", "mypy.stubtest", "ganloc._core"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, (r.stdout[-6000:] + r.stderr[-2000:])

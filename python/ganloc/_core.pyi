@@ -1,13 +1,14 @@
 """Type stubs for ganloc's Rust extension. The documented API is in :mod:`ganloc`."""
 
-from typing import Literal, Optional
+from typing import Literal, Optional, final
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
 __all__ = [
-    "GanlocValueError", "NonFiniteError", "ParameterError", "ShapeError", "__version__",
+    "Curve", "FlowMatch", "GanlocValueError", "NonFiniteError", "ParameterError", "RowScan",
+    "SeqSearch", "ShapeError", "__version__",
     "default_threads", "enhance_contrast_inplace", "flow_match", "pr_binary_curve", "pr_counts",
     "pr_matches_curve", "pr_multi_curve", "pr_scan_rows", "sad_matrix", "score_matrix",
     "seqslam_search", "seqslam_velocities", "simd_kernel", "ssim",
@@ -51,18 +52,48 @@ def simd_kernel() -> str: ...
 
 # --- pr (rust/src/pr.rs) --- public API: ganloc.evaluation.metrics
 _I64 = npt.NDArray[np.int64]
+_F64 = npt.NDArray[np.float64]
 _GtArgs = tuple[int, int, _I64, _I64, _I64, _I64]
-_CurveTuple = tuple[
-    npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
-    npt.NDArray[np.int64], npt.NDArray[np.int64], int, npt.NDArray[np.int64],
-]
+
+@final
+class Curve:
+    """A precision-recall curve in scikit-learn's layout (``tp``/``fp`` empty when not stored)."""
+    @property
+    def precision(self) -> _F64: ...
+    @property
+    def recall(self) -> _F64: ...
+    @property
+    def thresholds(self) -> _F64: ...
+    @property
+    def tp(self) -> _I64: ...
+    @property
+    def fp(self) -> _I64: ...
+    @property
+    def n_relevant(self) -> int: ...
+    @property
+    def fp_tail(self) -> _I64: ...
+    @property
+    def max_recall_gap(self) -> Optional[float]: ...
+    @property
+    def outcome(self) -> Optional[npt.NDArray[np.int8]]: ...
+
+@final
+class RowScan:
+    """Best match, its score and the rank of the best hard match per query row."""
+    @property
+    def best_index(self) -> _I64: ...
+    @property
+    def best_score(self) -> _F64: ...
+    @property
+    def rank(self) -> _I64: ...
+
 def pr_scan_rows(
     scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     gt: Optional[_GtArgs] = None,
     *,
     higher_is_better: bool = True,
     threads: Optional[int] = None,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]: ...
+) -> RowScan: ...
 def pr_matches_curve(
     best_index: npt.NDArray[np.int64] | npt.NDArray[np.uint64],
     confidence: npt.NDArray[np.float64],
@@ -70,7 +101,7 @@ def pr_matches_curve(
     *,
     higher_is_better: bool = True,
     protocol: Literal["single", "vprbench"] = "single",
-) -> tuple[_CurveTuple, npt.NDArray[np.int8]]: ...
+) -> Curve: ...
 def pr_multi_curve(
     scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     gt: _GtArgs,
@@ -78,7 +109,7 @@ def pr_multi_curve(
     higher_is_better: bool = True,
     binned: Optional[int] = None,
     threads: Optional[int] = None,
-) -> tuple[_CurveTuple, Optional[float]]: ...
+) -> Curve: ...
 def pr_binary_curve(
     scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     labels: npt.NDArray[np.bool_],
@@ -86,7 +117,7 @@ def pr_binary_curve(
     higher_is_better: bool = True,
     binned: Optional[int] = None,
     threads: Optional[int] = None,
-) -> tuple[_CurveTuple, Optional[float]]: ...
+) -> Curve: ...
 def pr_counts(
     precision: npt.NDArray[np.float64],
     recall: npt.NDArray[np.float64],
@@ -108,6 +139,36 @@ def enhance_contrast_inplace(
 def seqslam_velocities(
     ds: int, vmin: float, vmax: float, v_step: Optional[float] = None
 ) -> list[float]: ...
+@final
+class SeqSearch:
+    """What the trajectory search found per query."""
+    @property
+    def best_index(self) -> _I64: ...
+    @property
+    def best_start(self) -> _I64: ...
+    @property
+    def best_velocity(self) -> _I64: ...
+    @property
+    def best_score(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def ratio(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def valid(self) -> npt.NDArray[np.bool_]: ...
+    @property
+    def length(self) -> npt.NDArray[np.uint32]: ...
+
+@final
+class FlowMatch:
+    """The min-cost-flow association."""
+    @property
+    def index(self) -> _I64: ...
+    @property
+    def matched(self) -> npt.NDArray[np.bool_]: ...
+    @property
+    def node_cost(self) -> _F64: ...
+    @property
+    def total_cost(self) -> float: ...
+
 def seqslam_search(
     dd: npt.NDArray[np.float32],
     *,
@@ -118,15 +179,7 @@ def seqslam_search(
     border: str = "truncate",
     scores: Optional[npt.NDArray[np.float32]] = None,
     threads: Optional[int] = None,
-) -> tuple[
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.bool_],
-    npt.NDArray[np.uint32],
-]: ...
+) -> SeqSearch: ...
 def flow_match(
     cost: npt.NDArray[np.float32], *, fan_out: int, hidden_cost: float
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.float64], float]: ...
+) -> FlowMatch: ...

@@ -28,10 +28,14 @@ pub(crate) fn to_py(e: GanlocError) -> PyErr {
     }
 }
 
-/// Runs a score-matrix computation with the GIL released, checking for Ctrl-C between blocks.
-pub(crate) fn run_detached<F>(py: Python<'_>, f: F) -> PyResult<()>
+/// Runs a core computation with the GIL released and returns its result. `f` gets a
+/// `keep_going` callback that checks for Ctrl-C (Python's signal handlers; it must be called
+/// on the calling thread); when it says stop, the computation returns
+/// `GanlocError::Interrupted` and the pending `KeyboardInterrupt` is raised.
+pub(crate) fn run_detached<R, F>(py: Python<'_>, f: F) -> PyResult<R>
 where
-    F: FnOnce(&mut dyn FnMut() -> bool) -> crate::Result<()> + Send,
+    R: Send,
+    F: FnOnce(&mut dyn FnMut() -> bool) -> crate::Result<R> + Send,
 {
     let mut pending: Option<PyErr> = None;
     let res = py.detach(|| {

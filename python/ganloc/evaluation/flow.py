@@ -315,7 +315,8 @@ def flow_match(
         logger.info("flow_match: estimated hidden cost W = %.4g", w)
     else:
         w = float(hidden_cost)
-    pos, matched, node_cost, total = _core.flow_match(c, fan_out=int(fan_out), hidden_cost=w)
+    r = _core.flow_match(c, fan_out=int(fan_out), hidden_cost=w)
+    pos, matched, node_cost, total = r.index, r.matched, r.node_cost, r.total_cost
     rows = np.arange(len(pos))
     if similarity is not None:
         s = np.asarray(similarity, dtype=np.float64)

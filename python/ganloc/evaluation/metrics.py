@@ -513,14 +513,6 @@ def _as_scores(x: Any, name: str, ndim: int) -> npt.NDArray[np.floating[Any]]:
     return np.ascontiguousarray(a)
 
 
-def _check_binned(binned: Optional[int]) -> Optional[int]:
-    if binned is None:
-        return None
-    if isinstance(binned, bool) or not isinstance(binned, (int, np.integer)) or binned < 1:
-        raise ParameterError(f"binned: must be a number of bins >= 1 or None, got {binned!r}")
-    return int(binned)
-
-
 def _resolve_gt(gt: Any, soft: Any, shape: Optional[tuple[int, int]]) -> GroundTruth:
     if isinstance(gt, GroundTruth):
         g = gt if soft is None else gt.with_soft(soft)
@@ -542,13 +534,14 @@ def _check_protocol(protocol: str, allowed: Sequence[str] = _PROTOCOLS) -> str:
     return protocol
 
 
-def _make_curve(raw: tuple[Any, ...], protocol: str, higher_is_better: bool, **kw: Any) -> PRCurve:
-    p, r, t, tp, fp, n_rel, fp_tail = raw
-    stored = tp.shape[0] == t.shape[0]
-    return PRCurve(precision=p, recall=r, thresholds=t, protocol=protocol,
-                   n_relevant=int(n_rel), recall_denominator=_DENOMINATORS[protocol],
-                   higher_is_better=bool(higher_is_better), _tp=tp if stored else None,
-                   _fp=fp if stored else None, _fp_tail=fp_tail, **kw)
+def _make_curve(raw: _core.Curve, protocol: str, higher_is_better: bool, **kw: Any) -> PRCurve:
+    stored = raw.tp.shape[0] == raw.thresholds.shape[0]
+    return PRCurve(precision=raw.precision, recall=raw.recall, thresholds=raw.thresholds,
+                   protocol=protocol, n_relevant=int(raw.n_relevant),
+                   recall_denominator=_DENOMINATORS[protocol],
+                   higher_is_better=bool(higher_is_better), outcome=raw.outcome,
+                   max_recall_gap=raw.max_recall_gap, _tp=raw.tp if stored else None,
+                   _fp=raw.fp if stored else None, _fp_tail=raw.fp_tail, **kw)
 
 
 def best_matches(
@@ -568,9 +561,8 @@ def best_matches(
         TypeError: Wrong dtype. ShapeError: Not 2-D or empty. NonFiniteError: NaN/Inf.
     """
     s = _as_scores(scores, "scores", 2)
-    idx, val, _ = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better),
-                                     threads=threads)
-    return idx, val
+    scan = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better), threads=threads)
+    return scan.best_index, scan.best_score
 
 
 def pr_from_matches(
@@ -627,11 +619,11 @@ def pr_from_matches(
     idx: Union[_I64, npt.NDArray[np.uint64]] = (
         np.ascontiguousarray(bi, dtype=np.uint64) if bi.dtype.kind == "u" and bi.dtype.itemsize == 8
         else np.ascontiguousarray(bi, dtype=np.int64))
-    raw, outcome = _core.pr_matches_curve(
+    raw = _core.pr_matches_curve(
         idx, np.ascontiguousarray(cf, dtype=np.float64),
         g._core_args(), higher_is_better=bool(higher_is_better), protocol=protocol)
-    curve = _make_curve(raw, protocol, higher_is_better, n_ignored=int(np.sum(outcome == -2)),
-                        outcome=outcome)
+    curve = _make_curve(raw, protocol, higher_is_better,
+                        n_ignored=int(np.sum(raw.outcome == -2)))
     if curve.n_relevant == 0:
         logger.warning("pr_from_matches(protocol=%r): recall denominator (%s) is 0; recall is "
                        "0 everywhere", protocol, curve.recall_denominator)
@@ -685,19 +677,18 @@ def pr_curve(
     """
     protocol = _check_protocol(protocol)  # type: ignore[assignment]
     s = _as_scores(scores, "scores", 2)
-    nb = _check_binned(binned)
     g = _resolve_gt(gt, soft, s.shape)
     if protocol == "multi":
-        raw, gap = _core.pr_multi_curve(s, g._core_args(), higher_is_better=bool(higher_is_better),
-                                        binned=nb, threads=threads)
+        raw = _core.pr_multi_curve(s, g._core_args(), higher_is_better=bool(higher_is_better),
+                                   binned=binned, threads=threads)
         n_ign = g.n_ignored_pairs if g.has_soft else 0
-        return _make_curve(raw, "multi", higher_is_better, n_ignored=n_ign, max_recall_gap=gap)
-    if nb is not None:
+        return _make_curve(raw, "multi", higher_is_better, n_ignored=n_ign)
+    if binned is not None:
         raise ParameterError(f"binned: only the 'multi' protocol is binned (protocol={protocol!r} "
                              f"sweeps one score per query)")
-    idx, val, _ = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better),
-                                     threads=threads)
-    return pr_from_matches(idx, val, g, higher_is_better=higher_is_better, protocol=protocol)
+    scan = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better), threads=threads)
+    return pr_from_matches(scan.best_index, scan.best_score, g,
+                           higher_is_better=higher_is_better, protocol=protocol)
 
 
 def binary_pr_curve(
@@ -738,10 +729,10 @@ def binary_pr_curve(
         raise ShapeError(f"y_true: must have the shape of y_score {s.shape}, got {y.shape}")
     if not y.any():
         raise GanlocValueError("y_true: has no positive label, so recall is undefined")
-    raw, gap = _core.pr_binary_curve(s, np.ascontiguousarray(y),
-                                     higher_is_better=bool(higher_is_better),
-                                     binned=_check_binned(binned), threads=threads)
-    return _make_curve(raw, "binary", higher_is_better, max_recall_gap=gap)
+    raw = _core.pr_binary_curve(s, np.ascontiguousarray(y),
+                                higher_is_better=bool(higher_is_better), binned=binned,
+                                threads=threads)
+    return _make_curve(raw, "binary", higher_is_better)
 
 
 # --------------------------------------------------------------------------------------------
@@ -866,9 +857,9 @@ def recall_at_k(
     k = _check_ks(ks)
     s = _as_scores(scores, "scores", 2)
     g = _resolve_gt(gt, soft, s.shape)
-    _, _, rank = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
-                                    threads=threads)
-    return _recall_from_ranks(rank, k)
+    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
+                              threads=threads)
+    return _recall_from_ranks(scan.rank, k)
 
 
 # --------------------------------------------------------------------------------------------
@@ -986,8 +977,9 @@ def evaluate(
     k = _check_ks(ks)
     s = _as_scores(scores, "scores", 2)
     g = _resolve_gt(gt, soft, s.shape)
-    idx, val, rank = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
-                                        threads=threads)
+    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
+                              threads=threads)
+    idx, val, rank = scan.best_index, scan.best_score, scan.rank
     if protocol == "multi":
         curve = pr_curve(s, g, protocol="multi", higher_is_better=higher_is_better,
                          binned=binned, threads=threads)

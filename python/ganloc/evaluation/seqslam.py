@@ -482,9 +482,11 @@ def seqslam_search(
     if border not in ("truncate", "skip"):
         raise ParameterError(f"border: must be 'truncate' or 'skip', got {border!r}")
     scores = np.empty(a.shape, dtype=np.float32) if return_scores else None
-    bi, _bs, bv, sc, ratio, valid, length = _core.seqslam_search(
+    r = _core.seqslam_search(
         a, ds=ds, velocities=vel, window=window, r_window=r_window, border=border,
         scores=scores, threads=threads)
+    bi, bv, sc, ratio, valid, length = (r.best_index, r.best_velocity, r.best_score, r.ratio,
+                                        r.valid, r.length)
     velarr = np.asarray(vel, dtype=np.float64)
     velocity = np.where(bv >= 0, velarr[np.maximum(bv, 0)], 0.0)
     n_bad = int((~valid).sum())

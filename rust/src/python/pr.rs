@@ -63,32 +63,47 @@ fn gt_view<'a>(g: &'a GtArgs<'_>) -> PyResult<GroundTruth<'a>> {
     GroundTruth::new(g.0, g.1, slice(&g.2)?, slice(&g.3)?, slice(&g.4)?, slice(&g.5)?).map_err(to_py)
 }
 
-/// `(precision, recall, thresholds, tp, fp, n_relevant, fp_tail)`; `tp` and `fp` are empty
-/// when the sweep did not store them (see `pr_counts`).
-type CurveTuple<'py> = (
-    Bound<'py, PyArray1<f64>>,
-    Bound<'py, PyArray1<f64>>,
-    Bound<'py, PyArray1<f64>>,
-    Bound<'py, PyArray1<i64>>,
-    Bound<'py, PyArray1<i64>>,
-    u64,
-    Bound<'py, PyArray1<i64>>,
-);
+/// A precision–recall curve as the core computed it (`pr::PrCurve`), in scikit-learn's layout.
+/// `tp` and `fp` are empty when the sweep did not store them (see `pr_counts`).
+#[pyclass(frozen, get_all, module = "ganloc._core")]
+pub(super) struct Curve {
+    precision: Py<PyArray1<f64>>,
+    recall: Py<PyArray1<f64>>,
+    thresholds: Py<PyArray1<f64>>,
+    tp: Py<PyArray1<i64>>,
+    fp: Py<PyArray1<i64>>,
+    n_relevant: u64,
+    fp_tail: Py<PyArray1<i64>>,
+    /// For binned sweeps, the largest recall step the bins can hide.
+    max_recall_gap: Option<f64>,
+    /// For one-match-per-query curves: per query 1 correct, 0 wrong, −1 no prediction, −2 ignored.
+    outcome: Option<Py<PyArray1<i8>>>,
+}
 
 fn to_i64(v: Vec<u64>) -> Vec<i64> {
     v.into_iter().map(|x| x as i64).collect()
 }
 
-fn curve_to_py(py: Python<'_>, c: PrCurve) -> CurveTuple<'_> {
-    (
-        c.precision.into_pyarray(py),
-        c.recall.into_pyarray(py),
-        c.thresholds.into_pyarray(py),
-        to_i64(c.tp).into_pyarray(py),
-        to_i64(c.fp).into_pyarray(py),
-        c.n_relevant,
-        to_i64(c.fp_tail).into_pyarray(py),
-    )
+fn curve_to_py(py: Python<'_>, c: PrCurve, max_recall_gap: Option<f64>, outcome: Option<Vec<i8>>) -> Curve {
+    Curve {
+        precision: c.precision.into_pyarray(py).unbind(),
+        recall: c.recall.into_pyarray(py).unbind(),
+        thresholds: c.thresholds.into_pyarray(py).unbind(),
+        tp: to_i64(c.tp).into_pyarray(py).unbind(),
+        fp: to_i64(c.fp).into_pyarray(py).unbind(),
+        n_relevant: c.n_relevant,
+        fp_tail: to_i64(c.fp_tail).into_pyarray(py).unbind(),
+        max_recall_gap,
+        outcome: outcome.map(|o| o.into_pyarray(py).unbind()),
+    }
+}
+
+/// Best match, its score and the rank of the best hard match per query row (`pr::RowScan`).
+#[pyclass(frozen, get_all, module = "ganloc._core")]
+pub(super) struct RowScan {
+    best_index: Py<PyArray1<i64>>,
+    best_score: Py<PyArray1<f64>>,
+    rank: Py<PyArray1<i64>>,
 }
 
 type Counts<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
@@ -119,14 +134,13 @@ fn pr_counts<'py>(
 /// Best match, its score and the rank of the best hard match per query row.
 #[pyfunction]
 #[pyo3(signature = (scores, gt=None, *, higher_is_better=true, threads=None))]
-#[allow(clippy::type_complexity)]
 fn pr_scan_rows<'py>(
     py: Python<'py>,
     scores: Scores2<'py>,
     gt: Option<GtArgs<'py>>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
-) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>)> {
+) -> PyResult<RowScan> {
     let t = Threads::new(threads).map_err(to_py)?;
     let g = gt.as_ref().map(gt_view).transpose()?;
     let r = match &scores {
@@ -140,10 +154,14 @@ fn pr_scan_rows<'py>(
         }
     }
     .map_err(to_py)?;
-    Ok((r.best_index.into_pyarray(py), r.best_score.into_pyarray(py), r.rank.into_pyarray(py)))
+    Ok(RowScan {
+        best_index: r.best_index.into_pyarray(py).unbind(),
+        best_score: r.best_score.into_pyarray(py).unbind(),
+        rank: r.rank.into_pyarray(py).unbind(),
+    })
 }
 
-/// The "single" or "vprbench" curve of one predicted match per query, plus the per-query
+/// The "single" or "vprbench" curve of one predicted match per query, with the per-query
 /// outcome (1 correct, 0 wrong, -1 no prediction, -2 ignored).
 #[pyfunction]
 #[pyo3(
@@ -157,7 +175,7 @@ fn pr_matches_curve<'py>(
     gt: GtArgs<'py>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::protocol_arg)] protocol: String,
-) -> PyResult<(CurveTuple<'py>, Bound<'py, PyArray1<i8>>)> {
+) -> PyResult<Curve> {
     let g = gt_view(&gt)?;
     let b = best_index.to_i64(g.n_db).map_err(to_py)?;
     let c = confidence.as_array();
@@ -179,7 +197,7 @@ fn pr_matches_curve<'py>(
             Ok((curve, m.outcome))
         })
         .map_err(to_py)?;
-    Ok((curve_to_py(py, curve), outcome.into_pyarray(py)))
+    Ok(curve_to_py(py, curve, None, Some(outcome)))
 }
 
 /// The all-pairs ("multi") curve; with `binned`, also the bound `max_recall_gap`.
@@ -192,7 +210,7 @@ fn pr_multi_curve<'py>(
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::binned_arg)] binned: Option<usize>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
-) -> PyResult<(CurveTuple<'py>, Option<f64>)> {
+) -> PyResult<Curve> {
     let t = Threads::new(threads).map_err(to_py)?;
     let g = gt_view(&gt)?;
     macro_rules! run {
@@ -213,7 +231,7 @@ fn pr_multi_curve<'py>(
         Scores2::F64(a) => run!(a),
     }
     .map_err(to_py)?;
-    Ok((curve_to_py(py, c), gap))
+    Ok(curve_to_py(py, c, gap, None))
 }
 
 /// The curve of flat `(scores, labels)`, scikit-learn's `precision_recall_curve` input.
@@ -226,7 +244,7 @@ fn pr_binary_curve<'py>(
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::binned_arg)] binned: Option<usize>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
-) -> PyResult<(CurveTuple<'py>, Option<f64>)> {
+) -> PyResult<Curve> {
     let t = Threads::new(threads).map_err(to_py)?;
     let l = labels.as_array();
     macro_rules! run {
@@ -247,7 +265,7 @@ fn pr_binary_curve<'py>(
         Scores1::F64(a) => run!(a),
     }
     .map_err(to_py)?;
-    Ok((curve_to_py(py, c), gap))
+    Ok(curve_to_py(py, c, gap, None))
 }
 
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -256,5 +274,7 @@ pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(pr_multi_curve, m)?)?;
     m.add_function(wrap_pyfunction!(pr_binary_curve, m)?)?;
     m.add_function(wrap_pyfunction!(pr_counts, m)?)?;
+    m.add_class::<Curve>()?;
+    m.add_class::<RowScan>()?;
     Ok(())
 }

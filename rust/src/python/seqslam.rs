@@ -23,29 +23,22 @@ fn sad_matrix<'py>(
     db: Images<'py>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Bound<'py, numpy::PyArray2<f32>>> {
-    let mut out = None;
-    match (&q, &db) {
+    let out = match (&q, &db) {
         (Images::U8(a), Images::U8(b)) => {
             let (a, b) = (a.as_array(), b.as_array());
-            run_detached(py, |_| {
-                out = Some(core::sad_matrix(a, b, threads)?);
-                Ok(())
-            })?
+            run_detached(py, |_| core::sad_matrix(a, b, threads))?
         }
         (Images::F32(a), Images::F32(b)) => {
             let (a, b) = (a.as_array(), b.as_array());
-            run_detached(py, |_| {
-                out = Some(core::sad_matrix(a, b, threads)?);
-                Ok(())
-            })?
+            run_detached(py, |_| core::sad_matrix(a, b, threads))?
         }
         _ => {
             return Err(pyo3::exceptions::PyTypeError::new_err(
                 "db: must have the dtype of q (both uint8 or both float32)",
             ))
         }
-    }
-    Ok(out.unwrap_or_default().into_pyarray(py))
+    };
+    Ok(out.into_pyarray(py))
 }
 
 /// See `ganloc.evaluation.seqslam.enhance_contrast` (this one works in place).
@@ -74,18 +67,19 @@ fn seqslam_velocities(
     core::velocities(ds, vmin, vmax, v_step).map_err(to_py)
 }
 
-type SearchOut<'py> = (
-    Bound<'py, PyArray1<i64>>,
-    Bound<'py, PyArray1<i64>>,
-    Bound<'py, PyArray1<i64>>,
-    Bound<'py, PyArray1<f32>>,
-    Bound<'py, PyArray1<f32>>,
-    Bound<'py, PyArray1<bool>>,
-    Bound<'py, PyArray1<u32>>,
-);
+/// What the trajectory search found per query (`seqslam::SearchResult`).
+#[pyclass(frozen, get_all, module = "ganloc._core")]
+pub(super) struct SeqSearch {
+    best_index: Py<PyArray1<i64>>,
+    best_start: Py<PyArray1<i64>>,
+    best_velocity: Py<PyArray1<i64>>,
+    best_score: Py<PyArray1<f32>>,
+    ratio: Py<PyArray1<f32>>,
+    valid: Py<PyArray1<bool>>,
+    length: Py<PyArray1<u32>>,
+}
 
-/// See `ganloc.evaluation.seqslam.seqslam_search`. Returns (best_index, best_start,
-/// best_velocity, best_score, ratio, valid, length).
+/// See `ganloc.evaluation.seqslam.seqslam_search`.
 #[pyfunction]
 #[pyo3(
     signature = (dd, *, ds, velocities, window="centred".to_owned(), r_window=10, border="truncate".to_owned(), scores=None, threads=None),
@@ -102,33 +96,35 @@ fn seqslam_search<'py>(
     #[pyo3(from_py_with = args::border_arg)] border: String,
     scores: Option<Bound<'py, PyAny>>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
-) -> PyResult<SearchOut<'py>> {
+) -> PyResult<SeqSearch> {
     let window: SeqWindow = window.parse().map_err(to_py)?;
     let border: Border = border.parse().map_err(to_py)?;
     let p = SearchParams { ds, velocities, window, r_window, border };
     let d = dd.as_array();
     let mut scores = scores.filter(|s| !s.is_none()).map(|s| args::writable_f32(&s, "scores")).transpose()?;
     let sv = scores.as_mut().map(|s| s.as_array_mut());
-    let mut out = None;
-    run_detached(py, |kg| {
-        out = Some(core::search(d, &p, threads, sv, kg)?);
-        Ok(())
-    })?;
-    let r = out.unwrap_or_default();
-    Ok((
-        r.best_index.into_pyarray(py),
-        r.best_start.into_pyarray(py),
-        r.best_velocity.into_pyarray(py),
-        r.best_score.into_pyarray(py),
-        r.ratio.into_pyarray(py),
-        r.valid.into_pyarray(py),
-        r.length.into_pyarray(py),
-    ))
+    let r = run_detached(py, |kg| core::search(d, &p, threads, sv, kg))?;
+    Ok(SeqSearch {
+        best_index: r.best_index.into_pyarray(py).unbind(),
+        best_start: r.best_start.into_pyarray(py).unbind(),
+        best_velocity: r.best_velocity.into_pyarray(py).unbind(),
+        best_score: r.best_score.into_pyarray(py).unbind(),
+        ratio: r.ratio.into_pyarray(py).unbind(),
+        valid: r.valid.into_pyarray(py).unbind(),
+        length: r.length.into_pyarray(py).unbind(),
+    })
 }
 
-type FlowOut<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<bool>>, Bound<'py, PyArray1<f64>>, f64);
+/// The min-cost-flow association (`flow::FlowResult`).
+#[pyclass(frozen, get_all, module = "ganloc._core")]
+pub(super) struct FlowMatch {
+    index: Py<PyArray1<i64>>,
+    matched: Py<PyArray1<bool>>,
+    node_cost: Py<PyArray1<f64>>,
+    total_cost: f64,
+}
 
-/// See `ganloc.evaluation.flow.flow_match`. Returns (index, matched, node_cost, total_cost).
+/// See `ganloc.evaluation.flow.flow_match`.
 #[pyfunction]
 #[pyo3(signature = (cost, *, fan_out, hidden_cost))]
 fn flow_match<'py>(
@@ -136,15 +132,15 @@ fn flow_match<'py>(
     cost: PyReadonlyArray2<'py, f32>,
     #[pyo3(from_py_with = args::fan_out_arg)] fan_out: usize,
     #[pyo3(from_py_with = args::hidden_cost_arg)] hidden_cost: f64,
-) -> PyResult<FlowOut<'py>> {
+) -> PyResult<FlowMatch> {
     let c = cost.as_array();
-    let mut out = None;
-    run_detached(py, |kg| {
-        out = Some(core_flow::flow_match(c, fan_out, hidden_cost, kg)?);
-        Ok(())
-    })?;
-    let r = out.unwrap_or_default();
-    Ok((r.index.into_pyarray(py), r.matched.into_pyarray(py), r.node_cost.into_pyarray(py), r.total_cost))
+    let r = run_detached(py, |kg| core_flow::flow_match(c, fan_out, hidden_cost, kg))?;
+    Ok(FlowMatch {
+        index: r.index.into_pyarray(py).unbind(),
+        matched: r.matched.into_pyarray(py).unbind(),
+        node_cost: r.node_cost.into_pyarray(py).unbind(),
+        total_cost: r.total_cost,
+    })
 }
 
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -153,5 +149,7 @@ pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(seqslam_velocities, m)?)?;
     m.add_function(wrap_pyfunction!(seqslam_search, m)?)?;
     m.add_function(wrap_pyfunction!(flow_match, m)?)?;
+    m.add_class::<SeqSearch>()?;
+    m.add_class::<FlowMatch>()?;
     Ok(())
 }
