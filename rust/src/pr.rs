@@ -33,6 +33,7 @@
 //! replaces the sort with a histogram for ≥ 1e8 scores ([`Binned`]).
 
 mod binned_sweep;
+mod curve;
 mod fused;
 mod gt;
 mod keys;
@@ -40,9 +41,8 @@ mod rows;
 mod sweep;
 
 pub use binned_sweep::{binary_sweep_binned, multi_sweep_binned, Binned};
+pub use curve::{curve_from_sorted, PrCurve, Sweep};
 pub use gt::{Csr, GroundTruth, Label};
 pub use keys::{key, key32, radix_sort, unkey, unkey32, RadixKey};
 pub use rows::{best_matches, scan_rows, RowScan, Score};
-pub use sweep::{
-    binary_sweep, classify_matches, curve_from_sorted, index_error, multi_sweep, MatchOutcome, PrCurve, Sweep,
-};
+pub use sweep::{binary_sweep, classify_matches, index_error, multi_sweep, MatchOutcome};

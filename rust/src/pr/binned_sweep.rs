@@ -15,9 +15,9 @@
 use ndarray::{ArrayView1, ArrayView2};
 use rayon::prelude::*;
 
+use super::curve::{check_flat, check_matrix, PrCurve, Sweep};
 use super::gt::{GroundTruth, Label, RowLabeler};
 use super::rows::Score;
-use super::sweep::{check_flat, check_matrix, PrCurve, Sweep};
 use crate::error::{GanlocError, Result};
 
 /// A binned curve and its error bound.

@@ -19,8 +19,8 @@ use super::keys::{radix_sort, scatter_by, RadixKey, RADIX};
 
 /// Bits of the fine histogram that balances the buckets.
 const FINE_BITS: u32 = 16;
+use super::curve::{sort_and_curve, split_many, with_slot, PrCurve, Sweep};
 use super::rows::Score;
-use super::sweep::{sort_and_curve, split_many, with_slot, PrCurve, Sweep};
 use crate::error::{GanlocError, Result};
 
 /// A set of labelled items, visited chunk by chunk (chunks may be visited in parallel).
