@@ -9,6 +9,7 @@ from pathlib import Path
 
 import ganloc
 import ganloc._core as core
+import numpy as np
 import pytest
 
 
@@ -44,3 +45,25 @@ def test_core_stub_matches_the_built_extension():
     r = subprocess.run([sys.executable, "-m", "mypy.stubtest", "ganloc._core"],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, (r.stdout[-6000:] + r.stderr[-2000:])
+
+
+def test_core_results_are_named_objects():
+    """Issue 15.4: the core's results are classes with named fields, not 7-tuples that every
+    caller unpacks by position."""
+    s = np.random.default_rng(0).random((6, 8))
+    scan = core.pr_scan_rows(s, None)
+    assert isinstance(scan, core.RowScan)
+    assert np.array_equal(scan.best_index, s.argmax(axis=1))
+    gt = (6, 8, np.arange(7, dtype=np.int64), np.arange(6, dtype=np.int64),
+          np.zeros(7, np.int64), np.zeros(0, np.int64))
+    multi = core.pr_multi_curve(s, gt, binned=16)
+    assert isinstance(multi, core.Curve) and multi.max_recall_gap is not None
+    assert multi.precision.shape == multi.recall.shape == (len(multi.thresholds) + 1,)
+    single = core.pr_matches_curve(scan.best_index, scan.best_score, gt)
+    assert single.outcome is not None and single.outcome.shape == (6,)
+    r = core.seqslam_search(s.astype(np.float32), ds=2, velocities=[1.0])
+    assert isinstance(r, core.SeqSearch) and r.best_index.shape == r.ratio.shape == (6,)
+    f = core.flow_match(s.astype(np.float32), fan_out=2, hidden_cost=10.0)
+    assert isinstance(f, core.FlowMatch) and f.index.shape == (6,) and f.total_cost > 0
+    with pytest.raises(AttributeError):
+        f.total_cost = 0.0  # frozen
