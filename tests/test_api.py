@@ -67,3 +67,28 @@ def test_core_results_are_named_objects():
     assert isinstance(f, core.FlowMatch) and f.index.shape == (6,) and f.total_cost > 0
     with pytest.raises(AttributeError):
         f.total_cost = 0.0  # frozen
+
+
+def test_pr_core_modules_form_no_cycle():
+    """Issue 15.3: ``pr/fused.rs`` and ``pr/sweep.rs`` used each other; the shared curve types
+    live in ``pr/curve.rs`` now. The ``use super::…`` graph of the pr modules must be acyclic."""
+    src = Path(__file__).resolve().parent.parent / "rust" / "src" / "pr"
+    if not src.is_dir():
+        pytest.skip("Rust sources not present")
+    deps = {p.stem: set(re.findall(r"^use super::(\w+)", p.read_text(), re.M)) - {p.stem}
+            for p in src.glob("*.rs")}
+    state: dict[str, int] = {}
+
+    def visit(m: str, path: list[str]) -> None:
+        if state.get(m) == 1:
+            raise AssertionError(f"module cycle: {' -> '.join(path + [m])}")
+        if state.get(m) == 2:
+            return
+        state[m] = 1
+        for d in sorted(deps.get(m, ())):
+            visit(d, path + [m])
+        state[m] = 2
+
+    for m in sorted(deps):
+        visit(m, [])
+    assert "curve" in deps["fused"] and "sweep" not in deps["fused"]
