@@ -60,7 +60,7 @@ use crate::error::{GanlocError, Result};
 use crate::parallel::Threads;
 #[cfg(target_arch = "x86_64")]
 use crate::simd::x86;
-use crate::simd::{Isa, Lane, Portable, Simd, LANES};
+use crate::simd::{simd_dispatch, Isa, Lane, Portable, Simd, LANES};
 
 // ----------------------------------------------------------------------------------------
 // Difference matrix
@@ -243,29 +243,14 @@ fn any_non_finite_impl(sl: &[f32]) -> bool {
     acc.iter().any(|&b| b) || rest.iter().any(|v| !v.is_finite())
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn any_non_finite_avx512(sl: &[f32]) -> bool {
+#[inline(always)]
+fn any_non_finite_v<V: Simd>(_: V::Token, sl: &[f32]) -> bool {
     any_non_finite_impl(sl)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn any_non_finite_avx2(sl: &[f32]) -> bool {
-    any_non_finite_impl(sl)
-}
-
-/// Whether a slice holds NaN or ±∞ (exponent bits all ones), vectorised.
-fn any_non_finite(isa: Isa, sl: &[f32]) -> bool {
-    match isa {
-        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { any_non_finite_avx512(sl) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { any_non_finite_avx2(sl) },
-        _ => any_non_finite_impl(sl),
-    }
+simd_dispatch! {
+    /// Whether a slice holds NaN or ±∞ (exponent bits all ones), vectorised.
+    fn any_non_finite[](sl: &[f32]) -> bool => any_non_finite_v[];
 }
 
 fn first_non_finite_2d(x: ArrayView2<'_, f32>, arg: &'static str) -> Result<()> {
@@ -376,28 +361,15 @@ fn enhance_row_impl(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: 
     m.iter().chain(rest).fold(f32::INFINITY, |acc, &v| if v < acc { v } else { acc })
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn enhance_row_avx512(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
+#[inline(always)]
+fn enhance_row_v<V: Simd>(_: V::Token, x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
     enhance_row_impl(x, h, mean, ss, out)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn enhance_row_avx2(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
-    enhance_row_impl(x, h, mean, ss, out)
-}
-
-fn enhance_row(isa: Isa, x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32 {
-    match isa {
-        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { enhance_row_avx512(x, h, mean, ss, out) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { enhance_row_avx2(x, h, mean, ss, out) },
-        _ => enhance_row_impl(x, h, mean, ss, out),
-    }
+simd_dispatch! {
+    /// One row of the enhancement, compiled for `isa`.
+    fn enhance_row[](x: &[f64], h: usize, mean: &mut [f64], ss: &mut [f64], out: &mut [f32]) -> f32
+        => enhance_row_v[];
 }
 
 /// For every `j`: `mean[j]` and `ss[j] = Σ (x − mean)²` over `x[j − h ..= j + h]` clipped
@@ -932,9 +904,9 @@ impl Window {
     /// `self.0 + o .. self.0 + o + U·LANES` must lie inside the strip buffer
     /// ([`band_impl`] checks this once per band for every term offset).
     #[inline(always)]
-    unsafe fn load<V: Simd, const U: usize>(self, o: usize) -> [V; U] {
+    unsafe fn load<V: Simd, const U: usize>(self, t: V::Token, o: usize) -> [V; U] {
         // SAFETY: in bounds by the caller's contract; `Lane` only needs `f32` alignment.
-        std::array::from_fn(|u| V::load(unsafe { &*self.0.add(o + u * LANES).cast::<Lane>() }))
+        std::array::from_fn(|u| V::load(t, unsafe { &*self.0.add(o + u * LANES).cast::<Lane>() }))
     }
 
     /// `min(values at o, values at o + 1)`: with a register shuffle where that is cheap
@@ -943,14 +915,17 @@ impl Window {
     /// # Safety
     /// `self.0 + o .. self.0 + o + (U + 1)·LANES` must lie inside the strip buffer.
     #[inline(always)]
-    unsafe fn load_pair<V: Simd, const U: usize>(self, o: usize) -> [V; U] {
-        // SAFETY (whole body): the caller's contract.
-        let x = unsafe { self.load::<V, U>(o) };
+    unsafe fn load_pair<V: Simd, const U: usize>(self, t: V::Token, o: usize) -> [V; U] {
+        // SAFETY: `o .. o + U·LANES` is inside the buffer (the caller's contract).
+        let x = unsafe { self.load::<V, U>(t, o) };
         let y: [V; U] = if V::SHIFT_IN_REGISTERS {
-            let extra = V::load(unsafe { &*self.0.add(o + U * LANES).cast::<Lane>() });
+            // SAFETY: `o + U·LANES .. o + (U + 1)·LANES` is inside the buffer (the caller's
+            // contract); `Lane` only needs `f32` alignment.
+            let extra = V::load(t, unsafe { &*self.0.add(o + U * LANES).cast::<Lane>() });
             std::array::from_fn(|u| x[u].next1(if u + 1 < U { x[u + 1] } else { extra }))
         } else {
-            unsafe { self.load::<V, U>(o + 1) }
+            // SAFETY: `o + 1 .. o + 1 + U·LANES` is inside the buffer (the caller's contract).
+            unsafe { self.load::<V, U>(t, o + 1) }
         };
         min_u(x, y)
     }
@@ -960,15 +935,15 @@ impl Window {
     /// # Safety
     /// As [`Window::load`], for every offset in `offs`.
     #[inline(always)]
-    unsafe fn chain_sum<V: Simd, const U: usize>(self, offs: &[usize]) -> [V; U] {
+    unsafe fn chain_sum<V: Simd, const U: usize>(self, t: V::Token, offs: &[usize]) -> [V; U] {
         let Some((&first, rest)) = offs.split_first() else {
-            return [V::splat(f32::INFINITY); U];
+            return [V::splat(t, f32::INFINITY); U];
         };
         // SAFETY: the caller's contract.
-        let mut acc = unsafe { self.load::<V, U>(first) };
+        let mut acc = unsafe { self.load::<V, U>(t, first) };
         for &o in rest {
             // SAFETY: as above.
-            acc = add_u(acc, unsafe { self.load::<V, U>(o) });
+            acc = add_u(acc, unsafe { self.load::<V, U>(t, o) });
         }
         acc
     }
@@ -981,32 +956,32 @@ impl Window {
 /// # Safety
 /// As [`Window::load`], for every offset in `toff`.
 #[inline(always)]
-unsafe fn run_query<V: Simd, const U: usize>(p: &Program, toff: &[usize], win: Window, regs: &mut [Slot]) {
+unsafe fn run_query<V: Simd, const U: usize>(t: V::Token, p: &Program, toff: &[usize], win: Window, regs: &mut [Slot]) {
     for node in &p.nodes {
         let own = &toff[node.own.clone()];
         let acc = if node.regs.is_empty() && node.leaves.is_empty() && node.pairs.is_empty() {
             // SAFETY: the caller's contract.
-            unsafe { win.chain_sum::<V, U>(own) }
+            unsafe { win.chain_sum::<V, U>(t, own) }
         } else {
-            let mut acc = [V::splat(f32::INFINITY); U];
+            let mut acc = [V::splat(t, f32::INFINITY); U];
             for &r in &node.regs {
                 let at = r as usize * U;
                 if let Some(x) = regs.get(at..at + U) {
-                    acc = min_u(acc, std::array::from_fn(|u| V::load(&x[u].0)));
+                    acc = min_u(acc, std::array::from_fn(|u| V::load(t, &x[u].0)));
                 }
             }
-            for &t in &node.pairs {
-                // SAFETY: the caller's contract (for `t` and the term one column later,
+            for &term in &node.pairs {
+                // SAFETY: the caller's contract (for `term` and the term one column later,
                 // whose last lane `load_next` reads from 16 more values at the end).
-                acc = min_u(acc, unsafe { win.load_pair::<V, U>(toff[t]) });
+                acc = min_u(acc, unsafe { win.load_pair::<V, U>(t, toff[term]) });
             }
             for leaf in &node.leaves {
                 // SAFETY: the caller's contract.
-                acc = min_u(acc, unsafe { win.chain_sum::<V, U>(&toff[leaf.clone()]) });
+                acc = min_u(acc, unsafe { win.chain_sum::<V, U>(t, &toff[leaf.clone()]) });
             }
             for &o in own {
                 // SAFETY: the caller's contract.
-                acc = add_u(acc, unsafe { win.load::<V, U>(o) });
+                acc = add_u(acc, unsafe { win.load::<V, U>(t, o) });
             }
             acc
         };
@@ -1157,7 +1132,7 @@ fn copy_row(dst: &mut [f32], src: &[f32], checked: usize) -> bool {
 /// band, then each node of the program runs query by query on `U × 16` starts at a
 /// time, its leaf chains summed in registers.
 #[inline(always)]
-fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+fn band_impl<V: Simd, const U: usize>(t: V::Token, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
     const { assert!(TILE.is_multiple_of(U * LANES)) };
     let p = band.program;
     // Row stride ≡ −1 (mod 16): the rows a block sums (`x + t·(sw + 1)`) then share one
@@ -1217,7 +1192,7 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
             }
             for c in (0..m).step_by(U * LANES) {
                 // SAFETY: `i < nqb` and `c + U·LANES ≤ TILE`: inside `reach` (checked above).
-                unsafe { run_query::<V, U>(p, &toff, Window(strip.as_ptr().add(i * sw + c)), regs) };
+                unsafe { run_query::<V, U>(t, p, &toff, Window(strip.as_ptr().add(i * sw + c)), regs) };
                 let w = (U * LANES).min(m - c);
                 let at = i * ld + s0 + c;
                 let slots = &regs[out * U..(out + 1) * U];
@@ -1239,30 +1214,43 @@ fn band_impl<V: Simd, const U: usize>(flat: &[f32], d: usize, band: &Band<'_>, b
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn band_avx512(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
-    band_impl::<x86::Avx512, 8>(flat, d, band, bufs);
+/// [`band_impl`] with each flavour's unroll `U` (16-lane registers per query step).
+trait BandKernel: Simd {
+    fn band(t: Self::Token, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs);
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn band_avx2(flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
-    band_impl::<x86::Avx2, 2>(flat, d, band, bufs);
-}
-
-/// Score `s` of query `i` = `min_v Σ_k E[lo + i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
-/// leaves the database) for every query `i` of the band, and the strip minima.
-fn score_band(isa: Isa, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
-    match isa {
-        // SAFETY: `Isa::detect` only returns kernels whose CPU features are present.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { band_avx512(flat, d, band, bufs) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { band_avx2(flat, d, band, bufs) },
-        _ => band_impl::<Portable, 1>(flat, d, band, bufs),
+impl BandKernel for x86::Avx512 {
+    #[inline(always)]
+    fn band(t: Self::Token, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+        band_impl::<Self, 8>(t, flat, d, band, bufs);
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl BandKernel for x86::Avx2 {
+    #[inline(always)]
+    fn band(t: Self::Token, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+        band_impl::<Self, 2>(t, flat, d, band, bufs);
+    }
+}
+
+impl BandKernel for Portable {
+    #[inline(always)]
+    fn band(t: Self::Token, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+        band_impl::<Self, 1>(t, flat, d, band, bufs);
+    }
+}
+
+#[inline(always)]
+fn band_v<V: BandKernel>(t: V::Token, flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) {
+    V::band(t, flat, d, band, bufs);
+}
+
+simd_dispatch! {
+    /// Score `s` of query `i` = `min_v Σ_k E[lo + i + k, s + ⌊k·v⌋]` (+∞ where a trajectory
+    /// leaves the database) for every query `i` of the band, and the strip minima.
+    fn score_band[](flat: &[f32], d: usize, band: &Band<'_>, bufs: &mut BandBufs) -> () => band_v[];
 }
 
 /// The first minimum of a score row, its value and its uniqueness ratio (`None` if the row

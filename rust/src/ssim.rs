@@ -48,12 +48,10 @@ use rayon::prelude::*;
 use crate::error::{GanlocError, Result};
 use crate::parallel::Threads;
 
-#[cfg(target_arch = "x86_64")]
-use crate::simd::x86;
 pub use crate::simd::Isa;
 /// Number of database maps scored together, one per SIMD lane.
 pub use crate::simd::LANES;
-use crate::simd::{Lane, Portable, Simd};
+use crate::simd::{simd_dispatch, Lane, Simd};
 
 /// Bytes of packed map data the score matrix keeps per side (queries, database) at a time.
 pub const BLOCK_BUDGET_BYTES: usize = 64 << 20;
@@ -528,56 +526,40 @@ fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &
     PackedGroup { b, st, mean }
 }
 
-/// [`pack_query`] compiled for `isa` (the per-map `f64` filters vectorise across columns;
-/// the results are the same for every `isa`: no operation is reordered).
-fn pack_query_isa<T: Copy + Into<f64>>(isa: Isa, map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-    fn avx512<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
-        pack_query(map, g, k)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn avx2<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
-        pack_query(map, g, k)
-    }
-    match isa {
-        // SAFETY: `isa` was checked with `Isa::supported`.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { avx512(map, g, k) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { avx2(map, g, k) },
-        _ => pack_query(map, g, k),
-    }
+/// [`pack_query`] for the dispatch: the per-map `f64` filters then vectorise for the
+/// flavour's instruction set (the results are the same for every flavour: no operation is
+/// reordered).
+#[inline(always)]
+fn pack_query_simd<V: Simd, T: Copy + Into<f64>>(
+    _: V::Token,
+    map: ArrayView2<'_, T>,
+    g: Geom,
+    k: &SsimKernel,
+) -> PackedQuery {
+    pack_query(map, g, k)
 }
 
-/// [`pack_group`] compiled for `isa` (as [`pack_query_isa`]).
-fn pack_group_isa<T: Copy + Into<f64> + Sync>(
-    isa: Isa,
+/// [`pack_group`] for the dispatch (as [`pack_query_simd`]).
+#[inline(always)]
+fn pack_group_simd<V: Simd, T: Copy + Into<f64> + Sync>(
+    _: V::Token,
     maps: ArrayView3<'_, T>,
     g: Geom,
     k: &SsimKernel,
 ) -> PackedGroup {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-    fn avx512<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
-        pack_group(maps, g, k)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn avx2<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
-        pack_group(maps, g, k)
-    }
-    match isa {
-        // SAFETY: `isa` was checked with `Isa::supported`.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { avx512(maps, g, k) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { avx2(maps, g, k) },
-        _ => pack_group(maps, g, k),
-    }
+    pack_group(maps, g, k)
+}
+
+simd_dispatch! {
+    /// [`pack_query`] compiled for `isa`.
+    fn pack_query_isa[T: Copy + Into<f64>](map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery
+        => pack_query_simd[T];
+}
+
+simd_dispatch! {
+    /// [`pack_group`] compiled for `isa`.
+    fn pack_group_isa[T: Copy + Into<f64> + Sync](maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup
+        => pack_group_simd[T];
 }
 
 /// Per-call constants of the kernel.
@@ -595,23 +577,24 @@ const CB: usize = 8;
 /// The vertical pass in difference form: `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[offs[m] + c + j]`.
 #[inline(always)]
 fn taps_rows<const N: usize, V: Simd>(
+    t: V::Token,
     coef: &[f32],
     diff: &[Lane],
     offs: &[usize],
     c: usize,
     centre: &[Lane],
 ) -> [V; N] {
-    let mut acc = [V::splat(0.0); N];
+    let mut acc = [V::splat(t, 0.0); N];
     for (&cm, &off) in coef.iter().zip(offs).skip(1) {
-        let cv = V::splat(cm);
+        let cv = V::splat(t, cm);
         let s = &diff[off + c..off + c + N];
         for j in 0..N {
-            acc[j] = cv.fma(V::load(&s[j]), acc[j]);
+            acc[j] = cv.fma(V::load(t, &s[j]), acc[j]);
         }
     }
     let ctr = &centre[c..c + N];
     for j in 0..N {
-        acc[j] = acc[j].add(V::load(&ctr[j]));
+        acc[j] = acc[j].add(V::load(t, &ctr[j]));
     }
     acc
 }
@@ -620,37 +603,52 @@ fn taps_rows<const N: usize, V: Simd>(
 /// `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[m·stride + c + j]` (see [`diff_coefficients`]); the
 /// small terms are summed first and the centre value added last.
 #[inline(always)]
-fn taps<const N: usize, V: Simd>(coef: &[f32], diff: &[Lane], stride: usize, c: usize, centre: &[Lane]) -> [V; N] {
-    let mut acc = [V::splat(0.0); N];
+fn taps<const N: usize, V: Simd>(
+    t: V::Token,
+    coef: &[f32],
+    diff: &[Lane],
+    stride: usize,
+    c: usize,
+    centre: &[Lane],
+) -> [V; N] {
+    let mut acc = [V::splat(t, 0.0); N];
     for (m, &cm) in coef.iter().enumerate().skip(1) {
-        let cv = V::splat(cm);
+        let cv = V::splat(t, cm);
         let s = &diff[m * stride + c..m * stride + c + N];
         for j in 0..N {
-            acc[j] = cv.fma(V::load(&s[j]), acc[j]);
+            acc[j] = cv.fma(V::load(t, &s[j]), acc[j]);
         }
     }
     let ctr = &centre[c..c + N];
     for j in 0..N {
-        acc[j] = acc[j].add(V::load(&ctr[j]));
+        acc[j] = acc[j].add(V::load(t, &ctr[j]));
     }
     acc
 }
 
 /// The SSIM formula for one valid pixel of 16 pairs, given the cross term `v = w * (a'b')`
-/// of the kernel weights `w` (sum `W²`).
+/// under the kernel's window `w` (which sums to 1).
 ///
-/// With `Sa`, `Sb` the kernel-weight local sums of `a'`, `b'`, the covariance of the
-/// normalised window `w / W²` is `(v − Sa Sb / W²) / W²`: the subtraction is one FMA on values
-/// rounded once each (no `f32` weight or mean enters it), and `2 n / W²` scales only the
-/// difference. The luminance term uses `μb = Sb / W² + mean_b` (well conditioned).
+/// With `Sa`, `Sb` the local means of `a'`, `b'` under the same window, the covariance is
+/// `v − Sa Sb`: one FMA on values rounded once each (no `f32` weight or mean enters it), and
+/// `2 n` (0 on a flat query window) scales only that difference. The luminance term uses
+/// `μb = Sb + mean_b` (well conditioned).
 #[inline(always)]
-fn ssim_pixel<V: Simd>(v: V, qpx: &[f32; 5], gst: &[Lane; 3], mean_b: V, kc: &KernelConsts<'_>, acc: V) -> V {
+fn ssim_pixel<V: Simd>(
+    t: V::Token,
+    v: V,
+    qpx: &[f32; 5],
+    gst: &[Lane; 3],
+    mean_b: V,
+    kc: &KernelConsts<'_>,
+    acc: V,
+) -> V {
     let [qa2, neg_sa, qa_sq, qvar, two_cn] = *qpx;
-    let sb = V::load(&gst[0]);
-    let a1 = V::splat(qa2).fma(sb.add(mean_b), V::splat(kc.c1));
-    let cov = V::splat(neg_sa).fma(sb, v);
-    let a2 = V::splat(two_cn).fma(cov, V::splat(kc.c2));
-    let den = V::splat(qa_sq).add(V::load(&gst[1])).mul(V::splat(qvar).add(V::load(&gst[2])));
+    let sb = V::load(t, &gst[0]);
+    let a1 = V::splat(t, qa2).fma(sb.add(mean_b), V::splat(t, kc.c1));
+    let cov = V::splat(t, neg_sa).fma(sb, v);
+    let a2 = V::splat(t, two_cn).fma(cov, V::splat(t, kc.c2));
+    let den = V::splat(t, qa_sq).add(V::load(t, &gst[1])).mul(V::splat(t, qvar).add(V::load(t, &gst[2])));
     a1.mul(a2).div_add(den, acc)
 }
 
@@ -665,6 +663,7 @@ fn ssim_pixel<V: Simd>(v: V, qpx: &[f32; 5], gst: &[Lane; 3], mean_b: V, kc: &Ke
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn unit<const W: usize, V: Simd>(
+    t: V::Token,
     q: &PackedQuery,
     grp: &PackedGroup,
     g: Geom,
@@ -679,16 +678,16 @@ fn unit<const W: usize, V: Simd>(
     let coef = &kc.coef[..win];
     let half = win / 2;
     let (wd, wo) = (g.w, g.wo);
-    let mean_b = V::load(&grp.mean);
+    let mean_b = V::load(t, &grp.mean);
     let mut total = [0.0f64; LANES];
     for r in 0..g.h {
         // Products of the query row with the group's rows, and their differences.
         let arow = &q.a[r * wd..(r + 1) * wd];
         let brow = &grp.b[r * wd..(r + 1) * wd];
-        let mut prev = V::splat(arow[0]).mul(V::load(&brow[0]));
+        let mut prev = V::splat(t, arow[0]).mul(V::load(t, &brow[0]));
         prev.store(&mut prod[0]);
         for (((p, d), &a), b) in prod[1..wd].iter_mut().zip(&mut diff[1..wd]).zip(&arow[1..]).zip(&brow[1..]) {
-            let cur = V::splat(a).mul(V::load(b));
+            let cur = V::splat(t, a).mul(V::load(t, b));
             cur.store(p);
             cur.sub(prev).store(d);
             prev = cur;
@@ -711,17 +710,17 @@ fn unit<const W: usize, V: Simd>(
         for ((h, hp), d) in
             hcur.as_chunks_mut::<CB>().0.iter_mut().zip(hprev.as_chunks::<CB>().0).zip(drow.as_chunks_mut::<CB>().0)
         {
-            let acc = taps::<CB, V>(coef, diff, 1, c, centre);
+            let acc = taps::<CB, V>(t, coef, diff, 1, c, centre);
             for j in 0..CB {
                 acc[j].store(&mut h[j]);
-                acc[j].sub(V::load(&hp[j])).store(&mut d[j]);
+                acc[j].sub(V::load(t, &hp[j])).store(&mut d[j]);
             }
             c += CB;
         }
         while c < wo {
-            let [a] = taps::<1, V>(coef, diff, 1, c, centre);
+            let [a] = taps::<1, V>(t, coef, diff, 1, c, centre);
             a.store(&mut hcur[c]);
-            a.sub(V::load(&hprev[c])).store(&mut drow[c]);
+            a.sub(V::load(t, &hprev[c])).store(&mut drow[c]);
             c += 1;
         }
         if r + 1 < win {
@@ -738,18 +737,18 @@ fn unit<const W: usize, V: Simd>(
         let centre = &hring[cs * wo..(cs + 1) * wo];
         let qpx = &q.px[o * wo..(o + 1) * wo];
         let gst = &grp.st[o * wo..(o + 1) * wo];
-        let mut row_acc = [V::splat(0.0); 2];
+        let mut row_acc = [V::splat(t, 0.0); 2];
         let mut c = 0;
         for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = taps_rows::<CB, V>(coef, rows, offs, c, centre);
+            let v = taps_rows::<CB, V>(t, coef, rows, offs, c, centre);
             for (j, vj) in v.into_iter().enumerate() {
-                row_acc[j % 2] = ssim_pixel(vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
+                row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
             }
             c += CB;
         }
         while c < wo {
-            let [v] = taps_rows::<1, V>(coef, rows, offs, c, centre);
-            row_acc[0] = ssim_pixel(v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
+            let [v] = taps_rows::<1, V>(t, coef, rows, offs, c, centre);
+            row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
             c += 1;
         }
         let mut lanes = [0.0f32; LANES];
@@ -765,85 +764,42 @@ fn unit<const W: usize, V: Simd>(
     out
 }
 
+/// The scores of the queries `qs` against one group, one [`Lane`] per query; fewer when
+/// `stop` was set (checked before every query).
 #[inline(always)]
-fn run_task<const W: usize, V: Simd>(
-    qs: &[PackedQuery],
-    grp: &PackedGroup,
-    g: Geom,
-    kc: &KernelConsts<'_>,
-    out: &mut Vec<Lane>,
-    stop: &AtomicBool,
-) {
-    let win = kc.coef.len();
-    let mut ring = vec![[0.0f32; LANES]; (win - 1) * g.wo];
-    let mut hring = vec![[0.0f32; LANES]; (win / 2 + 1) * g.wo];
-    let mut offs = vec![0usize; win];
-    let mut prod = vec![[0.0f32; LANES]; g.w];
-    let mut diff = vec![[0.0f32; LANES]; g.w];
-    for q in qs {
-        if stop.load(Ordering::Relaxed) {
-            return;
-        }
-        out.push(unit::<W, V>(q, grp, g, kc, &mut ring, &mut hring, &mut offs, &mut prod, &mut diff));
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-fn task_avx512<const W: usize>(
-    qs: &[PackedQuery],
-    grp: &PackedGroup,
-    g: Geom,
-    kc: &KernelConsts<'_>,
-    out: &mut Vec<Lane>,
-    stop: &AtomicBool,
-) {
-    run_task::<W, x86::Avx512>(qs, grp, g, kc, out, stop);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn task_avx2<const W: usize>(
-    qs: &[PackedQuery],
-    grp: &PackedGroup,
-    g: Geom,
-    kc: &KernelConsts<'_>,
-    out: &mut Vec<Lane>,
-    stop: &AtomicBool,
-) {
-    run_task::<W, x86::Avx2>(qs, grp, g, kc, out, stop);
-}
-
-fn task_portable<const W: usize>(
-    qs: &[PackedQuery],
-    grp: &PackedGroup,
-    g: Geom,
-    kc: &KernelConsts<'_>,
-    out: &mut Vec<Lane>,
-    stop: &AtomicBool,
-) {
-    run_task::<W, Portable>(qs, grp, g, kc, out, stop);
-}
-
-fn dispatch<const W: usize>(
-    isa: Isa,
+fn run_task<V: Simd, const W: usize>(
+    t: V::Token,
     qs: &[PackedQuery],
     grp: &PackedGroup,
     g: Geom,
     kc: &KernelConsts<'_>,
     stop: &AtomicBool,
 ) -> Vec<Lane> {
+    let win = kc.coef.len();
+    let mut ring = vec![[0.0f32; LANES]; (win - 1) * g.wo];
+    let mut hring = vec![[0.0f32; LANES]; (win / 2 + 1) * g.wo];
+    let mut offs = vec![0usize; win];
+    let mut prod = vec![[0.0f32; LANES]; g.w];
+    let mut diff = vec![[0.0f32; LANES]; g.w];
     let mut out = Vec::with_capacity(qs.len());
-    match isa {
-        // SAFETY: `Isa::supported` checked these CPU features before `isa` was chosen.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { task_avx512::<W>(qs, grp, g, kc, &mut out, stop) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { task_avx2::<W>(qs, grp, g, kc, &mut out, stop) },
-        _ => task_portable::<W>(qs, grp, g, kc, &mut out, stop),
+    for q in qs {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        out.push(unit::<W, V>(t, q, grp, g, kc, &mut ring, &mut hring, &mut offs, &mut prod, &mut diff));
     }
     out
+}
+
+simd_dispatch! {
+    /// [`run_task`] compiled for `isa`.
+    fn dispatch[const W: usize](
+        qs: &[PackedQuery],
+        grp: &PackedGroup,
+        g: Geom,
+        kc: &KernelConsts<'_>,
+        stop: &AtomicBool,
+    ) -> Vec<Lane> => run_task[W];
 }
 
 /// The scores of the queries `qs` against one group, one [`Lane`] per query; fewer when
