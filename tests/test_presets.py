@@ -61,6 +61,7 @@ def test_paper_configs_resolve_to_the_paper_networks(path):
     _assert_paper_gan(gan_config(cfg))
     _assert_paper_pose(pose_config(cfg))
     assert cfg["features"]["image_size"] == 256 and cfg["features"]["out_size"] == 64
+    assert cfg["features"]["fusion"] == "sum"  # the paper's Eq. 4
 
 
 def test_paper_preset_resolves_to_the_paper_networks():

@@ -120,7 +120,7 @@ PIPELINE: dict[str, dict[str, Any]] = {
     "paper": {
         "synth": {"n_frames": 400, "size": 256},
         "gan": {"preset": "paper"},
-        "features": {"image_size": 256, "out_size": 64},
+        "features": {"image_size": 256, "out_size": 64, "fusion": "sum", "combine": 1},
         "pose": {"preset": "paper", "image_size": 256},
     },
     "tiny": {  # for tests: seconds, not minutes

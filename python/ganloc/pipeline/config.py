@@ -118,9 +118,11 @@ DEFAULTS: dict[str, Any] = {
         "select_query": "winter",
         # "sum": the paper's channel sum (Eq. 4); "fitted": channel weights fitted on the
         # select_* pairs, n_maps candidate maps per image (ganloc.features.weights)
-        "fusion": "sum",
+        # (cpu-demo default: "fitted", a measured deviation from the paper - README;
+        # the "paper" preset keeps "sum")
+        "fusion": "fitted",
         "n_maps": [1, 2, 4],
-        "combine": 1,             # "fitted": average the scores of this many best layers
+        "combine": 3,             # "fitted": average the scores of this many best layers
     },
     "experiment": {
         "database": "summer",
