@@ -259,7 +259,7 @@ def test_train_gan_paper_preset_builds_the_paper_generator(tmp_path):
          "--set", "gan.overrides.n_iters=1", "--set", "gan.overrides.n_samples=1"],
         capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    (conf_path,) = tmp_path.glob("train-gan/*/train-gan/cyclegan/*/config.json")
+    (conf_path,) = tmp_path.glob("train-gan/*/train-gan/cyclegan/config.json")
     conf = json.loads(conf_path.read_text())
     conf = conf.get("config", conf)
     assert (conf["ngf"], conf["n_blocks"], conf["image_size"], conf["preset"]) == (
