@@ -37,6 +37,13 @@
 //!   exactly on flat windows instead of leaving `(W² − 1) Sa Sb` for weights of sum `W ≠ 1`;
 //! * a window on which the query map is constant has `σab = 0` exactly, and is given that.
 //!
+//! The difference form costs ~20 % more, so it is used where it is needed: each map gets a
+//! [`cancellation_risk`] (how much its cross term can exceed its covariance, relative to the
+//! SSIM denominator), and a pair whose risk product guarantees an error within
+//! [`PLAIN_ERROR_BUDGET`] even in the plain sums ([`risk_max`]; random and textured maps)
+//! takes the plain kernel. Which kernel a pair takes depends on the 16 database maps of its
+//! group, never on the number of threads.
+//!
 //! Each entry is computed by one thread in a fixed order, so results do not depend on the
 //! number of threads.
 
@@ -131,6 +138,8 @@ pub struct SsimKernel {
     /// `f64` (it sums to 1, and is `w64` within `f32` rounding).
     coef32: Vec<f32>,
     w_kernel: Vec<f64>,
+    /// `w_kernel` rounded to `f32`: the weights of the plain (direct-sum) kernel.
+    w_plain: Vec<f32>,
     win: usize,
     cov_norm: f64,
     /// `k1²` and `k2²`: the constants of the maps divided by `data_range`.
@@ -246,6 +255,7 @@ impl SsimParams {
         let (coef32, w_kernel) = diff_coefficients(&w64);
         Ok(SsimKernel {
             coef32,
+            w_plain: w_kernel.iter().map(|&v| v as f32).collect(),
             w_kernel,
             w64,
             win,
@@ -435,6 +445,45 @@ fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKerne
 struct PackedQuery {
     a: Vec<f32>,
     px: Vec<[f32; 5]>,
+    /// [`cancellation_risk`] of the map (its flat windows left out: their cross term is
+    /// exactly 0 in both kernels).
+    risk: f64,
+}
+
+/// The SSIM error a pair may get from the plain kernel's `f32` sums, at most (half the 1e-5
+/// contract; the rest of the computation stays far below the other half).
+pub const PLAIN_ERROR_BUDGET: f64 = 5e-6;
+
+/// The largest [`cancellation_risk`] product of a pair that the plain kernel may take.
+///
+/// At a pixel, the plain kernel's cross term is off by at most `γ Σ w |a'| |b'|` with
+/// `γ = (2 win + 3) u` (one rounding per product, per tap of both passes and in the
+/// subtraction; `u = 2⁻²⁴`), so SSIM by at most `2 n γ ra rb / (σa² + σb² + C2) ≤ n γ
+/// √(ρa ρb)` (Cauchy–Schwarz, then `σa² + σb² + C2 ≥ 2 √((σa² + C2/2)(σb² + C2/2))`), whatever
+/// the maps. Requiring that to stay within [`PLAIN_ERROR_BUDGET`] gives the bound (11.3 for the
+/// 11 × 11 window, 24 for 7 × 7; in practice the roundings are random and the error is ~1e-7).
+/// Random and textured maps have risks of 1–2; maps with nearly constant regions far from their
+/// mean (a saturated sky, plateaus) reach 10³–10⁶ and take the difference-form kernel.
+fn risk_max(k: &SsimKernel) -> f64 {
+    let gamma = (2 * k.win + 3) as f64 * f64::from(f32::EPSILON) / 2.0;
+    (PLAIN_ERROR_BUDGET / (k.cov_norm * gamma)).powi(2)
+}
+
+/// How much the cross term `w * a'b'` of a map can exceed the covariance it yields, relative
+/// to the SSIM denominator: `max_p (S(p)² + σ²(p) / n) / (σ²(p) + C2 / 2)`, the local second
+/// moment of the centred map over its local variance (plus C2 / 2), over the pixels not in
+/// `skip`.
+#[inline(always)]
+fn cancellation_risk(sums: &[f64], var: &[f64], skip: Option<&[bool]>, k: &SsimKernel) -> f64 {
+    let mut r = 0.0f64;
+    for (p, (&sm, &v)) in sums.iter().zip(var).enumerate() {
+        if skip.is_some_and(|f| f[p]) {
+            continue;
+        }
+        let v = v.max(0.0);
+        r = r.max((sm * sm + v / k.cov_norm) / (v + 0.5 * k.c2));
+    }
+    r
 }
 
 #[inline(always)]
@@ -443,6 +492,7 @@ fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKern
     let (a, sum32) = kernel_view(&s, g, k);
     let two_cn = 2.0 * k.cov_norm;
     let flat = flat_windows(&a, g, k.win);
+    let risk = cancellation_risk(&sum32, &s.var, Some(&flat), k);
     let px =
         s.mu.iter()
             .zip(&s.var)
@@ -453,7 +503,7 @@ fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKern
                 [(2.0 * m) as f32, -sa as f32, (m * m) as f32, v as f32, cross as f32]
             })
             .collect();
-    PackedQuery { a, px }
+    PackedQuery { a, px, risk }
 }
 
 /// Whether each valid window of `x` (row-major `h × w`) holds a single value. There the
@@ -494,6 +544,8 @@ struct PackedGroup {
     b: Vec<Lane>,
     st: Vec<[Lane; 3]>,
     mean: Lane,
+    /// The largest [`cancellation_risk`] of the group's maps.
+    risk: f64,
 }
 
 #[inline(always)]
@@ -523,7 +575,11 @@ fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &
         })
         .collect();
     let mean = std::array::from_fn(|l| if l < n { per[l].0.mean as f32 } else { 0.0 });
-    PackedGroup { b, st, mean }
+    let mut risk = 0.0f64;
+    for (s, _, sums) in &per {
+        risk = risk.max(cancellation_risk(sums, &s.var, None, k));
+    }
+    PackedGroup { b, st, mean, risk }
 }
 
 /// [`pack_query`] for the dispatch: the per-map `f64` filters then vectorise for the
@@ -564,8 +620,12 @@ simd_dispatch! {
 
 /// Per-call constants of the kernel.
 struct KernelConsts<'a> {
-    /// Difference-form coefficients of the horizontal pass (see [`diff_coefficients`]).
+    /// Difference-form coefficients of the passes (see [`diff_coefficients`]).
     coef: &'a [f32],
+    /// Weights of the plain kernel's passes.
+    w: &'a [f32],
+    /// Pairs up to this risk product take the plain kernel ([`risk_max`]).
+    risk_max: f64,
     c1: f32,
     c2: f32,
     inv_area: f64,
@@ -776,7 +836,7 @@ fn run_task<V: Simd, const W: usize>(
     stop: &AtomicBool,
 ) -> Vec<Lane> {
     let win = kc.coef.len();
-    let mut ring = vec![[0.0f32; LANES]; (win - 1) * g.wo];
+    let mut ring = vec![[0.0f32; LANES]; win * g.wo];
     let mut hring = vec![[0.0f32; LANES]; (win / 2 + 1) * g.wo];
     let mut offs = vec![0usize; win];
     let mut prod = vec![[0.0f32; LANES]; g.w];
@@ -786,7 +846,120 @@ fn run_task<V: Simd, const W: usize>(
         if stop.load(Ordering::Relaxed) {
             break;
         }
-        out.push(unit::<W, V>(t, q, grp, g, kc, &mut ring, &mut hring, &mut offs, &mut prod, &mut diff));
+        // Precision where it is needed: pairs that cannot lose more than the contract in the
+        // direct sums take the plain kernel; the others the difference form (~20 % slower).
+        out.push(if q.risk * grp.risk <= kc.risk_max {
+            unit_plain::<W, V>(t, q, grp, g, kc, &mut ring, &mut offs, &mut prod)
+        } else {
+            unit::<W, V>(t, q, grp, g, kc, &mut ring, &mut hring, &mut offs, &mut prod, &mut diff)
+        });
+    }
+    out
+}
+
+/// `Σ_k w[k] src[offs[k] + c + j]` for the `N` outputs `j` starting at column `c`.
+#[inline(always)]
+fn taps_plain<const N: usize, V: Simd>(t: V::Token, w: &[f32], src: &[Lane], offs: &[usize], c: usize) -> [V; N] {
+    let mut acc = [V::splat(t, 0.0); N];
+    for (&wk, &off) in w.iter().zip(offs) {
+        let wv = V::splat(t, wk);
+        let s = &src[off + c..off + c + N];
+        for j in 0..N {
+            acc[j] = wv.fma(V::load(t, &s[j]), acc[j]);
+        }
+    }
+    acc
+}
+
+/// `Σ_k w[k] src[k + c + j]` for the `N` outputs `j` starting at column `c` (one row).
+#[inline(always)]
+fn taps_row<const N: usize, V: Simd>(t: V::Token, w: &[f32], src: &[Lane], c: usize) -> [V; N] {
+    let mut acc = [V::splat(t, 0.0); N];
+    for (k, &wk) in w.iter().enumerate() {
+        let wv = V::splat(t, wk);
+        let s = &src[k + c..k + c + N];
+        for j in 0..N {
+            acc[j] = wv.fma(V::load(t, &s[j]), acc[j]);
+        }
+    }
+    acc
+}
+
+/// [`unit`] with plain direct sums (both passes `Σ_k w[k] x[k]`): for pairs whose
+/// [`cancellation_risk`] product is at most [`risk_max`]. `ring` holds `win` rows of the
+/// horizontal pass (row `r` at slot `r % win`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn unit_plain<const W: usize, V: Simd>(
+    t: V::Token,
+    q: &PackedQuery,
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    ring: &mut [Lane],
+    offs: &mut [usize],
+    prod: &mut [Lane],
+) -> Lane {
+    let win = if W > 0 { W } else { kc.w.len() };
+    let w = &kc.w[..win];
+    let (wd, wo) = (g.w, g.wo);
+    let mean_b = V::load(t, &grp.mean);
+    let mut total = [0.0f64; LANES];
+    for r in 0..g.h {
+        let arow = &q.a[r * wd..(r + 1) * wd];
+        let brow = &grp.b[r * wd..(r + 1) * wd];
+        for ((p, &a), b) in prod[..wd].iter_mut().zip(arow).zip(brow) {
+            V::splat(t, a).mul(V::load(t, b)).store(p);
+        }
+        let slot = r % win;
+        let hrow = &mut ring[slot * wo..(slot + 1) * wo];
+        let mut c = 0;
+        for h in hrow.as_chunks_mut::<CB>().0 {
+            let acc = taps_row::<CB, V>(t, w, prod, c);
+            for j in 0..CB {
+                acc[j].store(&mut h[j]);
+            }
+            c += CB;
+        }
+        while c < wo {
+            let [a] = taps_row::<1, V>(t, w, prod, c);
+            a.store(&mut hrow[c]);
+            c += 1;
+        }
+        if r + 1 < win {
+            continue;
+        }
+        let o = r + 1 - win;
+        for (k, off) in offs.iter_mut().enumerate() {
+            *off = ((o + k) % win) * wo;
+        }
+        let offs = &offs[..win];
+        let rows = &ring[..win * wo];
+        let qpx = &q.px[o * wo..(o + 1) * wo];
+        let gst = &grp.st[o * wo..(o + 1) * wo];
+        let mut row_acc = [V::splat(t, 0.0); 2];
+        let mut c = 0;
+        for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
+            let v = taps_plain::<CB, V>(t, w, rows, offs, c);
+            for (j, vj) in v.into_iter().enumerate() {
+                row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
+            }
+            c += CB;
+        }
+        while c < wo {
+            let [v] = taps_plain::<1, V>(t, w, rows, offs, c);
+            row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
+            c += 1;
+        }
+        let mut lanes = [0.0f32; LANES];
+        row_acc[0].add(row_acc[1]).store(&mut lanes);
+        for l in 0..LANES {
+            total[l] += f64::from(lanes[l]);
+        }
+    }
+    let mut out = [0.0f32; LANES];
+    for l in 0..LANES {
+        out[l] = (total[l] * kc.inv_area) as f32;
     }
     out
 }
@@ -969,9 +1142,9 @@ where
     // The database runs along the SIMD lanes: with few database maps and many queries,
     // swap the roles (SSIM is symmetric) instead of leaving most lanes empty.
     if nd < LANES && nq > nd {
-        compute(db, q, &k, g, out.reversed_axes(), keep_going, isa, &pool)
+        compute(db, q, &k, g, out.reversed_axes(), keep_going, isa, &pool, risk_max(&k))
     } else {
-        compute(q, db, &k, g, out, keep_going, isa, &pool)
+        compute(q, db, &k, g, out, keep_going, isa, &pool, risk_max(&k))
     }
 }
 
@@ -985,6 +1158,7 @@ fn compute<TQ, TD>(
     keep_going: &mut dyn FnMut() -> bool,
     isa: Isa,
     pool: &Threads,
+    risk_max: f64,
 ) -> Result<()>
 where
     TQ: Copy + Into<f64> + Send + Sync,
@@ -992,7 +1166,14 @@ where
 {
     let (nq, nd) = (q.dim().0, db.dim().0);
     let block = block_len(g);
-    let kc = KernelConsts { coef: &k.coef32, c1: k.c1 as f32, c2: k.c2 as f32, inv_area: 1.0 / (g.ho * g.wo) as f64 };
+    let kc = KernelConsts {
+        coef: &k.coef32,
+        w: &k.w_plain,
+        risk_max,
+        c1: k.c1 as f32,
+        c2: k.c2 as f32,
+        inv_area: 1.0 / (g.ho * g.wo) as f64,
+    };
     // Every stage runs polled (`Threads::install_polled`): the calling thread checks
     // `keep_going` every 20 ms while the workers check `stop` per map and per query, so an
     // interrupt takes effect within milliseconds, not at the end of a block.
@@ -1255,6 +1436,76 @@ mod tests {
             assert!((s[[0, 0]] - 1.0).abs() < 1e-6, "{k1} {k2}: {}", s[[0, 0]]);
             let s = score_matrix(q.view(), z.view(), &p, None).expect("valid");
             assert!(s.iter().all(|v| v.is_finite()));
+        }
+    }
+
+    /// The score matrix with every pair forced through one kernel: `risk_max` −1 (the
+    /// difference form) or +∞ (the plain sums).
+    fn forced(q: &Array3<f64>, db: &Array3<f64>, p: &SsimParams, isa: Isa, risk_max: f64) -> Array2<f32> {
+        let (k, g) = check_inputs(&q.view(), &db.view(), p, ("q", "db")).expect("valid");
+        let mut out = Array2::<f32>::zeros((q.dim().0, db.dim().0));
+        let pool = Threads::new(Some(2)).expect("valid");
+        compute(q.view(), db.view(), &k, g, out.view_mut(), &mut || true, isa, &pool, risk_max).expect("valid");
+        out
+    }
+
+    /// Maps of random rectangular plateaus at `levels`, plus uniform noise of `noise`.
+    fn plateaus(n: usize, levels: &[f64], noise: f64, seed: u64) -> Array3<f64> {
+        let r = rand_maps(n, 24, 24, seed);
+        let pick = rand_maps(n, 4, 4, seed + 100);
+        Array3::from_shape_fn((n, 24, 24), |(i, y, x)| {
+            let l = (pick[[i, y / 7, x / 9]] * levels.len() as f32) as usize % levels.len();
+            levels[l] + noise * f64::from(r[[i, y, x]])
+        })
+    }
+
+    #[test]
+    fn both_kernels_are_exact_and_the_risky_pairs_take_the_difference_form() {
+        let rq = rand_maps(3, 24, 24, 31).mapv(f64::from);
+        let rd = rand_maps(18, 24, 24, 32).mapv(f64::from);
+        let pq = plateaus(3, &[0.0, 1.0, 0.37], 1e-6, 33);
+        let pd = plateaus(18, &[0.0, 1.0, 0.37], 1e-6, 34);
+        for window in [Window::Gaussian, Window::Uniform] {
+            let p = SsimParams { window, ..Default::default() };
+            let k = p.kernel().expect("valid");
+            let g = Geom::new(24, 24, k.win);
+            // Random maps are low-risk (the plain kernel), plateau maps far above the bound.
+            let risk = |m: &Array3<f64>| {
+                (0..m.dim().0)
+                    .map(|i| {
+                        let s = map_stats(m.index_axis(Axis(0), i), g, &k);
+                        let (_, sums) = kernel_view(&s, g, &k);
+                        cancellation_risk(&sums, &s.var, None, &k)
+                    })
+                    .fold(0.0, f64::max)
+            };
+            assert!(risk(&rq) * risk(&rd) <= risk_max(&k), "{} {}", risk(&rq), risk(&rd));
+            assert!(risk(&pq) * risk(&pd) > 100.0 * risk_max(&k));
+            for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+                if !isa.supported() {
+                    continue;
+                }
+                for (q, db, tol) in [(&rq, &rd, 2e-6), (&pq, &pd, 1e-5)] {
+                    let auto = forced(q, db, &p, isa, risk_max(&k));
+                    let diff = forced(q, db, &p, isa, -1.0);
+                    let plain = forced(q, db, &p, isa, f64::INFINITY);
+                    for i in 0..q.dim().0 {
+                        for j in 0..db.dim().0 {
+                            let want =
+                                naive(&q.index_axis(Axis(0), i).to_owned(), &db.index_axis(Axis(0), j).to_owned(), &p);
+                            let (a, d) = (f64::from(auto[[i, j]]), f64::from(diff[[i, j]]));
+                            assert!((a - want).abs() < tol, "{window:?} {isa:?} auto [{i},{j}] {a} vs {want}");
+                            assert!((d - want).abs() < tol, "{window:?} {isa:?} diff [{i},{j}] {d} vs {want}");
+                        }
+                    }
+                    if tol < 1e-5 {
+                        // Low-risk pairs: the automatic choice is the plain kernel.
+                        assert_eq!(auto, plain, "{window:?} {isa:?}");
+                    } else {
+                        assert_eq!(auto, diff, "{window:?} {isa:?}");
+                    }
+                }
+            }
         }
     }
 
