@@ -54,6 +54,7 @@ from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import patch_normalize, seqslam, seqslam_on_difference
 from ganloc.features import FeatureExtractor, fused_score_matrix, select_layer
 from ganloc.features.fusion import layer_names, tap_index
+from ganloc.features.weights import solve_fusion_weights
 from ganloc.models.cyclegan import ResnetGenerator, define_G, load_generator
 from ganloc.training import CycleGANConfig, CycleGANTrainer
 
@@ -200,25 +201,12 @@ def zscore_channels(a: np.ndarray) -> np.ndarray:
 
 
 def fit_channel_weights(za: np.ndarray, zb: np.ndarray) -> np.ndarray:
-    """Weights w maximising same-place minus any-place correlation of sum_c w_c z_c.
-
-    ``za``, ``zb``: (N, C, P) channel-standardised maps of the same N places under the two
-    conditions. Maximises ``w^T (S - M) w / w^T T w`` (generalised eigenproblem), with S
-    the paired cross-covariance, M the cross-covariance of the mean maps (what any two
-    places share) and T the within-condition covariance.
-    """
+    """One fitted map's weights from (N, C, P) paired standardised maps (the package's solver)."""
     n, c, p = za.shape
     s = np.einsum("ncp,ndp->cd", za, zb) / (n * p)
-    ma, mb = za.mean(0), zb.mean(0)
-    m = ma @ mb.T / p
+    m = za.mean(0) @ zb.mean(0).T / p
     t = (np.einsum("ncp,ndp->cd", za, za) + np.einsum("ncp,ndp->cd", zb, zb)) / (2 * n * p)
-    a = (s + s.T) / 2 - (m + m.T) / 2
-    t = t + 1e-4 * np.trace(t) / c * np.eye(c)
-    ev, evec = np.linalg.eigh(t)
-    t_half = evec @ np.diag(ev ** -0.5) @ evec.T
-    w_ev, w_vec = np.linalg.eigh(t_half @ a @ t_half)
-    w = t_half @ w_vec[:, -1]
-    return (w / np.linalg.norm(w)).astype(np.float32)
+    return solve_fusion_weights(s, m, t, n_maps=1)[:, 0]
 
 
 def robust01(m: np.ndarray) -> np.ndarray:
