@@ -44,6 +44,7 @@ from ganloc.exceptions import ParameterError, ShapeError
 __all__ = ["Inception", "PoseNet", "PoseNetSpec"]
 
 Norm = Literal["lrn", "batch", "none"]
+Layout = Literal["inception-v1", "torchvision"]
 
 # GoogLeNet inception blocks: (1x1, 3x3 reduce, 3x3, 5x5 reduce, 5x5, pool proj).
 _INCEPTION = {
@@ -80,6 +81,12 @@ class PoseNetSpec:
             std, stored in the model) or ``"per_image"`` (standardise every image and
             channel on its own: invariant to a global gain/offset change of the input,
             e.g. a condition-dependent activation scale of fused maps).
+        layout: ``"inception-v1"`` (the original GoogLeNet / PoseNet: 5x5 convolutions in
+            the third inception branch, a 3x3/2 max pool after inception 4e) or
+            ``"torchvision"`` (torchvision's ``googlenet``, whose ImageNet weights users
+            have: 3x3 convolutions in that branch, a 2x2/2 pool, batch norm with
+            eps 1e-3; needs ``norm="batch"``). See
+            :func:`ganloc.models.posenet_weights.load_googlenet_weights`.
     """
 
     in_channels: int = 1
@@ -91,6 +98,7 @@ class PoseNetSpec:
     fc_dim: int = 2048
     input_size: Optional[int] = None
     input_norm: Literal["dataset", "per_image"] = "dataset"
+    layout: Layout = "inception-v1"
 
     def __post_init__(self) -> None:
         if not isinstance(self.in_channels, int) or self.in_channels < 1:
@@ -113,6 +121,12 @@ class PoseNetSpec:
         if self.input_norm not in ("dataset", "per_image"):
             raise ParameterError(f"input_norm: expected 'dataset' or 'per_image', "
                                  f"got {self.input_norm!r}")
+        if self.layout not in ("inception-v1", "torchvision"):
+            raise ParameterError(f"layout: expected 'inception-v1' or 'torchvision', "
+                                 f"got {self.layout!r}")
+        if self.layout == "torchvision" and self.norm != "batch":
+            raise ParameterError(f"layout: 'torchvision' (torchvision's GoogLeNet) has batch "
+                                 f"norm; set norm='batch', got norm={self.norm!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as a plain dict (checkpoint-safe)."""
@@ -138,10 +152,10 @@ def _ch(c: int, width: float) -> int:
 
 class _ConvReLU(nn.Sequential):
     def __init__(self, cin: int, cout: int, k: int, stride: int = 1, padding: int = 0,
-                 batch_norm: bool = False) -> None:
+                 batch_norm: bool = False, bn_eps: float = 1e-5) -> None:
         layers: list[nn.Module] = [nn.Conv2d(cin, cout, k, stride, padding, bias=not batch_norm)]
         if batch_norm:
-            layers.append(nn.BatchNorm2d(cout))
+            layers.append(nn.BatchNorm2d(cout, eps=bn_eps))
         layers.append(nn.ReLU(inplace=True))
         super().__init__(*layers)
 
@@ -149,20 +163,22 @@ class _ConvReLU(nn.Sequential):
 class Inception(nn.Module):
     """One Inception-v1 block: 1x1, 1x1→3x3, 1x1→5x5 and 3x3-pool→1x1 branches.
 
+    ``k5`` is the kernel of the third branch (5; torchvision's GoogLeNet has 3).
+
     Shape:
         ``(N, cin, H, W) -> (N, c1 + c3 + c5 + cp, H, W)``.
     """
 
     def __init__(self, cin: int, c1: int, c3r: int, c3: int, c5r: int, c5: int, cp: int,
-                 batch_norm: bool = False) -> None:
+                 batch_norm: bool = False, bn_eps: float = 1e-5, k5: int = 5) -> None:
         super().__init__()
-        bn = batch_norm
-        self.b1 = _ConvReLU(cin, c1, 1, batch_norm=bn)
-        self.b3 = nn.Sequential(_ConvReLU(cin, c3r, 1, batch_norm=bn),
-                                _ConvReLU(c3r, c3, 3, padding=1, batch_norm=bn))
-        self.b5 = nn.Sequential(_ConvReLU(cin, c5r, 1, batch_norm=bn),
-                                _ConvReLU(c5r, c5, 5, padding=2, batch_norm=bn))
-        self.bp = nn.Sequential(nn.MaxPool2d(3, 1, 1), _ConvReLU(cin, cp, 1, batch_norm=bn))
+        kw = {"batch_norm": batch_norm, "bn_eps": bn_eps}
+        self.b1 = _ConvReLU(cin, c1, 1, **kw)
+        self.b3 = nn.Sequential(_ConvReLU(cin, c3r, 1, **kw),
+                                _ConvReLU(c3r, c3, 3, padding=1, **kw))
+        self.b5 = nn.Sequential(_ConvReLU(cin, c5r, 1, **kw),
+                                _ConvReLU(c5r, c5, k5, padding=k5 // 2, **kw))
+        self.bp = nn.Sequential(nn.MaxPool2d(3, 1, 1), _ConvReLU(cin, cp, 1, **kw))
         self.out_channels = c1 + c3 + c5 + cp
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
@@ -173,14 +189,15 @@ class _Regressor(nn.Module):
     """Pool → (1x1 conv) → fc → ReLU → dropout → xyz (3) and wpqr (4) affine heads."""
 
     def __init__(self, cin: int, hidden: int, dropout: float, aux: bool, width: float,
-                 batch_norm: bool) -> None:
+                 batch_norm: bool, bn_eps: float = 1e-5) -> None:
         super().__init__()
         if aux:
             # GoogLeNet's aux head: 5x5/3 average pool (4x4 from a 14x14 or 16x16 map),
             # 1x1 conv 128, fc 1024. Adaptive pooling keeps small inputs working.
             red = _ch(128, width)
-            self.pool: nn.Module = nn.Sequential(nn.AdaptiveAvgPool2d(4),
-                                                 _ConvReLU(cin, red, 1, batch_norm=batch_norm))
+            self.pool: nn.Module = nn.Sequential(
+                nn.AdaptiveAvgPool2d(4), _ConvReLU(cin, red, 1, batch_norm=batch_norm,
+                                                   bn_eps=bn_eps))
             feat = red * 16
         else:
             self.pool = nn.AdaptiveAvgPool2d(1)
@@ -230,17 +247,19 @@ class PoseNet(nn.Module):
         self.spec = spec
         w, bn = spec.width, spec.norm == "batch"
         lrn = spec.norm == "lrn"
+        tv = spec.layout == "torchvision"
+        eps, k5 = (1e-3, 3) if tv else (1e-5, 5)
 
         def norm() -> nn.Module:
             return nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=1.0) if lrn else nn.Identity()
 
         c64, c192 = _ch(64, w), _ch(192, w)
         self.stem = nn.Sequential(
-            _ConvReLU(spec.in_channels, c64, 7, stride=2, padding=3, batch_norm=bn),
+            _ConvReLU(spec.in_channels, c64, 7, stride=2, padding=3, batch_norm=bn, bn_eps=eps),
             nn.MaxPool2d(3, 2, ceil_mode=True),
             norm(),
-            _ConvReLU(c64, c64, 1, batch_norm=bn),
-            _ConvReLU(c64, c192, 3, padding=1, batch_norm=bn),
+            _ConvReLU(c64, c64, 1, batch_norm=bn, bn_eps=eps),
+            _ConvReLU(c64, c192, 3, padding=1, batch_norm=bn, bn_eps=eps),
             norm(),
             nn.MaxPool2d(3, 2, ceil_mode=True),
         )
@@ -248,23 +267,24 @@ class PoseNet(nn.Module):
         cin = c192
         for name, chans in _INCEPTION.items():
             c1, c3r, c3, c5r, c5, cp = (_ch(c, w) for c in chans)
-            blocks[name] = Inception(cin, c1, c3r, c3, c5r, c5, cp, batch_norm=bn)
+            blocks[name] = Inception(cin, c1, c3r, c3, c5r, c5, cp, batch_norm=bn, bn_eps=eps,
+                                     k5=k5)
             cin = blocks[name].out_channels
         self.inc3 = nn.Sequential(blocks["3a"], blocks["3b"], nn.MaxPool2d(3, 2, ceil_mode=True))
         self.inc4a = blocks["4a"]
         self.inc4bcd = nn.Sequential(blocks["4b"], blocks["4c"], blocks["4d"])
-        self.inc4e = nn.Sequential(blocks["4e"], nn.MaxPool2d(3, 2, ceil_mode=True))
+        self.inc4e = nn.Sequential(blocks["4e"], nn.MaxPool2d(2 if tv else 3, 2, ceil_mode=True))
         self.inc5 = nn.Sequential(blocks["5a"], blocks["5b"])
         hidden = _ch(spec.fc_dim, w)
-        self.head = _Regressor(blocks["5b"].out_channels, hidden, spec.dropout, False, w, bn)
+        self.head = _Regressor(blocks["5b"].out_channels, hidden, spec.dropout, False, w, bn, eps)
         self.aux1: Optional[_Regressor] = None
         self.aux2: Optional[_Regressor] = None
         if spec.aux_heads:
             aux_hidden = _ch(1024, w)
             self.aux1 = _Regressor(blocks["4a"].out_channels, aux_hidden, spec.aux_dropout,
-                                   True, w, bn)
+                                   True, w, bn, eps)
             self.aux2 = _Regressor(blocks["4d"].out_channels, aux_hidden, spec.aux_dropout,
-                                   True, w, bn)
+                                   True, w, bn, eps)
         c = spec.in_channels
         self.register_buffer("input_mean", torch.zeros(c))
         self.register_buffer("input_std", torch.ones(c))

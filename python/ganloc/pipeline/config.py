@@ -139,12 +139,18 @@ DEFAULTS: dict[str, Any] = {
         "enabled": True,
         "train_conditions": ["summer", "fall", "winter"],
         "test_conditions": ["rain", "night"],
+        # conditions "Ours" is trained on; [] = the first training condition (the paper's
+        # "train on one condition, test on another")
+        "ours_conditions": [],
         "preset": "cpu-demo",     # ganloc.presets.POSENET
         "image_size": 64,
         "methods": ["PoseNet", "PoseNet++", "Ours"],
         # baselines without training (ganloc.pipeline.stages.pose.BASELINES)
         "baselines": ["Mean pose", "Retrieval (ours)", "Retrieval (raw SSIM)"],
         "holdout_every": 5,       # every 5th place of the first training condition: a test row
+        # a torchvision GoogLeNet state_dict on disk (e.g. ImageNet weights): the regressors
+        # start from it (full-width network with batch norm); "" = Gaussian init (the paper)
+        "pretrained": "",
         "overrides": {},          # PoseTrainConfig fields on top of the preset
     },
 }
@@ -371,7 +377,11 @@ def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainC
     from ganloc.training.posenet import PoseTrainConfig
 
     p = cfg["pose"]
-    fields = {"seed": cfg["seed"], "device": device, **p["overrides"]}
+    # pretrained weights fix the architecture (full GoogLeNet, batch norm) unless the
+    # overrides say otherwise (then PoseTrainConfig names the conflict)
+    arch = {"width": 1.0, "norm": "batch", "pretrained": p["pretrained"]} if p["pretrained"] \
+        else {}
+    fields = {"seed": cfg["seed"], "device": device, **arch, **p["overrides"]}
     return _component(PoseTrainConfig.from_preset, "pose.overrides", p["preset"], fields)  # type: ignore[no-any-return]
 
 

@@ -120,8 +120,8 @@ def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
                                                           f["select_query"]]),
             ("experiment pairs", needed_conditions(cfg))]
     if p["enabled"]:
-        uses.append(("pose.train_conditions / test_conditions",
-                     [*p["train_conditions"], *p["test_conditions"]]))
+        uses.append(("pose.train_conditions / test_conditions / ours_conditions",
+                     [*p["train_conditions"], *p["test_conditions"], *p["ours_conditions"]]))
     return uses
 
 

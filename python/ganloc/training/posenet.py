@@ -103,6 +103,11 @@ class PoseTrainConfig:
         val_every: Validation every this many steps when validation data is given
             (logged only; no model selection).
         seed: Seed of initialisation, sampling and dropout.
+        pretrained: Optional path of a torchvision GoogLeNet ``state_dict`` (e.g. the
+            ImageNet weights a user has on disk): the network is built in torchvision's
+            layout and starts from those convolution weights
+            (:func:`ganloc.models.posenet_weights.load_googlenet_weights`); needs
+            ``width=1`` and ``norm="batch"``. None: Gaussian initialisation (the paper).
         device: ``None``/``"auto"``, ``"cpu"`` or ``"cuda[:N]"``.
         progress: Show a tqdm progress bar.
     """
@@ -126,6 +131,7 @@ class PoseTrainConfig:
     log_every: int = 10
     val_every: int = 500
     seed: int = 0
+    pretrained: Optional[str] = None
     device: Optional[str] = None
     progress: bool = True
 
@@ -148,13 +154,25 @@ class PoseTrainConfig:
         if len(self.aux_weights) != 3 or not all(w >= 0 for w in self.aux_weights):
             raise ParameterError(f"aux_weights: expected three non-negative weights, "
                                  f"got {self.aux_weights!r}")
+        if self.pretrained is not None:
+            if not isinstance(self.pretrained, str) or not self.pretrained:
+                raise ParameterError(f"pretrained: expected a file path or None, "
+                                     f"got {self.pretrained!r}")
+            if self.width != 1.0 or self.norm != "batch":
+                raise ParameterError(
+                    f"pretrained: a torchvision GoogLeNet state_dict needs the full network "
+                    f"with batch norm (width=1, norm='batch'), got width={self.width!r}, "
+                    f"norm={self.norm!r}")
+            if not Path(self.pretrained).is_file():
+                raise ParameterError(f"pretrained: no such file: {self.pretrained}")
         self.spec(in_channels=1)  # validates width/norm/dropout/input_size
 
     def spec(self, in_channels: int) -> PoseNetSpec:
         """The network architecture this config trains for ``in_channels`` inputs."""
         return PoseNetSpec(in_channels=in_channels, width=self.width, aux_heads=self.aux_heads,
                            norm=self.norm, dropout=self.dropout, input_size=self.input_size,
-                           input_norm=self.input_norm)
+                           input_norm=self.input_norm,
+                           layout="torchvision" if self.pretrained else "inception-v1")
 
     def to_dict(self) -> dict[str, Any]:
         """The config as a plain dict (checkpoint-safe)."""
@@ -619,6 +637,10 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
     torch.manual_seed(cfg.seed)
     model = PoseNet(cfg.spec(in_channels=int(x.shape[1])))
     model.reset_parameters(generator=gen)
+    if cfg.pretrained is not None:
+        from ganloc.models.posenet_weights import load_googlenet_weights
+
+        load_googlenet_weights(model, cfg.pretrained)
     if cfg.input_norm == "per_image":  # the model standardises each image itself
         ch_mean, ch_std = np.zeros(x.shape[1]), np.ones(x.shape[1])
     else:

@@ -45,13 +45,33 @@ def applies(ctx: Context) -> bool:
 
 
 def key(ctx: Context) -> dict[str, Any]:
-    """Pose table, seed, generator, layer, read-out, raw size and the whole route."""
+    """Pose settings, seed, generator, layer, read-out, raw size, route, weights' content.
+
+    ``pose.pretrained`` enters by content: a changed weights file retrains, a moved one
+    does not.
+    """
     f = ctx.cfg["features"]
-    return {"pose": ctx.cfg["pose"], "seed": ctx.cfg["seed"], "gan": ctx.token("train-gan"),
+    pose = dict(ctx.cfg["pose"])
+    if pose.get("pretrained"):
+        pose["pretrained"] = _file_sha256(Path(pose["pretrained"]))
+    return {"pose": pose, "seed": ctx.cfg["seed"], "gan": ctx.token("train-gan"),
             "layer": ctx.token("select-layer"),
             "features": {"tap": f["tap"], "out_size": f["out_size"],
                          "image_size": f["image_size"]},
             "raw_size": ctx.cfg["experiment"]["raw_size"], "data": ctx.data_key("full")}
+
+
+def _file_sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError as e:
+        raise ParameterError(f"pose.pretrained: cannot read {path}: {e}") from None
+    return h.hexdigest()
 
 
 def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
@@ -66,6 +86,7 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
                            features=ctx.features, feature_groups=ctx.feature_groups,
                            config=conf,
                            methods=p["methods"], baselines=p["baselines"],
+                           ours_conditions=p["ours_conditions"] or None,
                            image_size=p["image_size"],
                            raw_size=tuple(ctx.cfg["experiment"]["raw_size"]),
                            holdout_every=p["holdout_every"], run_dir=stage, resume=resume)

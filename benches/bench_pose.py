@@ -1,0 +1,200 @@
+"""Pose-learning study (issue 12, point 4): what makes the regressors learn on unseen conditions.
+
+One trained demo pipeline (synthetic route, CycleGAN, layer selection, extraction) is
+computed once, or taken from ``--base RUN_DIR`` (a finished ``ganloc demo`` run). Each
+variant below changes only pose settings; it runs in a hard-linked copy of that run
+directory, so the pipeline's cache reuses every upstream stage and reruns only ``pose``
+(the same code path as ``ganloc demo --resume``). Every row is the pose stage's
+``summary.json`` errors: mean translation (m) per test set and method, next to the
+baselines that need no training ("Mean pose", top-1 retrieval).
+
+Usage::
+
+    python benches/bench_pose.py --base runs/demo/<run> --seeds 0 1 2
+    python benches/bench_pose.py --report-only
+
+Results: ``benches/results/pose*.json`` (one file per run, merged newest per
+(variant, seed)); the table goes into benches/README.md between the
+``<!-- pose:begin -->`` / ``<!-- pose:end -->`` markers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results" / "pose.json"
+README = HERE / "README.md"
+
+#: name -> (description, changes to the [pose] table; "overrides" merge key by key).
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "shipped": ("cpu-demo preset: 400 it, lr 1e-3, Ours on summer only", {}),
+    "long": ("1,200 iterations", {"overrides": {"iterations": 1200}}),
+    "per_image": ("per-image input standardisation", {"overrides": {"input_norm": "per_image"}}),
+    "ours_all": ("Ours trained on all training conditions (summer + fall + winter)",
+                 {"ours_conditions": ["summer", "fall", "winter"]}),
+    "ours_all_per_image": ("Ours on all training conditions + per-image standardisation",
+                           {"ours_conditions": ["summer", "fall", "winter"],
+                            "overrides": {"input_norm": "per_image"}}),
+    "ours_all_long": ("Ours on all training conditions, 1,200 iterations",
+                      {"ours_conditions": ["summer", "fall", "winter"],
+                       "overrides": {"iterations": 1200}}),
+    "beta50": ("orientation weight beta 50 (instead of 500)", {"overrides": {"beta": 50.0}}),
+    "lr3e-4": ("lr 3e-4", {"overrides": {"lr": 3e-4}}),
+}
+
+
+def _apply(pose: dict[str, Any], changes: dict[str, Any], seed: int) -> dict[str, Any]:
+    out = copy.deepcopy(pose)
+    for k, v in changes.items():
+        if k == "overrides":
+            out["overrides"] = {**out.get("overrides", {}), **v}
+        else:
+            out[k] = v
+    out["overrides"] = {**out.get("overrides", {}), "seed": seed}
+    return out
+
+
+def base_run(args: argparse.Namespace) -> Path:
+    """A finished demo run directory (computed once under ``--work`` when not given)."""
+    if args.base:
+        return Path(args.base)
+    base = args.work / "base"
+    if not (base / "extract" / "stage.json").exists():
+        base.parent.mkdir(parents=True, exist_ok=True)
+        if not base.exists():
+            base.mkdir()
+        from ganloc.pipeline.config import load_config
+        from ganloc.pipeline.experiment import run_pipeline, validate
+
+        cfg = load_config(preset="cpu-demo")
+        validate(cfg)
+        run_pipeline(cfg, base, stop_after="extract")
+    return base
+
+
+def run_variant(base: Path, work: Path, variant: str, seed: int) -> dict[str, Any]:
+    from ganloc.pipeline.experiment import run_pipeline, validate
+
+    cfg = json.loads((base / "config.json").read_text())
+    cfg["pose"].setdefault("ours_conditions", [])  # runs made before the setting existed
+    cfg["pose"] = _apply(cfg["pose"], VARIANTS[variant][1], seed)
+    cfg["pose"]["enabled"] = True
+    validate(cfg)
+    run = work / f"{variant}-s{seed}"
+    if not run.exists():
+        run.mkdir(parents=True)
+        for item in base.iterdir():  # hard links: the cached stages are only read
+            if item.is_dir() and item.name in ("synth", "train-gan", "select-layer",
+                                               "extract", "match"):
+                subprocess.run(["cp", "-al", str(item), str(run / item.name)], check=True)
+        shutil.copy2(base / "config.json", run / "config.json")
+    t0 = time.perf_counter()
+    summary = run_pipeline(cfg, run)
+    pose = summary["pose"]
+    return {"variant": variant, "seed": seed, "seconds": time.perf_counter() - t0,
+            "errors": {t: {m: {"t": e["mean_translation_m"], "r": e["mean_rotation_deg"]}
+                           for m, e in per.items()} for t, per in pose["errors"].items()},
+            "train_conditions": pose["train_conditions"]}
+
+
+# ----------------------------------------------------------------------------- results
+def load_rows(path: Path) -> list[dict[str, Any]]:
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def all_rows() -> list[dict[str, Any]]:
+    rows: dict[tuple[str, int], dict[str, Any]] = {}
+    for f in sorted((HERE / "results").glob("pose*.json"), key=lambda p: p.stat().st_mtime):
+        for r in load_rows(f):
+            rows[(r["variant"], r["seed"])] = r
+    return list(rows.values())
+
+
+def save_rows(rows: list[dict[str, Any]], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(rows, indent=1))
+    os.replace(tmp, path)
+
+
+def _cell(xs: list[float]) -> str:
+    if len(xs) == 1:
+        return f"{xs[0]:.1f}"
+    return f"{statistics.mean(xs):.1f} ± {statistics.stdev(xs):.1f}"
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return "(no results yet)"
+    tests = list(rows[0]["errors"])
+    methods = list(rows[0]["errors"][tests[0]])
+    lines = ["Synthetic demo route (200 places, ~400 m), one trained CycleGAN + fitted read-out "
+             "(the demo's), pose stage rerun per variant. Mean translation error in metres "
+             "(mean ± standard deviation over the seeds of `pose.overrides.seed`, n = seeds); "
+             "PoseNet / PoseNet++ / Ours are trained, the others need no training.", ""]
+    for t in tests:
+        lines += [f"**{t}**", "",
+                  "| variant | n | " + " | ".join(methods) + " |",
+                  "|---|---|" + "---|" * len(methods)]
+        for v, (desc, _) in VARIANTS.items():
+            rs = [r for r in rows if r["variant"] == v and t in r["errors"]]
+            if not rs:
+                continue
+            cells = [_cell([r["errors"][t][m]["t"] for r in rs if m in r["errors"][t]])
+                     for m in methods]
+            lines.append(f"| {desc} | {len(rs)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def write_readme(rows: list[dict[str, Any]]) -> None:
+    begin, end = "<!-- pose:begin -->", "<!-- pose:end -->"
+    block = f"{begin}\n{markdown(rows)}\n{end}"
+    text = README.read_text()
+    if begin in text:
+        i, j = text.index(begin), text.index(end) + len(end)
+        text = text[:i] + block + text[j:]
+    else:
+        text = text.rstrip() + "\n\n## Pose-learning study (issue 12)\n\n" + block + "\n"
+    tmp = README.with_name(f".{README.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, README)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--base", type=Path, default=None, help="a finished demo run directory")
+    ap.add_argument("--work", type=Path, default=Path("runs/bench_pose"))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    if not args.report_only:
+        base = base_run(args)
+        rows = load_rows(args.results)
+        for seed in args.seeds:
+            for v in args.variants:
+                row = run_variant(base, args.work, v, seed)
+                rows = [r for r in rows if not (r["variant"] == v and r["seed"] == seed)]
+                rows.append(row)
+                save_rows(rows, args.results)
+                write_readme(all_rows())
+                print(v, seed, {t: {m: round(e["t"], 1) for m, e in per.items()}
+                                for t, per in row["errors"].items()}, flush=True)
+    write_readme(all_rows())
+    print(markdown(all_rows()))
+
+
+if __name__ == "__main__":
+    main()
