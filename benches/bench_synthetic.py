@@ -33,7 +33,7 @@ import ganloc
 import numpy as np
 from ganloc.data import SyntheticScene, generate_synthetic_route
 from ganloc.data.synthetic import SYNTHETIC_CONDITIONS
-from ganloc.evaluation.metrics import evaluate
+from ganloc.evaluation.metrics import evaluate, gt_from_route
 
 
 def _gray64(imgs: np.ndarray) -> np.ndarray:
@@ -102,7 +102,7 @@ def main() -> None:
 
     def score(name: str, q: np.ndarray, d: np.ndarray) -> None:
         s = ganloc.score_matrix(q, d, normalize=False)
-        ev = evaluate(s, route.metrics_gt(route.conditions[0], route.conditions[0]), ks=(1,))
+        ev = evaluate(s, gt_from_route(route, route.conditions[0], route.conditions[0]), ks=(1,))
         scores[name] = {"same_place_ssim": round(float(np.diag(s).mean()), 4),
                         "max_f1": round(ev.max_f1, 4), "recall_at_1": round(ev.recall_at_k[1], 4)}
 

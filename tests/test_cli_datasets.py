@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 from ganloc.data import generate_synthetic_route
-from ganloc.data.poses import invert_se3, matrix_from_pose
+from ganloc.geometry import invert_se3, matrix_from_pose
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 # synthetic condition -> VKITTI variation

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ganloc.data import poses as P
+from ganloc import geometry as P
 from ganloc.exceptions import GanlocValueError, ParameterError
 from hypothesis import given, settings
 from hypothesis import strategies as st

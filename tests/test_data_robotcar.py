@@ -15,9 +15,9 @@ from ganloc.data import (
     read_ins_csv,
     read_vo_csv,
 )
-from ganloc.data.poses import invert_se3, matrix_from_pose, se3_from_xyzrpy
 from ganloc.data.robotcar import INS_COLUMNS, VO_COLUMNS
 from ganloc.exceptions import GanlocValueError
+from ganloc.geometry import invert_se3, matrix_from_pose, se3_from_xyzrpy
 
 T0 = 1_418_381_798_000_000  # microseconds
 

@@ -81,10 +81,10 @@ def test_ground_truth_place_mode_matches_bruteforce(folder_route: tuple[Path, di
     np.testing.assert_array_equal(m, ref)
 
 
-def test_metrics_gt_agrees_with_gt_from_tolerance(folder_route: tuple[Path, dict]) -> None:
+def test_gt_from_route_agrees_with_gt_from_tolerance(folder_route: tuple[Path, dict]) -> None:
     metrics = pytest.importorskip("ganloc.evaluation.metrics")
     r = load_folder(folder_route[0], tolerance=2)
-    g = r.metrics_gt("winter", "summer")
+    g = metrics.gt_from_route(r, "winter", "summer")
     ref = metrics.gt_from_tolerance(12, 12, 2)
     for q in range(12):
         np.testing.assert_array_equal(g.positives(q), ref.positives(q))

@@ -10,9 +10,9 @@ import ganloc
 import numpy as np
 import pytest
 from ganloc.data import SyntheticScene, generate_synthetic_route, load_folder
-from ganloc.data.poses import quat_to_matrix, rotation_error_deg
 from ganloc.data.synthetic import ALL_CONDITIONS, CAMERA_HEIGHT
 from ganloc.exceptions import GanlocValueError
+from ganloc.geometry import quat_to_matrix, rotation_error_deg
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 from ganloc.data import DatasetError, DatasetNotFoundError, load_vkitti, read_vkitti_extrinsics
-from ganloc.data.poses import invert_se3, matrix_from_pose, se3_from_xyzrpy
+from ganloc.geometry import invert_se3, matrix_from_pose, se3_from_xyzrpy
 
 N = 8
 

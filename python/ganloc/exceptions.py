@@ -1,9 +1,90 @@
-"""ganloc's exception types.
+"""ganloc's exception types, every one of them, and the helpers that apply the error rule.
 
-Every ValueError ganloc raises for bad input is a :class:`GanlocValueError`; wrong types and
-dtypes raise the built-in :class:`TypeError`.
+The rule (README "Errors"): a wrong type, dtype or number of dimensions raises the built-in
+:class:`TypeError`; everything else ganloc rejects raises a subclass of
+:class:`GanlocValueError` (a :class:`ValueError`), naming the argument:
+
+=========================  ===========================================================
+:class:`ShapeError`        mismatched, empty or too small arrays, wrong ``out``
+:class:`DimensionError`    an array with the wrong number of dimensions: a
+                           :class:`TypeError` by the rule, and a :class:`ShapeError` too
+                           (what such input raised before the rule was applied everywhere)
+:class:`ParameterError`    an option outside its range, an unknown name
+:class:`NonFiniteError`    NaN/Inf in an input array
+:class:`DatasetError`      a malformed dataset on disk (:class:`DatasetNotFoundError`:
+                           a missing one, also a :class:`FileNotFoundError`)
+:class:`CheckpointError`   a missing, truncated, corrupted or foreign checkpoint
+=========================  ===========================================================
+
+:func:`check_ndim` and :func:`check_int` are the one place that decides which of these a
+bad array rank or integer option raises; every module uses them.
+
+This module is a leaf (it imports only NumPy and the Rust core's base classes).
 """
+
+from __future__ import annotations
+
+from typing import Any, Union
+
+import numpy as np
 
 from ganloc._core import GanlocValueError, NonFiniteError, ParameterError, ShapeError
 
-__all__ = ["GanlocValueError", "NonFiniteError", "ParameterError", "ShapeError"]
+__all__ = [
+    "CheckpointError",
+    "DatasetError",
+    "DatasetNotFoundError",
+    "DimensionError",
+    "GanlocValueError",
+    "NonFiniteError",
+    "ParameterError",
+    "ShapeError",
+    "check_int",
+    "check_ndim",
+]
+
+
+class DimensionError(ShapeError, TypeError):
+    """An array with the wrong number of dimensions (a TypeError and a ShapeError)."""
+
+
+class DatasetError(GanlocValueError):
+    """A dataset on disk is malformed: unreadable image, bad pose file, mismatched counts.
+
+    The message names the file (and the line for text files).
+    """
+
+
+class DatasetNotFoundError(DatasetError, FileNotFoundError):
+    """A dataset folder or file that must exist is missing (also a FileNotFoundError)."""
+
+
+class CheckpointError(GanlocValueError):
+    """A checkpoint file that is missing, truncated, corrupted or not a ganloc checkpoint."""
+
+
+def check_ndim(a: Any, name: str, ndims: Union[int, tuple[int, ...]], layout: str = "") -> None:
+    """Raise :class:`DimensionError` unless ``a.ndim`` is one of ``ndims``.
+
+    The message reads ``"{name}: expected a 2-D (Q, D) array, got shape (3,)"`` (``layout``
+    is the optional ``"(Q, D)"`` part).
+    """
+    want = (ndims,) if isinstance(ndims, int) else tuple(ndims)
+    if a.ndim not in want:
+        dims = " or ".join(f"{d}-D" for d in want)
+        raise DimensionError(f"{name}: expected a {dims}{' ' + layout if layout else ''} array, "
+                             f"got shape {a.shape}")
+
+
+def check_int(value: Any, name: str, minimum: int) -> int:
+    """``value`` as an int.
+
+    Raises:
+        TypeError: Not an integer (bools are not integers here).
+        ParameterError: Below ``minimum``.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ParameterError(f"{name}: must be >= {minimum}, got {value}")
+    return int(value)

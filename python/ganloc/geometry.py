@@ -1,6 +1,7 @@
-"""Rigid-body pose helpers: quaternions (w, x, y, z), SE(3) matrices, slerp and interpolation.
+"""Rigid-body pose maths: quaternions (w, x, y, z), SE(3) matrices, slerp and interpolation.
 
-Conventions used everywhere in :mod:`ganloc.data`:
+A leaf module (NumPy only), shared by :mod:`ganloc.data` (loading and aligning poses) and
+:mod:`ganloc.evaluation` (pose errors). Conventions used everywhere in ganloc:
 
 * A *pose* is camera-to-world, stored as a ``(7,)`` or ``(N, 7)`` float64 row
   ``[x, y, z, qw, qx, qy, qz]``: the camera centre in world coordinates (metres) and the unit

@@ -25,32 +25,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from ganloc.data.base import (
-    DatasetError,
-    DatasetNotFoundError,
-    Route,
-    atomic_directory,
-    read_rgb,
-    resize_image,
-)
+from ganloc.data.base import Route, atomic_directory
 from ganloc.data.folder import load_folder, read_poses_csv, save_folder, write_poses_csv
+from ganloc.data.images import read_rgb, resize_image
 from ganloc.data.nordland import (
     load_nordland,
     load_nordland_lists,
     load_partitioned_nordland,
     load_vprbench_nordland,
-)
-from ganloc.data.poses import (
-    canonical_quat,
-    interpolate_poses,
-    invert_se3,
-    matrix_from_pose,
-    matrix_to_quat,
-    pose_from_matrix,
-    quat_slerp,
-    quat_to_matrix,
-    rotation_error_deg,
-    se3_from_xyzrpy,
 )
 from ganloc.data.registry import DATASET_KINDS, load_route
 from ganloc.data.robotcar import (
@@ -62,6 +44,19 @@ from ganloc.data.robotcar import (
 )
 from ganloc.data.synthetic import SYNTHETIC_CONDITIONS, SyntheticScene, generate_synthetic_route
 from ganloc.data.vkitti import load_vkitti, read_vkitti_extrinsics
+from ganloc.exceptions import DatasetError, DatasetNotFoundError
+from ganloc.geometry import (
+    canonical_quat,
+    interpolate_poses,
+    invert_se3,
+    matrix_from_pose,
+    matrix_to_quat,
+    pose_from_matrix,
+    quat_slerp,
+    quat_to_matrix,
+    rotation_error_deg,
+    se3_from_xyzrpy,
+)
 
 __all__ = [
     "DATASET_KINDS",

@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ganloc.data.base import DatasetError
+from ganloc.exceptions import DatasetError
 
 __all__ = ["read_npy"]
 

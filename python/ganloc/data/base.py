@@ -31,105 +31,22 @@ import shutil
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Union
+from typing import TYPE_CHECKING, Any, Callable
 
 import cv2
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.data.poses import canonical_quat
-from ganloc.exceptions import GanlocValueError
+from ganloc.data.images import PathLike, Size, read_rgb, resize_image, size_hw
+from ganloc.exceptions import DatasetError, GanlocValueError
+from ganloc.geometry import canonical_quat
 
 if TYPE_CHECKING:  # pragma: no cover
     from ganloc.data.torch_dataset import TorchRouteDataset
 
-__all__ = [
-    "DatasetError",
-    "DatasetNotFoundError",
-    "GT_MODES",
-    "Route",
-    "Size",
-    "atomic_directory",
-    "read_rgb",
-    "resize_image",
-]
+__all__ = ["GT_MODES", "Route", "atomic_directory"]
 
-PathLike = Union[str, "os.PathLike[str]"]
-Size = Union[int, tuple[int, int], None]
 GT_MODES = ("place", "position", "explicit", "none")
-
-
-class DatasetError(GanlocValueError):
-    """A dataset on disk is malformed: unreadable image, bad pose file, mismatched counts.
-
-    The message names the file (and the line for text files).
-    """
-
-
-class DatasetNotFoundError(DatasetError, FileNotFoundError):
-    """A dataset folder or file that must exist is missing (also a FileNotFoundError)."""
-
-
-def read_rgb(path: PathLike) -> np.ndarray:
-    """Read an image file as RGB uint8.
-
-    Grayscale files are replicated to three channels; 16-bit files are scaled to 8 bits.
-
-    Args:
-        path: Image file.
-
-    Returns:
-        ``(H, W, 3)`` uint8 RGB array.
-
-    Raises:
-        DatasetNotFoundError: If the file does not exist.
-        DatasetError: If the file cannot be decoded (unreadable, truncated, not an image).
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise DatasetNotFoundError(f"image file not found: {p}")
-    data = np.fromfile(str(p), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if img is None:
-        raise DatasetError(f"cannot decode image (unreadable or truncated): {p}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def _size_hw(size: Size, name: str = "size") -> tuple[int, int] | None:
-    if size is None:
-        return None
-    if isinstance(size, (bool, np.bool_)):
-        raise TypeError(f"{name}: expected int or (height, width), got bool")
-    if isinstance(size, (int, np.integer)):
-        hw = (int(size), int(size))
-    elif isinstance(size, (tuple, list)) and len(size) == 2 and all(
-            isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in size):
-        hw = (int(size[0]), int(size[1]))
-    else:
-        raise TypeError(f"{name}: expected int or (height, width) of ints, got {size!r}")
-    if hw[0] < 1 or hw[1] < 1:
-        raise GanlocValueError(f"{name}: must be positive, got {size!r}")
-    return hw
-
-
-def resize_image(img: np.ndarray, size: Size) -> np.ndarray:
-    """Resize an image to ``size`` (int = square, or ``(height, width)``).
-
-    Area interpolation when shrinking, bilinear when enlarging.
-
-    Args:
-        img: ``(H, W)`` or ``(H, W, C)`` array.
-        size: Target size, or None to return ``img`` unchanged.
-
-    Returns:
-        The resized array (same dtype).
-    """
-    hw = _size_hw(size)
-    if hw is None or img.shape[:2] == hw:
-        return img
-    shrink = hw[0] * hw[1] < img.shape[0] * img.shape[1]
-    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-    return cv2.resize(img, (hw[1], hw[0]), interpolation=interp)
 
 
 @contextlib.contextmanager
@@ -363,6 +280,16 @@ class Route:
         """Number of images of ``condition``."""
         return len(self.images[self._check(condition)])
 
+    def indices(self, condition: str, indices: Any = None) -> np.ndarray:
+        """The ``(K,)`` int64 image indices of ``condition`` that ``indices`` selects.
+
+        Args:
+            condition: Condition name.
+            indices: Ints (negative counts from the end), a range or a boolean mask;
+                None = all images.
+        """
+        return _as_index_array(indices, self.n_images(condition), "indices")
+
     def condition_index(self, condition: str) -> int:
         """Position of ``condition`` in :attr:`conditions` (the torch dataset's label)."""
         return self.conditions.index(self._check(condition))
@@ -449,7 +376,7 @@ class Route:
         """
         self._check(condition)
         idx = _as_index_array(indices, self.n_images(condition), "indices")
-        hw = _size_hw(size)
+        hw = size_hw(size)
         it: Any = idx
         if progress:
             from tqdm.auto import tqdm
@@ -535,24 +462,6 @@ class Route:
             for row in d2:
                 res.append(np.flatnonzero(row <= tol * tol).astype(np.int64))
         return res
-
-    def metrics_gt(self, query_condition: str, db_condition: str,
-                   tolerance: float | None = None, *, query_indices: Any = None,
-                   db_indices: Any = None, soft_tolerance: float | None = None) -> Any:
-        """Ground truth as a ``ganloc.evaluation.metrics.GroundTruth`` (for ``pr_curve``).
-
-        Same arguments as :meth:`ground_truth`; ``soft_tolerance`` (>= ``tolerance``) marks the
-        pairs between the two tolerances as soft (ignored by the metrics).
-        """
-        from ganloc.evaluation.metrics import gt_from_lists
-
-        kw = {"query_indices": query_indices, "db_indices": db_indices}
-        hard = self.ground_truth(query_condition, db_condition, tolerance, **kw)
-        n_db = _as_index_array(db_indices, self.n_images(db_condition), "db_indices").size
-        soft = None
-        if soft_tolerance is not None:
-            soft = self.ground_truth(query_condition, db_condition, soft_tolerance, **kw)
-        return gt_from_lists(hard, n_db, soft)
 
     def ground_truth_matrix(self, query_condition: str, db_condition: str,
                             tolerance: float | None = None, *, query_indices: Any = None,

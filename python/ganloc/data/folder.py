@@ -33,15 +33,9 @@ import cv2
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.data.base import (
-    DatasetError,
-    DatasetNotFoundError,
-    PathLike,
-    Route,
-    Size,
-    atomic_directory,
-    resize_image,
-)
+from ganloc.data.base import Route, atomic_directory
+from ganloc.data.images import PathLike, Size, resize_image
+from ganloc.exceptions import DatasetError, DatasetNotFoundError
 
 __all__ = ["IMAGE_EXTENSIONS", "POSES_HEADER", "list_images", "load_folder", "read_poses_csv",
            "save_folder", "write_poses_csv"]

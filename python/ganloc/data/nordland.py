@@ -30,9 +30,10 @@ import numpy as np
 
 from ganloc._logging import logger
 from ganloc.data._safe_npy import read_npy
-from ganloc.data.base import DatasetError, DatasetNotFoundError, PathLike, Route
+from ganloc.data.base import Route
 from ganloc.data.folder import list_images
-from ganloc.exceptions import GanlocValueError
+from ganloc.data.images import PathLike
+from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
 
 __all__ = ["NORDLAND_SEASONS", "load_nordland", "load_nordland_lists",
            "load_partitioned_nordland", "load_vprbench_nordland"]

@@ -6,13 +6,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ganloc.data.base import DatasetNotFoundError, PathLike, Route
+from ganloc.data.base import Route
 from ganloc.data.folder import load_folder
+from ganloc.data.images import PathLike
 from ganloc.data.nordland import load_nordland, load_partitioned_nordland, load_vprbench_nordland
 from ganloc.data.robotcar import load_robotcar
 from ganloc.data.synthetic import generate_synthetic_route
 from ganloc.data.vkitti import load_vkitti
-from ganloc.exceptions import GanlocValueError
+from ganloc.exceptions import DatasetNotFoundError, GanlocValueError
 
 __all__ = ["DATASET_KINDS", "load_route"]
 

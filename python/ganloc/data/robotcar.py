@@ -33,9 +33,10 @@ import cv2
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.data.base import DatasetError, DatasetNotFoundError, PathLike, Route
-from ganloc.data.poses import interpolate_poses, invert_se3, pose_from_matrix, se3_from_xyzrpy
-from ganloc.exceptions import GanlocValueError, ParameterError
+from ganloc.data.base import Route
+from ganloc.data.images import PathLike
+from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError, ParameterError
+from ganloc.geometry import interpolate_poses, invert_se3, pose_from_matrix, se3_from_xyzrpy
 
 __all__ = ["INS_COLUMNS", "VO_COLUMNS", "BayerReader", "align_route", "demosaic",
            "load_robotcar", "read_ins_csv", "read_vo_csv"]

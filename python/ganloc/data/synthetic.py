@@ -43,10 +43,11 @@ import cv2
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.data.base import DatasetError, PathLike, Route, Size, _size_hw, atomic_directory
+from ganloc.data.base import Route, atomic_directory
 from ganloc.data.folder import load_folder, write_poses_csv
-from ganloc.data.poses import matrix_to_quat, quat_to_matrix
-from ganloc.exceptions import GanlocValueError
+from ganloc.data.images import PathLike, Size, size_hw
+from ganloc.exceptions import DatasetError, GanlocValueError
+from ganloc.geometry import matrix_to_quat, quat_to_matrix
 
 __all__ = ["ALL_CONDITIONS", "SYNTHETIC_CONDITIONS", "SyntheticScene", "generate_synthetic_route"]
 
@@ -546,14 +547,14 @@ class SyntheticScene:
         if condition not in _LOOKS:
             raise GanlocValueError(f"condition: unknown {condition!r}; choose from "
                                    f"{list(ALL_CONDITIONS)}")
-        hw = _size_hw(size)
+        hw = size_hw(size)
         assert hw is not None
         return _render(self, np.asarray(pose, np.float64), _LOOKS[condition], hw,
                        np.random.default_rng([self.seed, 13, noise_seed]))
 
     def intrinsics(self, size: Size = 256) -> np.ndarray:
         """3x3 camera matrix for ``size`` (80 deg horizontal field of view, square pixels)."""
-        hw = _size_hw(size)
+        hw = size_hw(size)
         assert hw is not None
         return _intrinsics(hw)
 
@@ -1183,7 +1184,7 @@ def generate_synthetic_route(
         raise TypeError(f"n_frames: expected int, got {type(n_frames).__name__}")
     if n_frames < 1:
         raise GanlocValueError(f"n_frames: must be >= 1, got {n_frames}")
-    hw = _size_hw(size)
+    hw = size_hw(size)
     assert hw is not None
     if hw[0] < 8 or hw[1] < 8:
         raise GanlocValueError(f"size: at least 8x8 pixels, got {size!r}")

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ganloc.data.base import Size, _size_hw, resize_image
+from ganloc.data.images import Size, resize_image, size_hw
 from ganloc.exceptions import GanlocValueError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -52,7 +52,7 @@ class TorchRouteDataset(Dataset):  # type: ignore[type-arg]
             raise GanlocValueError("conditions: at least one condition is needed")
         for c in self.conditions:
             route.n_images(c)  # validates the name
-        self.size = _size_hw(size)
+        self.size = size_hw(size)
         self.transform = transform
         lo, hi = (float(v) for v in value_range)
         if not hi > lo:

@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.data.base import DatasetError, DatasetNotFoundError, PathLike, Route
+from ganloc.data.base import Route
 from ganloc.data.folder import list_images
-from ganloc.data.poses import invert_se3, pose_from_matrix
-from ganloc.exceptions import GanlocValueError
+from ganloc.data.images import PathLike
+from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
+from ganloc.geometry import invert_se3, pose_from_matrix
 
 __all__ = ["VKITTI_INTRINSICS", "VKITTI_VARIATIONS", "check_forward_motion", "load_vkitti",
            "read_vkitti_extrinsics"]

@@ -27,7 +27,7 @@ from typing import Any, Literal, Optional, Union
 import numpy as np
 import numpy.typing as npt
 
-from ganloc import _core
+import ganloc._core as _core
 from ganloc._logging import logger
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
 

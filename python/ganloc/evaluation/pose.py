@@ -22,6 +22,7 @@ from typing import Any, Literal, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.geometry import rotation_error_deg
 from ganloc.utils.checkpoint import atomic_file
 
 __all__ = [
@@ -116,8 +117,6 @@ def rotation_errors(pred: Any, gt: Any) -> np.ndarray:
     Returns:
         (N,) float64 errors in degrees, in [0, 180].
     """
-    from ganloc.data.poses import rotation_error_deg
-
     p, g = _pair(pred, gt)
     return np.asarray(rotation_error_deg(g[:, 3:], p[:, 3:]), dtype=np.float64)
 

@@ -43,8 +43,8 @@ from typing import Any, Literal, Optional, Union
 import numpy as np
 import numpy.typing as npt
 
-from ganloc import _core
-from ganloc import presets as _presets
+import ganloc._core as _core
+import ganloc.presets as _presets
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError, ShapeError
 

@@ -11,7 +11,7 @@ from typing import Any, Literal, Optional
 import numpy as np
 import numpy.typing as npt
 
-from ganloc import _core
+import ganloc._core as _core
 from ganloc.exceptions import ShapeError
 
 __all__ = ["score_matrix", "ssim"]

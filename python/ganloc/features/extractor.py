@@ -13,8 +13,8 @@ from tqdm.auto import tqdm
 
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError, ShapeError
-from ganloc.features._images import as_rgb_uint8, to_network_input
 from ganloc.features.fusion import DEFAULT_TAP, _check_tap, fused_features, tap_index
+from ganloc.features.images import as_rgb_uint8, to_network_input
 from ganloc.models.cyclegan import ResnetGenerator, load_generator
 from ganloc.utils.rundir import resolve_device
 

@@ -1,4 +1,4 @@
-"""Image input helpers shared by the feature extractor and the CycleGAN trainer."""
+"""Image inputs of the networks, shared by the feature extractor and the CycleGAN trainer."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from typing import Any, Union
 import numpy as np
 import torch
 
+from ganloc.data.images import read_rgb
 from ganloc.exceptions import ShapeError
 
 __all__ = ["ImageLike", "as_rgb_uint8", "to_network_input"]
@@ -23,8 +24,6 @@ def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
         ShapeError: Not (H, W), (H, W, 1) or (H, W, 3).
     """
     if isinstance(img, (str, os.PathLike)):
-        from ganloc.data.base import read_rgb
-
         return read_rgb(img)
     if not isinstance(img, np.ndarray):
         raise TypeError(

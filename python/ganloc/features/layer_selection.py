@@ -286,7 +286,7 @@ def _plt() -> Any:
 
 
 def _show_image(item: Any) -> np.ndarray:
-    from ganloc.features._images import as_rgb_uint8
+    from ganloc.features.images import as_rgb_uint8
 
     if hasattr(item, "detach"):  # a (3, H, W) tensor in [-1, 1]
         t = (item.detach().float().cpu().clamp(-1, 1) + 1) * 127.5

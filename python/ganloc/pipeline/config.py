@@ -54,7 +54,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Union
 
-from ganloc import presets as _presets
+import ganloc.presets as _presets
 from ganloc.exceptions import ParameterError
 
 if TYPE_CHECKING:

@@ -7,7 +7,7 @@ import json
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
 
-from ganloc import presets as _presets
+import ganloc.presets as _presets
 from ganloc.exceptions import ParameterError
 
 __all__ = ["PRESETS", "CycleGANConfig"]

@@ -46,7 +46,7 @@ from tqdm.auto import tqdm
 
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError
-from ganloc.features._images import as_rgb_uint8, to_network_input
+from ganloc.features.images import as_rgb_uint8, to_network_input
 from ganloc.models.cyclegan import NLayerDiscriminator, ResnetGenerator, define_D, define_G
 from ganloc.training.config import CycleGANConfig
 from ganloc.training.image_pool import ImagePool

@@ -43,7 +43,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ganloc import presets as _presets
+import ganloc.presets as _presets
 from ganloc._logging import logger
 from ganloc.evaluation.pose import PoseErrors, check_poses, evaluate_poses
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError

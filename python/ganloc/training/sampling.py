@@ -16,7 +16,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from ganloc.exceptions import ParameterError, ShapeError
-from ganloc.features._images import ImageLike, as_rgb_uint8
+from ganloc.features.images import ImageLike, as_rgb_uint8
 
 __all__ = ["UnpairedSampler", "augment", "center_view"]
 

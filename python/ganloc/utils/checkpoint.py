@@ -18,16 +18,12 @@ from typing import Any, BinaryIO, Optional, Union
 
 import torch
 
-from ganloc.exceptions import GanlocValueError
+from ganloc.exceptions import CheckpointError
 
 __all__ = ["CheckpointError", "atomic_file", "check_finite_tensors", "load_checkpoint",
            "save_checkpoint", "state_digest", "verify_digest"]
 
 PathLike = Union[str, "os.PathLike[str]"]
-
-
-class CheckpointError(GanlocValueError):
-    """A checkpoint file that is missing, truncated, corrupted or not a ganloc checkpoint."""
 
 
 def save_checkpoint(path: PathLike, state: Mapping[str, Any]) -> Path:
