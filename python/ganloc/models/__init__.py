@@ -1,4 +1,8 @@
-"""Networks: the CycleGAN ResNet generator and PatchGAN discriminator (official layout)."""
+"""Networks: CycleGAN generator / discriminator (official layout), PoseNet, NetVLAD.
+
+The NetVLAD baseline is :mod:`ganloc.models.netvlad`; its weight loaders are
+:mod:`ganloc.models.netvlad_weights`.
+"""
 
 from ganloc.models.cyclegan import (
     GeneratorLayer,
@@ -11,11 +15,15 @@ from ganloc.models.cyclegan import (
     init_weights,
     load_generator,
 )
+from ganloc.models.netvlad import NetVLAD, NetVLADModel, NetVLADSpec
 from ganloc.models.posenet import PoseNet, PoseNetSpec
 
 __all__ = [
     "GeneratorLayer",
     "NLayerDiscriminator",
+    "NetVLAD",
+    "NetVLADModel",
+    "NetVLADSpec",
     "PoseNet",
     "PoseNetSpec",
     "ResnetBlock",

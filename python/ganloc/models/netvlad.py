@@ -1,0 +1,334 @@
+"""NetVLAD (Arandjelović et al., CVPR 2016): a CNN backbone, a NetVLAD layer, PCA whitening.
+
+The network of the paper's Table 2 baseline ("VGG-16, NetVLAD with whitening"):
+
+1. **Backbone** (:attr:`NetVLADModel.encoder`): torchvision's ``vgg16`` convolutional
+   layers up to ``conv5_3`` - its ``features`` without the last ReLU and max-pool, exactly
+   the crop of the original NetVLAD and of pytorch-NetVlad (module indices 0..28, so a
+   pytorch-NetVlad ``encoder.N.*`` tensor has the same ``N`` here). ``width`` scales every
+   channel count (1.0 = VGG16; small widths give test-sized networks). The ``"small"``
+   backbone (:data:`SMALL_CFG`: four 3x3 convolutions, three max-pools) is the one the
+   route-trained variant uses on a CPU.
+2. **Local descriptors**: the backbone's (N, D, h, w) output, L2-normalised over D at
+   every position.
+3. **NetVLAD layer** (:class:`NetVLAD`): soft assignment of every local descriptor to K
+   clusters by a 1x1 convolution and a softmax over K, aggregation of the residuals
+   ``sum_i a_k(x_i) (x_i - c_k)`` into a (N, K, D) array, intra-normalisation (L2 over D
+   of each cluster's row), flattening **cluster-major** (``index = k * D + d``, the layout
+   of pytorch-NetVlad) and a final L2 normalisation: (N, K * D).
+4. **Whitening** (optional, :attr:`NetVLADModel.whiten`): an affine map to ``whiten_dim``
+   (4096 in the paper) dimensions, then L2 again.
+
+Inputs are float RGB (N, 3, H, W) in [0, 1]; the model scales them by ``input_scale``
+(255 for the MATLAB networks, which expect 0..255) and normalises with the spec's
+per-channel ``mean`` / ``std``. Descriptors are float32 and unit-norm, so the cosine
+similarity of two images is the dot product of their descriptors.
+
+Loading the weights users have (the MATLAB ``*_struct.mat`` exports and pytorch-NetVlad
+checkpoints) is :mod:`ganloc.models.netvlad_weights`; training on a route is
+:mod:`ganloc.training.netvlad`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal, Mapping, Optional, Union
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ganloc.exceptions import ParameterError, ShapeError
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "SMALL_CFG",
+    "VGG16_CFG",
+    "NetVLAD",
+    "NetVLADModel",
+    "NetVLADSpec",
+    "backbone_layers",
+]
+
+#: torchvision's ImageNet input statistics (pytorch-NetVlad normalises with them).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+#: VGG16's configuration "D" up to conv5_3 (channels, "M" = 2x2 max-pool), as torchvision.
+VGG16_CFG: tuple[Union[int, str], ...] = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M",
+                                          512, 512, 512, "M", 512, 512, 512)
+#: The small backbone of the route-trained variant (same conventions, 1/8 of VGG16's cost
+#: at the same input size per pixel of output).
+SMALL_CFG: tuple[Union[int, str], ...] = (32, "M", 64, "M", 128, "M", 128)
+
+Backbone = Literal["vgg16", "small"]
+
+
+def _scaled_cfg(backbone: str, width: float) -> list[Union[int, str]]:
+    cfg = VGG16_CFG if backbone == "vgg16" else SMALL_CFG
+    return [v if isinstance(v, str) else max(1, int(round(v * width))) for v in cfg]
+
+
+def backbone_layers(backbone: Backbone = "vgg16", width: float = 1.0) -> nn.Sequential:
+    """The convolutional trunk up to its last convolution (no final ReLU / pool).
+
+    For ``"vgg16"`` this is ``torchvision.models.vgg16().features[:-2]`` (built with
+    torchvision's own ``make_layers`` on a channel-scaled configuration "D"), so module
+    ``i`` is VGG16's ``features[i]``: 13 3x3 convolutions (padding 1) with ReLUs, 4 max-pools.
+
+    Args:
+        backbone: ``"vgg16"`` or ``"small"`` (:data:`SMALL_CFG`).
+        width: Channel multiplier (every conv keeps at least one channel).
+
+    Returns:
+        An ``nn.Sequential`` mapping (N, 3, H, W) to (N, D, H / 16, W / 16) for VGG16
+        (H / 8 for ``"small"``).
+    """
+    from torchvision.models.vgg import make_layers
+
+    if backbone not in ("vgg16", "small"):
+        raise ParameterError(f"backbone: expected 'vgg16' or 'small', got {backbone!r}")
+    cfg = _scaled_cfg(backbone, width)
+    cfg.append("M")  # make_layers appends a ReLU after each conv; drop the last ReLU + pool
+    layers = list(make_layers(cfg, batch_norm=False).children())
+    return nn.Sequential(*layers[:-2])
+
+
+@dataclass(frozen=True)
+class NetVLADSpec:
+    """Everything that defines a :class:`NetVLADModel` (checkpoint-safe via :meth:`to_dict`).
+
+    Attributes:
+        backbone: ``"vgg16"`` (the paper's) or ``"small"`` (the route-trained variant's).
+        width: Channel multiplier of the backbone (1.0: D = 512 for VGG16, 128 for small).
+        clusters: K, the number of NetVLAD clusters (64 in the paper).
+        vlad_bias: Whether the soft-assignment convolution has a bias (pytorch-NetVlad's
+            ``vladv2``; the MATLAB networks have none).
+        whiten_dim: Output dimension of the PCA whitening, 0 for none (4096 in the paper).
+        input_scale: Inputs in [0, 1] are multiplied by this before normalisation (255
+            for the MATLAB networks).
+        mean: Per-channel (R, G, B) mean subtracted after scaling.
+        std: Per-channel standard deviation divided by after that.
+    """
+
+    backbone: Backbone = "vgg16"
+    width: float = 1.0
+    clusters: int = 64
+    vlad_bias: bool = False
+    whiten_dim: int = 0
+    input_scale: float = 1.0
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+
+    def __post_init__(self) -> None:
+        if self.backbone not in ("vgg16", "small"):
+            raise ParameterError(f"backbone: expected 'vgg16' or 'small', got {self.backbone!r}")
+        if isinstance(self.width, bool) or not (isinstance(self.width, (int, float))
+                                                and math.isfinite(self.width) and self.width > 0):
+            raise ParameterError(f"width: expected a positive finite number, got {self.width!r}")
+        for name in ("clusters", "whiten_dim"):
+            v = getattr(self, name)
+            low = 1 if name == "clusters" else 0
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ParameterError(f"{name}: expected an int >= {low}, got {v!r}")
+        if not (isinstance(self.input_scale, (int, float)) and math.isfinite(self.input_scale)
+                and self.input_scale > 0):
+            raise ParameterError(f"input_scale: expected a positive number, "
+                                 f"got {self.input_scale!r}")
+        for name in ("mean", "std"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 3 or not all(math.isfinite(x) for x in v):
+                raise ParameterError(f"{name}: expected three finite numbers (R, G, B), got {v}")
+            if name == "std" and min(v) <= 0:
+                raise ParameterError(f"std: expected positive values, got {v}")
+            object.__setattr__(self, name, v)
+
+    @property
+    def feature_dim(self) -> int:
+        """D: channels of the local descriptors (the backbone's last convolution)."""
+        return int(str(_scaled_cfg(self.backbone, self.width)[-1]))
+
+    @property
+    def vlad_dim(self) -> int:
+        """K * D: the NetVLAD descriptor's dimension before whitening."""
+        return self.clusters * self.feature_dim
+
+    @property
+    def output_dim(self) -> int:
+        """The descriptor dimension: ``whiten_dim`` if whitening, else K * D."""
+        return self.whiten_dim or self.vlad_dim
+
+    @property
+    def stride(self) -> int:
+        """Input pixels per local descriptor (16 for VGG16, 8 for small)."""
+        pools = sum(1 for v in _scaled_cfg(self.backbone, self.width) if v == "M")
+        return 1 << pools
+
+    def to_dict(self) -> dict[str, Any]:
+        """The spec as a plain dict (checkpoint-safe)."""
+        d = asdict(self)
+        d["mean"], d["std"] = list(self.mean), list(self.std)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> NetVLADSpec:
+        """Rebuild a spec from :meth:`to_dict`; unknown keys are an error.
+
+        Raises:
+            ParameterError: An unknown field or a bad value.
+        """
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ParameterError(f"NetVLADSpec: unknown fields {sorted(unknown)}")
+        kw = dict(d)
+        for k in ("mean", "std"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return cls(**kw)
+
+
+class NetVLAD(nn.Module):
+    """The NetVLAD pooling layer: (N, D, h, w) L2-normalised local descriptors -> (N, K * D).
+
+    Parameters (named as in pytorch-NetVlad's ``NetVLAD``, so its ``pool.*`` tensors load
+    unchanged): ``conv`` - the 1x1 soft-assignment convolution, weight (K, D, 1, 1) and an
+    optional bias (K,); ``centroids`` - the cluster centres (K, D).
+
+    Args:
+        clusters: K.
+        dim: D.
+        bias: Whether the assignment convolution has a bias.
+    """
+
+    def __init__(self, clusters: int, dim: int, bias: bool = False) -> None:
+        super().__init__()
+        self.clusters = clusters
+        self.dim = dim
+        self.conv = nn.Conv2d(dim, clusters, kernel_size=1, bias=bias)
+        self.centroids = nn.Parameter(torch.rand(clusters, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Aggregate local descriptors.
+
+        Args:
+            x: (N, D, h, w) local descriptors, L2-normalised over D.
+
+        Returns:
+            (N, K * D) float32 descriptors, cluster-major, intra-normalised and L2-normalised.
+        """
+        n, d = x.shape[:2]
+        x = x.float()
+        assign = F.softmax(self.conv(x).flatten(2), dim=1)          # (N, K, hw)
+        xf = x.flatten(2)                                            # (N, D, hw)
+        vlad = torch.bmm(assign, xf.transpose(1, 2))                 # (N, K, D)
+        vlad = vlad - assign.sum(dim=2, keepdim=True) * self.centroids.unsqueeze(0)
+        vlad = F.normalize(vlad, p=2, dim=2)                         # intra-normalisation
+        return F.normalize(vlad.reshape(n, -1), p=2, dim=1)
+
+    @torch.no_grad()
+    def init_from_centres(self, centres: torch.Tensor, descriptors: torch.Tensor) -> None:
+        """NetVLAD's initialisation from k-means centres (pytorch-NetVlad's ``vladv1``).
+
+        ``centroids = c``; ``conv.weight = alpha * c / ||c||`` with ``alpha`` chosen so the
+        nearest centre of a typical descriptor gets about 100 times the weight of the
+        second nearest; bias 0.
+
+        Args:
+            centres: (K, D) k-means centres.
+            descriptors: (M, D) L2-normalised local descriptors the centres came from.
+        """
+        c = centres.float()
+        cn = F.normalize(c, dim=1)
+        dots = torch.topk(descriptors.float() @ cn.T, k=min(2, self.clusters), dim=1).values
+        gap = float((dots[:, 0] - dots[:, -1]).mean()) if self.clusters > 1 else 1.0
+        alpha = -math.log(0.01) / max(gap, 1e-3)
+        self.centroids.copy_(c)
+        self.conv.weight.copy_((alpha * cn)[:, :, None, None])
+        if self.conv.bias is not None:
+            self.conv.bias.zero_()
+
+
+class NetVLADModel(nn.Module):
+    """Backbone + L2-normalised local descriptors + NetVLAD + optional whitening.
+
+    Args:
+        spec: The architecture.
+
+    Attributes:
+        encoder: The backbone (:func:`backbone_layers`).
+        pool: The :class:`NetVLAD` layer.
+        whiten: ``nn.Linear(K * D, whiten_dim)`` or None; its input is the cluster-major
+            NetVLAD vector.
+
+    Example:
+        >>> m = NetVLADModel(NetVLADSpec(backbone="small", width=0.25, clusters=4))
+        >>> m(torch.rand(2, 3, 32, 32)).shape
+        torch.Size([2, 128])
+    """
+
+    _mean: torch.Tensor
+    _std: torch.Tensor
+
+    def __init__(self, spec: NetVLADSpec) -> None:
+        super().__init__()
+        if not isinstance(spec, NetVLADSpec):
+            raise TypeError(f"spec: expected a NetVLADSpec, got {type(spec).__name__}")
+        self.spec = spec
+        self.encoder = backbone_layers(spec.backbone, spec.width)
+        self.pool = NetVLAD(spec.clusters, spec.feature_dim, bias=spec.vlad_bias)
+        self.whiten: Optional[nn.Linear] = (nn.Linear(spec.vlad_dim, spec.whiten_dim)
+                                            if spec.whiten_dim else None)
+        mean = torch.tensor(spec.mean, dtype=torch.float32).view(1, 3, 1, 1)
+        std = torch.tensor(spec.std, dtype=torch.float32).view(1, 3, 1, 1)
+        self.register_buffer("_mean", mean, persistent=False)
+        self.register_buffer("_std", std, persistent=False)
+
+    def _check(self, x: torch.Tensor) -> None:
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"x: expected a torch tensor, got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"x: expected float images in [0, 1], got {x.dtype}")
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise TypeError(f"x: expected (N, 3, H, W) RGB images, got shape {tuple(x.shape)}")
+        s = self.spec.stride
+        if x.shape[2] < s or x.shape[3] < s:
+            raise ShapeError(f"x: images of {x.shape[2]} x {x.shape[3]} pixels are smaller "
+                             f"than the backbone's stride {s}")
+
+    def local_descriptors(self, x: torch.Tensor, *, amp: bool = False) -> torch.Tensor:
+        """L2-normalised local descriptors.
+
+        Args:
+            x: (N, 3, H, W) float RGB in [0, 1].
+            amp: Run the backbone under bfloat16 autocast (the result is float32).
+
+        Returns:
+            (N, D, H / s, W / s) float32, unit-norm over D (``s`` = :attr:`NetVLADSpec.stride`).
+        """
+        self._check(x)
+        x = (x.float() * self.spec.input_scale - self._mean) / self._std
+        ctx = (torch.autocast(device_type=x.device.type, dtype=torch.bfloat16) if amp
+               else contextlib.nullcontext())
+        with ctx:
+            f = self.encoder(x)
+        return F.normalize(f.float(), p=2, dim=1)
+
+    def forward(self, x: torch.Tensor, *, amp: bool = False) -> torch.Tensor:
+        """Global descriptors.
+
+        Args:
+            x: (N, 3, H, W) float RGB in [0, 1].
+            amp: bfloat16 autocast of the backbone (NetVLAD and whitening stay float32).
+
+        Returns:
+            (N, :attr:`NetVLADSpec.output_dim`) float32 unit-norm descriptors.
+        """
+        v: torch.Tensor = self.pool(self.local_descriptors(x, amp=amp))
+        if self.whiten is not None:
+            v = F.normalize(self.whiten(v), p=2, dim=1)
+        return v
+
