@@ -438,3 +438,38 @@ def test_compare_on_route_without_poses(tmp_path: Path) -> None:
     cfg = PoseTrainConfig(iterations=1, **TINY)  # type: ignore[arg-type]
     with pytest.raises(DatasetError, match="no 6-DoF poses"):
         compare_on_route(route, ["sunny"], "night", config=cfg, methods=["PoseNet"])
+
+
+def test_compare_on_route_photometric_copies(tmp_path: Path) -> None:
+    route = _tiny_route(tmp_path)
+    cfg = PoseTrainConfig(iterations=2, **dict(TINY, input_size=32))  # type: ignore[arg-type]
+    feats = FeatureCache(lambda im: im.mean(-1).astype(np.float32) / 255.0, progress=False)
+    res = compare_on_route(route, ["sunny"], "night", features=feats, config=cfg,
+                           methods=["Ours", "PoseNet"], augment=2)
+    # sunny's 12 training images, their 2 x 12 copies, night's 12 test images
+    assert feats.calls == 48
+    assert set(res.errors["night"]) == {"Ours", "PoseNet"}
+    with pytest.raises(ParameterError, match="augment"):
+        compare_on_route(route, ["sunny"], "night", features=feats, config=cfg, augment=-1)
+
+
+def test_regressor_beats_mean_pose_on_held_out_frames(tmp_path: Path) -> None:
+    """On held-out places of the training condition a trained regressor interpolates."""
+    from ganloc.data.base import Route
+
+    n = 40
+    p = _route_poses(n)
+    d = tmp_path / "day"
+    d.mkdir()
+    paths = []
+    for i in range(n):  # a bright bar that moves with the position along the route
+        img = np.full((32, 32, 3), 40, np.uint8)
+        img[:, int(i * 31 / (n - 1))] = 230
+        cv2.imwrite(str(d / f"{i:03d}.png"), img)
+        paths.append(d / f"{i:03d}.png")
+    route = Route("bar", {"day": paths, "dusk": paths}, poses={"day": p, "dusk": p})
+    cfg = PoseTrainConfig(iterations=150, **dict(TINY, input_size=32, dropout=0.0))  # type: ignore[arg-type]
+    res = compare_on_route(route, ["day"], "dusk", config=cfg, methods=["PoseNet"],
+                           baselines=["Mean pose"], holdout_every=4)
+    held = res.errors["day (held-out frames)"]
+    assert held["PoseNet"].mean_translation < held["Mean pose"].mean_translation / 2

@@ -148,6 +148,7 @@ DEFAULTS: dict[str, Any] = {
         # baselines without training (ganloc.pipeline.stages.pose.BASELINES)
         "baselines": ["Mean pose", "Retrieval (ours)", "Retrieval (raw SSIM)"],
         "holdout_every": 5,       # every 5th place of the first training condition: a test row
+        "augment": 0,             # photometric copies of each training image (all regressors)
         # a torchvision GoogLeNet state_dict on disk (e.g. ImageNet weights): the regressors
         # start from it (full-width network with batch norm); "" = Gaussian init (the paper)
         "pretrained": "",

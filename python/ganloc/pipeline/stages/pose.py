@@ -89,7 +89,8 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
                            ours_conditions=p["ours_conditions"] or None,
                            image_size=p["image_size"],
                            raw_size=tuple(ctx.cfg["experiment"]["raw_size"]),
-                           holdout_every=p["holdout_every"], run_dir=stage, resume=resume)
+                           holdout_every=p["holdout_every"], augment=p["augment"],
+                           run_dir=stage, resume=resume)
     figs = {}
     for i, t in enumerate(cmp.gt):
         fig = plot_trajectories(cmp.gt[t], cmp.predictions[t], stage / f"trajectories_{i}.png",
@@ -152,6 +153,7 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
                      image_size: Optional[Union[int, tuple[int, int]]] = None,
                      raw_size: tuple[int, int] = (32, 64),
                      holdout_every: int = 0,
+                     augment: int = 0,
                      run_dir: Optional[Union[str, Path]] = None,
                      resume: bool = True) -> PoseComparison:
     """Train PoseNet, PoseNet++ and "ours" on a route, test them with the baselines.
@@ -186,6 +188,9 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
         holdout_every: > 0: every ``holdout_every``-th place (aligned routes) is left out
             of all training data and tested as ``"<train_conditions[0]> (held-out
             frames)"``; 0: no such row.
+        augment: Photometric copies of every training image added to every regressor's
+            training set (:func:`ganloc.data.augment.photometric_copies`, seeded by
+            ``config.seed``; "Ours" sees them through the feature function); 0: none.
         run_dir: Optional parent directory; each regressor writes ``run_dir/<method>/``.
         resume: Continue a regressor from ``run_dir/<method>/last.pt`` when it exists.
 
@@ -228,6 +233,8 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
     if isinstance(holdout_every, bool) or not isinstance(holdout_every, int) or (
             holdout_every < 0 or holdout_every == 1):
         raise ParameterError(f"holdout_every: expected 0 or an int >= 2, got {holdout_every!r}")
+    if isinstance(augment, bool) or not isinstance(augment, int) or augment < 0:
+        raise ParameterError(f"augment: expected a non-negative int, got {augment!r}")
     ours = list(ours_conditions) if ours_conditions is not None else train_conditions[:1]
     conds = list(dict.fromkeys(train_conditions + tests + ours))
     have = tuple(route.conditions)
@@ -270,6 +277,17 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
         assert cache is not None
         return np.asarray(cache(imgs(c)))
 
+    augmented: dict[str, np.ndarray] = {}
+
+    def aug(c: str) -> np.ndarray:
+        """(augment * n_train, H, W, 3) photometric copies of c's training images."""
+        if c not in augmented:
+            from ganloc.data.augment import photometric_copies
+
+            augmented[c] = photometric_copies(imgs(c)[train_idx[c]], augment,
+                                              seed=cfg.seed * 1009 + conds.index(c))
+        return augmented[c]
+
     result = PoseComparison(gt={label: poses[c][idx] for label, c, idx in test_sets})
 
     def record(method: str, label: str, pred: np.ndarray) -> None:
@@ -285,8 +303,17 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
                 return as_network_input(maps(c)[idx], f"features[{c}]")
             return as_network_input(imgs(c)[idx], f"images[{c}]")
 
-        x = torch.cat([inp(c, train_idx[c]) for c in tc])
-        p = np.concatenate([poses[c][train_idx[c]] for c in tc])
+        def train_inp(c: str, method: str = method) -> torch.Tensor:
+            x = inp(c, train_idx[c])
+            if not augment:
+                return x
+            a = aug(c)
+            xa = as_network_input(np.asarray(cache(a)) if method == "Ours" and cache
+                                  else a, f"augmented[{c}]")
+            return torch.cat([x, xa])
+
+        x = torch.cat([train_inp(c) for c in tc])
+        p = np.concatenate([np.tile(poses[c][train_idx[c]], (1 + augment, 1)) for c in tc])
         logger.info("pose comparison: %s on %s (%d images, %d channels)", method, tc,
                     x.shape[0], x.shape[1])
         rd = Path(run_dir) / method.replace("+", "p") if run_dir is not None else None
