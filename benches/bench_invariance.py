@@ -49,6 +49,7 @@ import ganloc
 import numpy as np
 import torch
 import torch.nn.functional as F
+from _results import load_rows, merged_rows, save_rows, write_block
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import patch_normalize, seqslam, seqslam_on_difference
@@ -60,7 +61,6 @@ from ganloc.training import CycleGANConfig, CycleGANTrainer
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "invariance.json"
-README = HERE / "README.md"
 DATA = Path(os.environ.get("GANLOC_NORDLAND_64X32",
                            HERE.parent.parent / "shared" / "data" / "nordland-64x32"))
 TOLERANCE = 1
@@ -344,26 +344,6 @@ def baselines(data: dict[str, Any], raw: dict[str, np.ndarray]) -> dict[str, flo
 
 
 # ----------------------------------------------------------------------------- report
-def load_results(path: Path = RESULTS) -> list[dict[str, Any]]:
-    return json.loads(path.read_text()) if path.exists() else []
-
-
-def all_results() -> list[dict[str, Any]]:
-    """Rows of every results file (parallel runs write their own), newest per variant/seed."""
-    rows: dict[tuple[str, int], dict[str, Any]] = {}
-    for f in sorted(RESULTS.parent.glob("invariance*.json"), key=lambda p: p.stat().st_mtime):
-        for r in load_results(f):
-            rows[(r["variant"], r["seed"])] = r
-    return list(rows.values())
-
-
-def save_results(rows: list[dict[str, Any]], path: Path = RESULTS) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(rows, indent=1))
-    tmp.replace(path)
-
-
 def _stat(vals: list[float]) -> str:
     if not vals:
         return "–"
@@ -419,15 +399,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def write_readme(rows: list[dict[str, Any]]) -> None:
-    text = README.read_text()
-    begin, end = "<!-- invariance:begin -->", "<!-- invariance:end -->"
-    block = f"{begin}\n{markdown(rows)}\n{end}"
-    if begin in text:
-        i, j = text.index(begin), text.index(end) + len(end)
-        text = text[:i] + block + text[j:]
-    else:
-        text = text.rstrip() + "\n\n## Invariance study (issue 12)\n\n" + block + "\n"
-    README.write_text(text)
+    write_block("invariance", "Invariance study (issue 12)", markdown(rows))
 
 
 def main() -> None:
@@ -443,7 +415,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = load_results(args.results)
+    rows = load_rows(args.results)
     if not args.report_only:
         data = load_data()
         raw = {f"{s}_{c}": gray(data[s][c]) for s in ("sel", "eval") for c in ("summer", "winter")}
@@ -461,13 +433,13 @@ def main() -> None:
                        "eval_seconds": time.perf_counter() - t0 - 0.0}
                 rows = [r for r in rows if not (r["variant"] == v and r["seed"] == seed)]
                 rows.append(row)
-                save_results(rows, args.results)
-                write_readme(all_results())
+                save_rows(rows, args.results)
+                write_readme(merged_rows("invariance"))
                 print(f"{v} seed {seed}: " + ", ".join(
                     f"{k} {x['f1']:.3f}" for k, x in ro.items() if isinstance(x, dict)
                     and "f1" in x) + f", ours+seq {ro['ours_seqslam']:.3f}", flush=True)
-    write_readme(all_results())
-    print(markdown(all_results()))
+    write_readme(merged_rows("invariance"))
+    print(markdown(merged_rows("invariance")))
 
 
 if __name__ == "__main__":

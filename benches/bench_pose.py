@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import os
 import shutil
 import statistics
 import subprocess
@@ -31,9 +30,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from _results import load_rows, merged_rows, save_rows, write_block
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "pose.json"
-README = HERE / "README.md"
 
 #: name -> (description, changes to the [pose] table; "overrides" merge key by key).
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -48,6 +48,14 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "ours_all_long": ("Ours on all training conditions, 1,200 iterations",
                       {"ours_conditions": ["summer", "fall", "winter"],
                        "overrides": {"iterations": 1200}}),
+    "augment3": ("3 photometric copies of every training image (all regressors)",
+                 {"augment": 3}),
+    "ours_all_augment3": ("Ours on all training conditions + 3 photometric copies",
+                          {"ours_conditions": ["summer", "fall", "winter"], "augment": 3}),
+    "ours_all_per_image_augment3": ("Ours on all conditions + per-image std. + 3 copies",
+                                    {"ours_conditions": ["summer", "fall", "winter"],
+                                     "augment": 3,
+                                     "overrides": {"input_norm": "per_image"}}),
     "beta50": ("orientation weight beta 50 (instead of 500)", {"overrides": {"beta": 50.0}}),
     "lr3e-4": ("lr 3e-4", {"overrides": {"lr": 3e-4}}),
 }
@@ -60,7 +68,7 @@ def _apply(pose: dict[str, Any], changes: dict[str, Any], seed: int) -> dict[str
             out["overrides"] = {**out.get("overrides", {}), **v}
         else:
             out[k] = v
-    out["overrides"] = {**out.get("overrides", {}), "seed": seed}
+    out["overrides"] = {**out.get("overrides", {}), "seed": seed, "progress": False}
     return out
 
 
@@ -108,25 +116,6 @@ def run_variant(base: Path, work: Path, variant: str, seed: int) -> dict[str, An
 
 
 # ----------------------------------------------------------------------------- results
-def load_rows(path: Path) -> list[dict[str, Any]]:
-    return json.loads(path.read_text()) if path.exists() else []
-
-
-def all_rows() -> list[dict[str, Any]]:
-    rows: dict[tuple[str, int], dict[str, Any]] = {}
-    for f in sorted((HERE / "results").glob("pose*.json"), key=lambda p: p.stat().st_mtime):
-        for r in load_rows(f):
-            rows[(r["variant"], r["seed"])] = r
-    return list(rows.values())
-
-
-def save_rows(rows: list[dict[str, Any]], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(rows, indent=1))
-    os.replace(tmp, path)
-
-
 def _cell(xs: list[float]) -> str:
     if len(xs) == 1:
         return f"{xs[0]:.1f}"
@@ -158,17 +147,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def write_readme(rows: list[dict[str, Any]]) -> None:
-    begin, end = "<!-- pose:begin -->", "<!-- pose:end -->"
-    block = f"{begin}\n{markdown(rows)}\n{end}"
-    text = README.read_text()
-    if begin in text:
-        i, j = text.index(begin), text.index(end) + len(end)
-        text = text[:i] + block + text[j:]
-    else:
-        text = text.rstrip() + "\n\n## Pose-learning study (issue 12)\n\n" + block + "\n"
-    tmp = README.with_name(f".{README.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, README)
+    write_block("pose", "Pose-learning study (issue 12)", markdown(rows))
 
 
 def main() -> None:
@@ -189,11 +168,11 @@ def main() -> None:
                 rows = [r for r in rows if not (r["variant"] == v and r["seed"] == seed)]
                 rows.append(row)
                 save_rows(rows, args.results)
-                write_readme(all_rows())
+                write_readme(merged_rows("pose"))
                 print(v, seed, {t: {m: round(e["t"], 1) for m, e in per.items()}
                                 for t, per in row["errors"].items()}, flush=True)
-    write_readme(all_rows())
-    print(markdown(all_rows()))
+    write_readme(merged_rows("pose"))
+    print(markdown(merged_rows("pose")))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,144 @@
+"""Synthetic-route study (issue 12, 1b): the demo's place recognition over seeds and read-outs.
+
+For each seed the whole demo protocol (``ganloc demo``'s configuration, pose off) runs once:
+synthetic route, CycleGAN (A = summer + fall + winter, B = spring), layer selection on the
+summer/winter pairs, then place recognition of the held-out conditions (rain, fog, night)
+against summer for every method. Read-out variants reuse that seed's route and CycleGAN
+(hard-linked copies of the run directory; the pipeline's cache reruns only what the
+change touches), so rows differ only in what SSIM compares.
+
+Usage::
+
+    python benches/bench_demo_seeds.py --seeds 0 1 2
+    python benches/bench_demo_seeds.py --report-only
+
+Results: ``benches/results/demo_seeds*.json``; the table goes into benches/README.md
+between ``<!-- demo-seeds:begin -->`` / ``<!-- demo-seeds:end -->``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from _results import load_rows, merged_rows, save_rows, write_block
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results" / "demo_seeds.json"
+
+
+def _paper(cfg: dict[str, Any]) -> None:
+    cfg["features"].update(fusion="sum", combine=1)
+
+
+def _fitted1(cfg: dict[str, Any]) -> None:
+    cfg["features"].update(combine=1)
+
+
+#: name -> (description, change to the resolved demo configuration; None = the shipped one).
+VARIANTS: dict[str, tuple[str, Callable[[dict[str, Any]], None] | None]] = {
+    "shipped": ("shipped demo: fitted channel weights, 3 best layers", None),
+    "fitted1": ("fitted channel weights, best layer only", _fitted1),
+    "paper": ("the paper's read-out: channel sum of the best layer", _paper),
+}
+METHODS = ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam"]
+_REUSED = ("synth", "train-gan")
+
+
+def _pr(summary: dict[str, Any]) -> dict[str, dict[str, float]]:
+    return {p["query"]: {m: r["max_f1"] for m, r in p["results"].items()}
+            for p in summary["place_recognition"]["pairs"]}
+
+
+def run_seed(work: Path, seed: int, variants: list[str]) -> list[dict[str, Any]]:
+    from ganloc.pipeline.config import load_config
+    from ganloc.pipeline.experiment import run_pipeline, validate
+
+    cfg = load_config(preset="cpu-demo")
+    cfg["seed"] = seed
+    cfg["pose"]["enabled"] = False
+    validate(cfg)
+    base = work / f"seed{seed}"
+    base.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for v in variants:
+        change = VARIANTS[v][1]
+        c = json.loads(json.dumps(cfg))
+        run = base
+        if change is not None:
+            change(c)
+            validate(c)
+            run = work / f"seed{seed}-{v}"
+            if not run.exists():
+                run.mkdir()
+                for stage in _REUSED:  # hard links: the cached stages are only read
+                    subprocess.run(["cp", "-al", str(base / stage), str(run / stage)],
+                                   check=True)
+        t0 = time.perf_counter()
+        summary = run_pipeline(c, run)
+        rows.append({"variant": v, "seed": seed, "seconds": time.perf_counter() - t0,
+                     "layer": summary.get("layer"), "f1": _pr(summary),
+                     "reused": summary.get("reused_stages")})
+        print(v, seed, rows[-1]["f1"], flush=True)
+    return rows
+
+
+def _cell(xs: list[float]) -> str:
+    if not xs:
+        return "–"
+    if len(xs) == 1:
+        return f"{xs[0]:.3f}"
+    return f"{statistics.mean(xs):.3f} ± {statistics.stdev(xs):.3f}"
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return "(no results yet)"
+    queries = list(rows[0]["f1"])
+    lines = ["`ganloc demo`'s configuration (synthetic route, 200 places, 128 × 128, CycleGAN "
+             "cpu-demo preset 1,500 it), pose off; max F1 against the summer database, "
+             "tolerance ±1 frame, protocol \"single\"; mean ± standard deviation over the "
+             "seeds (`seed` of the configuration: route, CycleGAN and layer selection all "
+             "change with it).", ""]
+    for q in queries:
+        lines += [f"**{q} vs summer**", "", "| read-out | n | " + " | ".join(METHODS) + " |",
+                  "|---|---|" + "---|" * len(METHODS)]
+        for v, (desc, _) in VARIANTS.items():
+            rs = [r for r in rows if r["variant"] == v and q in r["f1"]]
+            if rs:
+                lines.append(f"| {desc} | {len(rs)} | " + " | ".join(
+                    _cell([r["f1"][q][m] for r in rs if m in r["f1"][q]]) for m in METHODS)
+                    + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, default=Path("runs/bench_demo_seeds"))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    if not args.report_only:
+        rows = load_rows(args.results)
+        for seed in args.seeds:
+            for row in run_seed(args.work, seed, args.variants):
+                rows = [r for r in rows if (r["variant"], r["seed"]) != (row["variant"], seed)]
+                rows.append(row)
+            save_rows(rows, args.results)
+            write_block("demo-seeds", "Synthetic-route study (issue 12)",
+                        markdown(merged_rows("demo_seeds")))
+    body = markdown(merged_rows("demo_seeds"))
+    write_block("demo-seeds", "Synthetic-route study (issue 12)", body)
+    print(body)
+
+
+if __name__ == "__main__":
+    main()
