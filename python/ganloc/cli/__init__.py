@@ -179,7 +179,7 @@ def _save_npy(path: Path, arr: Any) -> Path:
     """
     import numpy as np
 
-    from ganloc.utils.checkpoint import atomic_file
+    from ganloc.utils.files import atomic_file
 
     _check_out(path)
     with atomic_file(path) as f:

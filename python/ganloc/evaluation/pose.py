@@ -21,9 +21,9 @@ from typing import Any, Literal, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+import ganloc.viz as viz
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 from ganloc.geometry import rotation_error_deg
-from ganloc.utils.checkpoint import atomic_file
 
 __all__ = [
     "PoseErrors",
@@ -62,7 +62,8 @@ def check_poses(poses: Any, name: str = "poses", *, allow_empty: bool = False) -
                                    or np.issubdtype(arr.dtype, np.integer)):
         raise TypeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
     arr = arr.astype(np.float64, copy=False)
-    if arr.ndim != 2 or arr.shape[1] != 7:
+    check_ndim(arr, name, 2, "(N, 7)")
+    if arr.shape[1] != 7:
         raise ShapeError(f"{name}: expected shape (N, 7) [x, y, z, qw, qx, qy, qz], "
                          f"got {arr.shape}")
     if arr.shape[0] == 0 and not allow_empty:
@@ -306,7 +307,7 @@ def plot_trajectories(gt: Any, predictions: Mapping[str, Any],
     """Top-down plot of the ground-truth trajectory and each method's estimates (Fig. 8).
 
     Ground truth is drawn as a line, each method's per-frame estimates as markers joined
-    by a thin line. Written with matplotlib's Agg backend (no display needed).
+    by a thin line (drawn by :func:`ganloc.viz.plot_trajectories`; no display needed).
 
     Args:
         gt: (N, 7) ground-truth poses.
@@ -328,22 +329,7 @@ def plot_trajectories(gt: Any, predictions: Mapping[str, Any],
             :func:`check_poses`), mismatched counts, an invalid ``plane``, or a ``path``
             that is a directory or lacks a known image suffix.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
-
-    if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"path: expected a file path, got {type(path).__name__}")
-    out = Path(path)
-    if out.is_dir():
-        raise ParameterError(f"path: {out} is a directory; expected an image file name, "
-                             f"e.g. {out / 'trajectories.png'}")
-    formats = Figure().canvas.get_supported_filetypes()
-    fmt = out.suffix[1:].lower()
-    if fmt not in formats:
-        raise ParameterError(f"path: {out} needs an image suffix ({', '.join(sorted(formats))}); "
-                             f"got {out.suffix or 'none'!r}")
+    out, _ = viz.figure_path(path)
     g = check_poses(gt, "gt")
     preds = {}
     for name, p in predictions.items():
@@ -352,24 +338,4 @@ def plot_trajectories(gt: Any, predictions: Mapping[str, Any],
             raise ShapeError(f"predictions[{name!r}]: expected {g.shape[0]} poses like gt, "
                              f"got {arr.shape[0]}")
         preds[name] = arr
-    a, b = _plane_axes(g, plane)
-    fig = Figure(figsize=(6.0, 5.0))
-    ax = fig.add_subplot(1, 1, 1)
-    ax.plot(g[:, a], g[:, b], "k-", lw=2.0, label="GT")
-    markers = "os^vD<>p*h"
-    for i, (name, arr) in enumerate(preds.items()):
-        ax.plot(arr[:, a], arr[:, b], ls="-", lw=0.5, marker=markers[i % len(markers)],
-                ms=3, alpha=0.8, label=name)
-    ax.set_xlabel(f"{'xyz'[a]} (m)")
-    ax.set_ylabel(f"{'xyz'[b]} (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, lw=0.3)
-    ax.legend(loc="best", fontsize=8)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_file(out) as f:
-        fig.savefig(f, format=fmt, dpi=dpi)
-    return out
-
+    return viz.plot_trajectories(g, preds, out, _plane_axes(g, plane), title=title, dpi=dpi)

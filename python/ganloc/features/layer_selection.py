@@ -20,10 +20,12 @@ from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 
+import ganloc.viz as viz
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError, ShapeError
 from ganloc.features.extractor import FeatureExtractor, SizeLike
 from ganloc.features.fusion import DEFAULT_TAP, layer_names
+from ganloc.features.images import as_rgb_uint8
 from ganloc.models.cyclegan import ResnetGenerator
 
 __all__ = ["LayerSelection", "select_layer"]
@@ -276,18 +278,7 @@ def select_layer(
 
 
 # ---------------------------------------------------------------------- figures
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _show_image(item: Any) -> np.ndarray:
-    from ganloc.features.images import as_rgb_uint8
-
     if hasattr(item, "detach"):  # a (3, H, W) tensor in [-1, 1]
         t = (item.detach().float().cpu().clamp(-1, 1) + 1) * 127.5
         arr: np.ndarray = t.byte().permute(1, 2, 0).numpy()
@@ -296,23 +287,8 @@ def _show_image(item: Any) -> np.ndarray:
 
 
 def _bar_chart(res: LayerSelection, path: Path, labels: tuple[str, str]) -> Path:
-    plt = _plt()
-    names = list(res.f1)
-    vals = [res.f1[n] for n in names]
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.55 * len(names)), 3.6))
-    colors = ["tab:red" if n == res.best_layer else "tab:blue" for n in names]
-    ax.bar(range(len(names)), vals, color=colors)
-    ax.set_xticks(range(len(names)))
-    ax.set_xticklabels(names, rotation=45, ha="right")
-    ax.set_ylim(0, 1)
-    ax.set_ylabel("max F1")
-    ax.set_title(f"F1 per layer, {labels[0]} vs {labels[1]} ({res.n_places} places, tap={res.tap})")
-    for i, v in enumerate(vals):
-        ax.text(i, v + 0.01, f"{v:.2f}", ha="center", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return viz.plot_layer_f1(res.f1, res.best_layer, f"F1 per layer, {labels[0]} vs {labels[1]} "
+                             f"({res.n_places} places, tap={res.tap})", path)
 
 
 def _overview(
@@ -325,29 +301,11 @@ def _overview(
     labels: tuple[str, str],
     path: Path,
 ) -> Path:
-    plt = _plt()
     rows = []
     for j, i in enumerate(idx[:2]):
         rows.append((f"{labels[0]} #{i}", img_a[j], {n: maps_a[n][i] for n in names}))
         rows.append((f"{labels[1]} #{i}", img_b[j], {n: maps_b[n][i] for n in names}))
-    fig, axes = plt.subplots(
-        len(rows), len(names) + 1, figsize=(1.3 * (len(names) + 1), 1.4 * len(rows)), squeeze=False
-    )
-    for r, (lab, img, maps) in enumerate(rows):
-        axes[r][0].imshow(img)
-        axes[r][0].set_ylabel(lab, fontsize=7)
-        for k, n in enumerate(names):
-            axes[r][k + 1].imshow(maps[n], cmap="gray")
-            if r == 0:
-                axes[r][k + 1].set_title(n, fontsize=7)
-        for ax in axes[r]:
-            ax.set_xticks([])
-            ax.set_yticks([])
-    axes[0][0].set_title("input", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return viz.plot_layer_overview(names, rows, path)
 
 
 def _layer_grid(
@@ -361,30 +319,10 @@ def _layer_grid(
     f1: float,
     path: Path,
 ) -> Path:
-    plt = _plt()
-    k = len(idx)
-    fig, axes = plt.subplots(4, k, figsize=(1.8 * k, 7.0), squeeze=False)
-    rows = (
-        (f"{labels[0]}", img_a, None),
-        (f"{labels[0]} fused", None, fa),
-        (f"{labels[1]}", img_b, None),
-        (f"{labels[1]} fused", None, fb),
-    )
-    for r, (lab, imgs, maps) in enumerate(rows):
-        for j in range(k):
-            ax = axes[r][j]
-            if imgs is not None:
-                ax.imshow(imgs[j])
-            elif maps is not None:
-                ax.imshow(maps[j], cmap="gray")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if r == 0:
-                ax.set_title(f"place {idx[j]}", fontsize=8)
-            if j == 0:
-                ax.set_ylabel(lab, fontsize=8)
-    fig.suptitle(f"{name}: max F1 {f1:.3f}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    rows: list[tuple[str, Sequence[np.ndarray], bool]] = [
+        (f"{labels[0]}", img_a, False),
+        (f"{labels[0]} fused", list(fa), True),
+        (f"{labels[1]}", img_b, False),
+        (f"{labels[1]} fused", list(fb), True),
+    ]
+    return viz.plot_layer_grid(f"{name}: max F1 {f1:.3f}", [int(i) for i in idx], rows, path)

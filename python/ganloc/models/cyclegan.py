@@ -33,7 +33,7 @@ from typing import Any, Literal, Mapping, Optional, Union
 import torch
 from torch import nn
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import check_int
 from ganloc.utils.checkpoint import (
     CheckpointError,
     check_finite_tensors,
@@ -42,6 +42,8 @@ from ganloc.utils.checkpoint import (
 )
 
 __all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
     "GeneratorLayer",
     "NLayerDiscriminator",
     "ResnetBlock",
@@ -56,12 +58,11 @@ __all__ = [
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
-    if value < minimum:
-        raise ParameterError(f"{name}: must be >= {minimum}, got {value}")
-    return value
+#: ``format`` of the training checkpoints :class:`ganloc.training.CycleGANTrainer` writes
+#: (:func:`load_generator` requires their digest).
+CHECKPOINT_FORMAT = "ganloc.cyclegan"
+#: Their newest ``version``.
+CHECKPOINT_VERSION = 1
 
 
 class ResnetBlock(nn.Module):
@@ -157,10 +158,10 @@ class ResnetGenerator(nn.Module):
         use_dropout: bool = False,
     ) -> None:
         super().__init__()
-        _check_int("input_nc", input_nc, 1)
-        _check_int("output_nc", output_nc, 1)
-        _check_int("ngf", ngf, 1)
-        _check_int("n_blocks", n_blocks, 0)
+        check_int(input_nc, "input_nc", 1)
+        check_int(output_nc, "output_nc", 1)
+        check_int(ngf, "ngf", 1)
+        check_int(n_blocks, "n_blocks", 0)
         self.input_nc, self.output_nc, self.ngf, self.n_blocks = input_nc, output_nc, ngf, n_blocks
         self.use_dropout = bool(use_dropout)
         layers: list[nn.Module] = [
@@ -241,9 +242,9 @@ class NLayerDiscriminator(nn.Module):
 
     def __init__(self, input_nc: int = 3, ndf: int = 64, n_layers: int = 3) -> None:
         super().__init__()
-        _check_int("input_nc", input_nc, 1)
-        _check_int("ndf", ndf, 1)
-        _check_int("n_layers", n_layers, 1)
+        check_int(input_nc, "input_nc", 1)
+        check_int(ndf, "ndf", 1)
+        check_int(n_layers, "n_layers", 1)
         self.input_nc, self.ndf, self.n_layers = input_nc, ndf, n_layers
         kw, padw = 4, 1
         seq: list[nn.Module] = [
@@ -390,8 +391,6 @@ def load_generator(
         CheckpointError: Unreadable file, a ganloc checkpoint whose digest is missing or
             does not match, non-finite weights, or weights that do not form a generator.
     """
-    from ganloc.training.cyclegan import CHECKPOINT_FORMAT
-
     where = str(source) if not isinstance(source, Mapping) else "state_dict"
     obj: Mapping[str, Any] = (
         load_checkpoint(source, map_location) if not isinstance(source, Mapping) else source
@@ -414,13 +413,3 @@ def load_generator(
             f"{where}: weights do not match a ResnetGenerator(ngf={ngf}, n_blocks={n_blocks}): {e}"
         ) from e
     return g.to(map_location).eval()
-
-
-def check_image_batch(x: torch.Tensor, name: str = "x", channels: int = 3) -> None:
-    """Raise TypeError/ShapeError unless ``x`` is a floating (N, channels, H, W) tensor."""
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise TypeError(f"{name}: expected a floating tensor, got {x.dtype}")
-    if x.ndim != 4 or x.shape[1] != channels:
-        raise ShapeError(f"{name}: expected shape (N, {channels}, H, W), got {tuple(x.shape)}")

@@ -7,21 +7,19 @@ code. RNG states are stored as uint8 tensors, image pools as stacked tensors.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
-import secrets
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, BinaryIO, Optional, Union
+from typing import Any, Optional, Union
 
 import torch
 
 from ganloc.exceptions import CheckpointError
 
-__all__ = ["CheckpointError", "atomic_file", "check_finite_tensors", "load_checkpoint",
-           "save_checkpoint", "state_digest", "verify_digest"]
+__all__ = ["CheckpointError", "check_finite_tensors", "load_checkpoint", "save_checkpoint",
+           "state_digest", "verify_digest"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -53,42 +51,6 @@ def save_checkpoint(path: PathLike, state: Mapping[str, Any]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return dest
-
-
-@contextlib.contextmanager
-def atomic_file(path: PathLike) -> Iterator[BinaryIO]:
-    """Open a temporary file next to ``path`` for writing; on success it replaces ``path``.
-
-    The temporary file (``.<name>.<random>.tmp`` in the same folder, created with the
-    usual umask permissions) is flushed to disk and renamed over ``path`` when the block
-    ends; if the block raises (or is interrupted) it is removed and ``path`` is untouched,
-    so no half-written file ever appears under the final name.
-
-    Args:
-        path: The destination file; its folder must exist.
-
-    Yields:
-        The open binary file.
-    """
-    dest = Path(path)
-    for _ in range(100):
-        tmp = dest.with_name(f".{dest.name}.{secrets.token_hex(4)}.tmp")
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-            break
-        except FileExistsError:
-            continue
-    else:  # pragma: no cover - 100 collisions of 32 random bits
-        raise FileExistsError(f"cannot create a temporary file next to {dest}")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def load_checkpoint(

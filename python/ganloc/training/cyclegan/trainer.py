@@ -1,29 +1,12 @@
-"""Multi-condition CycleGAN training (paper section III-A, Eq. 1-3) with exact resume.
+"""The multi-condition CycleGAN trainer: :class:`CycleGANTrainer` and :func:`train_cyclegan`.
 
-Domain A is the union of M conditions sampled in balance, domain B one condition. The
-training step is the official one (pytorch-CycleGAN-and-pix2pix ``CycleGANModel``):
-``G_A`` (= the paper's G_AB) and ``G_B`` (= G_BA) are updated together by one Adam
-optimiser on
+See :mod:`ganloc.training.cyclegan` for the objective and the run directory's layout; the
+checkpoint and RNG state live in :mod:`ganloc.training.cyclegan.state`, the figures are drawn
+by :mod:`ganloc.viz`.
 
-    L_G = L_GAN(G_A, D_A) + L_GAN(G_B, D_B) + omega (|G_B(G_A(a)) - a|_1 + |G_A(G_B(b)) - b|_1)
-          [+ lambda_id (|G_A(b) - b|_1 + |G_B(a) - a|_1)]
-
-with the discriminators frozen, then ``D_A`` (judges B) and ``D_B`` (judges A) by a second
-Adam on ``0.5 (L(D(real), 1) + L(D(pool(fake)), 0))`` each.
-
-A run directory holds::
-
-    config.json           resolved configuration (+ conditions and sizes)
-    losses.csv            one row per iteration
-    loss_curve.png        Fig. 4: L_G (Eq. 3) and the discriminator losses vs iteration
-    translations.png      Fig. 3-like grid of G_AB / G_BA translations (also samples/)
-    checkpoints/latest.pt full training state, written atomically (+ iter_<n>.pt)
-    latest_net_G_A.pth .. latest_net_D_B.pth   bare state_dicts in the official layout
-
-Checkpoints hold only tensors, numbers, strings and containers, so they load with
-``torch.load(weights_only=True)``. All randomness of the data pipeline and the image pools
-comes from counter-based streams keyed by (seed, iteration), so a resumed CPU run
-reproduces the loss sequence of an uninterrupted one bit for bit.
+This file is longer than ganloc's ~600-line guide (about 730 lines) for a reason: it is one
+class whose step, loop, state and output methods share the four networks, both optimisers,
+the image pools and the sampler; splitting it further would pass that state around instead.
 """
 
 from __future__ import annotations
@@ -33,10 +16,9 @@ import csv
 import itertools
 import json
 import os
-import random
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Sequence, Union
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -44,90 +26,45 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
+import ganloc.viz as viz
 from ganloc._logging import logger
-from ganloc.exceptions import ParameterError
+from ganloc.exceptions import CheckpointError, ParameterError
 from ganloc.features.images import as_rgb_uint8, to_network_input
-from ganloc.models.cyclegan import NLayerDiscriminator, ResnetGenerator, define_D, define_G
+from ganloc.models.cyclegan import (
+    CHECKPOINT_FORMAT,
+    NLayerDiscriminator,
+    ResnetGenerator,
+    define_D,
+    define_G,
+)
 from ganloc.training.config import CycleGANConfig
+from ganloc.training.cyclegan.state import (
+    LOSS_COLUMNS,
+    cpu_state_dict,
+    load_training_state,
+    read_loss_log,
+    training_state,
+    truncate_loss_log,
+)
 from ganloc.training.image_pool import ImagePool
 from ganloc.training.losses import GANLoss
 from ganloc.training.sampling import UnpairedSampler, center_view
 from ganloc.utils.budget import CYCLEGAN_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
-from ganloc.utils.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
-    save_checkpoint,
-    state_digest,
-)
+from ganloc.utils.checkpoint import load_checkpoint, save_checkpoint, state_digest
 from ganloc.utils.rundir import new_run_dir, resolve_device
 
-__all__ = ["LOSS_COLUMNS", "CycleGANTrainer", "train_cyclegan"]
+if TYPE_CHECKING:
+    from ganloc.data.base import Route
+
+__all__ = ["CycleGANTrainer", "cpu_has_native_bf16", "resolve_amp", "train_cyclegan"]
 
 PathLike = Union[str, "os.PathLike[str]"]
-CHECKPOINT_FORMAT = "ganloc.cyclegan"
-CHECKPOINT_VERSION = 1
 _STREAM_POOL = 15
-
-#: Columns of ``losses.csv`` after ``iteration``: the generator objective of Eq. 3 (``G``),
-#: its parts, the discriminator losses, the learning rate and the step time.
-LOSS_COLUMNS: tuple[str, ...] = (
-    "G",
-    "G_A",
-    "G_B",
-    "cycle_A",
-    "cycle_B",
-    "idt_A",
-    "idt_B",
-    "feat",
-    "D_A",
-    "D_B",
-)
-
 
 def _set_requires_grad(nets: Sequence[nn.Module], flag: bool) -> None:
     for net in nets:
         for p in net.parameters():
             p.requires_grad_(flag)
-
-
-def _rng_state() -> dict[str, Any]:
-    """Torch / CUDA / NumPy (legacy) / Python RNG states as tensors, numbers and lists."""
-    np_state: tuple[Any, ...] = tuple(np.random.get_state(legacy=True))
-    py_state = random.getstate()
-    st: dict[str, Any] = {
-        "torch": torch.get_rng_state(),
-        "numpy": {
-            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
-            "pos": int(np_state[2]),
-            "has_gauss": int(np_state[3]),
-            "cached_gaussian": float(np_state[4]),
-        },
-        "python": {
-            "version": int(py_state[0]),
-            "state": torch.tensor(py_state[1], dtype=torch.int64),
-        },
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():  # type: ignore[no-untyped-call]
-        st["cuda"] = [s.cpu() for s in torch.cuda.get_rng_state_all()]
-    return st
-
-
-def _set_rng_state(st: Mapping[str, Any]) -> None:
-    torch.set_rng_state(st["torch"].cpu())
-    n = st["numpy"]
-    np.random.set_state(
-        (
-            "MT19937",
-            n["keys"].numpy().astype(np.uint32),
-            n["pos"],
-            n["has_gauss"],
-            n["cached_gaussian"],
-        )
-    )
-    p = st["python"]
-    random.setstate((p["version"], tuple(int(v) for v in p["state"].tolist()), None))
-    if "cuda" in st and torch.cuda.is_available() and len(st["cuda"]) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(st["cuda"])
 
 
 def _encoder_activations(gen: ResnetGenerator, x: torch.Tensor,
@@ -161,10 +98,6 @@ def resolve_amp(amp: str, device: torch.device) -> str:
     if amp == "auto":
         return "bf16" if device.type == "cpu" and cpu_has_native_bf16() else "none"
     return amp
-
-
-def _cpu_state_dict(net: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
 
 
 class CycleGANTrainer:
@@ -261,7 +194,7 @@ class CycleGANTrainer:
     def from_route(
         cls,
         config: CycleGANConfig,
-        route: Any,
+        route: Route,
         domain_a: Sequence[str],
         domain_b: str,
         **kwargs: Any,
@@ -270,7 +203,7 @@ class CycleGANTrainer:
 
         Args:
             config: The configuration.
-            route: A route with ``images`` (condition -> paths) and ``load_image``.
+            route: The route.
             domain_a: The M conditions of domain A (paper: e.g. summer, fall, winter).
             domain_b: The condition of domain B (paper: spring).
             **kwargs: ``run_dir``, ``runs_root``, ``name``.
@@ -280,7 +213,7 @@ class CycleGANTrainer:
                 raise ParameterError(
                     f"condition {c!r} is not in the route (it has {list(route.images)})"
                 )
-        reader = getattr(route, "reader", None) or getattr(route, "_reader", None)
+        reader = route.reader
         return cls(
             config,
             {c: list(route.images[c]) for c in domain_a},
@@ -465,7 +398,7 @@ class CycleGANTrainer:
         run = self.run_dir
         self._write_config()
         csv_path = run / "losses.csv"
-        self._truncate_csv(csv_path)
+        truncate_loss_log(csv_path, self.iteration)
         new_file = not csv_path.exists()
         logger.info(
             "CycleGAN training in %s: iterations %d -> %d on %s (%s)",
@@ -574,22 +507,8 @@ class CycleGANTrainer:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        """The full training state (weights-only loadable)."""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "iteration": self.iteration,
-            "config": self.config.to_dict(),
-            "conditions": list(self.sampler.conditions),
-            **{k: _cpu_state_dict(v) for k, v in self.nets.items()},
-            "opt_G": self.opt_G.state_dict(),
-            "opt_D": self.opt_D.state_dict(),
-            "sched_G": self.sched_G.state_dict(),
-            "sched_D": self.sched_D.state_dict(),
-            "pool_A": self.pool_A.state_dict(),
-            "pool_B": self.pool_B.state_dict(),
-            "rng": _rng_state(),
-        }
+        """The full training state (weights-only loadable; :func:`.state.training_state`)."""
+        return training_state(self)
 
     def load_state_dict(self, state: Mapping[str, Any], where: str = "checkpoint") -> None:
         """Restore :meth:`state_dict` output (networks, optimisers, schedulers, pools, RNGs).
@@ -598,49 +517,7 @@ class CycleGANTrainer:
             CheckpointError: Not a ganloc CycleGAN checkpoint, or it does not fit this
                 trainer's networks.
         """
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(
-                f"{where}: not a ganloc CycleGAN training checkpoint "
-                f"(format={state.get('format')!r}); for bare generator weights "
-                f"use ganloc.models.load_generator"
-            )
-        if (
-            "digest" in state
-            and state_digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]
-        ):
-            raise CheckpointError(f"{where}: checksum mismatch, the checkpoint is corrupted")
-        if int(state.get("version", -1)) > CHECKPOINT_VERSION:
-            raise CheckpointError(
-                f"{where}: checkpoint version {state.get('version')} is newer "
-                f"than this ganloc ({CHECKPOINT_VERSION})"
-            )
-        try:
-            for k, net in self.nets.items():
-                net.load_state_dict(state[k], strict=True)
-            self.opt_G.load_state_dict(state["opt_G"])
-            self.opt_D.load_state_dict(state["opt_D"])
-            self.sched_G.load_state_dict(state["sched_G"])
-            self.sched_D.load_state_dict(state["sched_D"])
-            self.pool_A.load_state_dict(state["pool_A"], self.device)
-            self.pool_B.load_state_dict(state["pool_B"], self.device)
-            self.iteration = int(state["iteration"])
-            _set_rng_state(state["rng"])
-        except CheckpointError:
-            raise
-        except (KeyError, RuntimeError, ValueError, TypeError) as e:
-            raise CheckpointError(f"{where}: incomplete or mismatched training state: {e}") from e
-        # optimisers restore the lr of the saved param groups; the schedulers own it
-        for opt, sched in ((self.opt_G, self.sched_G), (self.opt_D, self.sched_D)):
-            for group, lr in zip(opt.param_groups, sched.get_last_lr()):
-                group["lr"] = lr
-        saved = list(state.get("conditions", []))
-        if saved != list(self.sampler.conditions):
-            logger.warning(
-                "%s: conditions %s differ from this run's %s; sampling changes",
-                where,
-                saved,
-                list(self.sampler.conditions),
-            )
+        load_training_state(self, state, where)
 
     def save(self, path: Optional[PathLike] = None) -> Path:
         """Write the full state atomically (default ``run_dir/checkpoints/latest.pt``)."""
@@ -656,7 +533,7 @@ class CycleGANTrainer:
         out = []
         for k, net in self.nets.items():
             out.append(
-                save_checkpoint(Path(directory) / f"{prefix}_net_{k}.pth", _cpu_state_dict(net))
+                save_checkpoint(Path(directory) / f"{prefix}_net_{k}.pth", cpu_state_dict(net))
             )
         return out
 
@@ -703,7 +580,7 @@ class CycleGANTrainer:
             run_dir = path.parent.parent
         trainer = cls(config, domain_a, domain_b, run_dir=run_dir, reader=reader)
         trainer.load_state_dict(state, where=str(path))
-        trainer._load_history()
+        trainer.history = read_loss_log(trainer.run_dir / "losses.csv", trainer.iteration)
         logger.info("resumed %s at iteration %d", path, trainer.iteration)
         return trainer
 
@@ -721,72 +598,16 @@ class CycleGANTrainer:
         tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
         os.replace(tmp, self.run_dir / "config.json")
 
-    def _truncate_csv(self, path: Path) -> None:
-        """Drop rows past the current iteration (left by a run that died after its checkpoint)."""
-        if not path.exists():
-            return
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
-        if not rows:
-            path.unlink()
-            return
-        keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= self.iteration]
-        if len(keep) != len(rows):
-            tmp = path.with_suffix(".csv.tmp")
-            with open(tmp, "w", newline="") as fh:
-                csv.writer(fh).writerows(keep)
-            os.replace(tmp, path)
-
-    def _load_history(self) -> None:
-        path = self.run_dir / "losses.csv"
-        self.history = []
-        if not path.exists():
-            return
-        with open(path, newline="") as fh:
-            for r in csv.DictReader(fh):
-                if int(r["iteration"]) <= self.iteration:
-                    self.history.append(
-                        {k: float(r[k]) for k in ("iteration", *LOSS_COLUMNS, "lr", "seconds")}
-                    )
-
     def plot_losses(self, path: Optional[PathLike] = None) -> Optional[Path]:
-        """Fig. 4: the Eq. 3 generator loss and the discriminator losses vs iteration."""
+        """Fig. 4: the Eq. 3 generator loss and the discriminator losses vs iteration.
+
+        Drawn by :func:`ganloc.viz.plot_losses` into ``path`` (default
+        ``run_dir/loss_curve.png``); nothing (None) before the first iteration.
+        """
         if not self.history:
             return None
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         dest = Path(path) if path is not None else self.run_dir / "loss_curve.png"
-        it = np.array([h["iteration"] for h in self.history])
-        fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-        win = max(1, len(it) // 50)
-        kernel = np.ones(win) / win
-
-        def smooth(v: np.ndarray) -> np.ndarray:
-            return np.convolve(v, kernel, mode="valid") if len(v) >= win else v
-
-        g = np.array([h["G"] for h in self.history])
-        axes[0].plot(it, g, color="tab:blue", alpha=0.3, lw=0.8, label="per iteration")
-        axes[0].plot(it[win - 1 :], smooth(g), color="tab:blue", lw=1.6, label=f"mean of {win}")
-        axes[0].set(xlabel="iteration", ylabel="loss", title="generator loss (Eq. 3)")
-        axes[0].legend(fontsize=8)
-        for key, col in (
-            ("D_A", "tab:red"),
-            ("D_B", "tab:green"),
-            ("cycle_A", "tab:purple"),
-            ("cycle_B", "tab:orange"),
-        ):
-            v = np.array([h[key] for h in self.history])
-            axes[1].plot(it[win - 1 :], smooth(v), color=col, lw=1.2, label=key)
-        axes[1].set(xlabel="iteration", ylabel="loss", title="parts (moving mean)")
-        axes[1].legend(fontsize=8)
-        fig.tight_layout()
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(dest, dpi=110)
-        plt.close(fig)
-        return dest
+        return viz.plot_losses(self.history, dest)
 
     def _sample_batch(self) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
         if self._samples is None:
@@ -833,12 +654,11 @@ class CycleGANTrainer:
 
     @torch.no_grad()
     def save_translations(self, path: Optional[PathLike] = None) -> Path:
-        """Fig. 3-like grid: A images -> G_AB -> G_BA(G_AB) and B -> G_BA -> G_AB(G_BA)."""
-        import matplotlib
+        """Fig. 3-like grid: A images -> G_AB -> G_BA(G_AB) and B -> G_BA -> G_AB(G_BA).
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+        Drawn by :func:`ganloc.viz.plot_translations` into ``path`` (default
+        ``run_dir/translations.png``, copied to ``run_dir/samples/iter_<n>.png``).
+        """
         real_a, real_b, labels = self._sample_batch()
         rows: list[tuple[str, list[torch.Tensor]]] = []
         for g in (self.G_A, self.G_B):
@@ -855,28 +675,13 @@ class CycleGANTrainer:
             rows.append((f"A: {lab}", [real_a[i], fa[i], ra[i]]))
         for i in range(real_b.shape[0]):
             rows.append(("B", [real_b[i], fb[i], rb[i]]))
-        fig, axes = plt.subplots(len(rows), 3, figsize=(6.0, 2.0 * len(rows)), squeeze=False)
-        titles = ("input", "G_AB(a) / G_BA(b)", "reconstruction")
-        for r, (lab, ims) in enumerate(rows):
-            for k, im in enumerate(ims):
-                ax = axes[r][k]
-                ax.imshow(((im.float().clamp(-1, 1) + 1) / 2).permute(1, 2, 0).cpu().numpy())
-                ax.set_xticks([])
-                ax.set_yticks([])
-                if r == 0:
-                    ax.set_title(titles[k], fontsize=8)
-                if k == 0:
-                    ax.set_ylabel(lab, fontsize=8)
-        fig.suptitle(f"iteration {self.iteration}", fontsize=9)
-        fig.tight_layout()
+        images = [(lab, [((im.float().clamp(-1, 1) + 1) / 2).permute(1, 2, 0).cpu().numpy()
+                         for im in ims]) for lab, ims in rows]
         dest = Path(path) if path is not None else self.run_dir / "translations.png"
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(dest, dpi=100)
-        if path is None:
-            (self.run_dir / "samples").mkdir(exist_ok=True)
-            fig.savefig(self.run_dir / "samples" / f"iter_{self.iteration:07d}.png", dpi=100)
-        plt.close(fig)
-        return dest
+        copies = ([self.run_dir / "samples" / f"iter_{self.iteration:07d}.png"]
+                  if path is None else [])
+        return viz.plot_translations(images, ("input", "G_AB(a) / G_BA(b)", "reconstruction"),
+                                     f"iteration {self.iteration}", dest, copies)
 
 
 def train_cyclegan(

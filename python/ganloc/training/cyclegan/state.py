@@ -1,0 +1,204 @@
+"""Checkpoint and RNG state of a CycleGAN training run: everything a resume restores.
+
+:func:`training_state` is what ``checkpoints/latest.pt`` holds (tensors, numbers, strings
+and containers only, so it loads with ``torch.load(weights_only=True)``);
+:func:`load_training_state` puts it back into a trainer, checking format, digest and
+version first. The loss log (``losses.csv``, :data:`LOSS_COLUMNS`) is cut back to the
+checkpoint's iteration on resume, so a resumed run reproduces an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import random
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ganloc._logging import logger
+from ganloc.exceptions import CheckpointError
+from ganloc.models.cyclegan import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+from ganloc.utils.checkpoint import state_digest
+
+if TYPE_CHECKING:
+    from ganloc.training.cyclegan.trainer import CycleGANTrainer
+
+__all__ = [
+    "LOSS_COLUMNS",
+    "cpu_state_dict",
+    "load_training_state",
+    "read_loss_log",
+    "rng_state",
+    "set_rng_state",
+    "training_state",
+    "truncate_loss_log",
+]
+
+#: Columns of ``losses.csv`` after ``iteration``: the generator objective of Eq. 3 (``G``),
+#: its parts, the discriminator losses, the learning rate and the step time.
+LOSS_COLUMNS: tuple[str, ...] = (
+    "G",
+    "G_A",
+    "G_B",
+    "cycle_A",
+    "cycle_B",
+    "idt_A",
+    "idt_B",
+    "feat",
+    "D_A",
+    "D_B",
+)
+
+
+def rng_state() -> dict[str, Any]:
+    """Torch / CUDA / NumPy (legacy) / Python RNG states as tensors, numbers and lists."""
+    np_state: tuple[Any, ...] = tuple(np.random.get_state(legacy=True))
+    py_state = random.getstate()
+    st: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": {
+            "version": int(py_state[0]),
+            "state": torch.tensor(py_state[1], dtype=torch.int64),
+        },
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # type: ignore[no-untyped-call]
+        st["cuda"] = [s.cpu() for s in torch.cuda.get_rng_state_all()]
+    return st
+
+
+def set_rng_state(st: Mapping[str, Any]) -> None:
+    """Restore the RNG states :func:`rng_state` captured (CUDA only on as many devices)."""
+    torch.set_rng_state(st["torch"].cpu())
+    n = st["numpy"]
+    np.random.set_state(
+        (
+            "MT19937",
+            n["keys"].numpy().astype(np.uint32),
+            n["pos"],
+            n["has_gauss"],
+            n["cached_gaussian"],
+        )
+    )
+    p = st["python"]
+    random.setstate((p["version"], tuple(int(v) for v in p["state"].tolist()), None))
+    if "cuda" in st and torch.cuda.is_available() and len(st["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def cpu_state_dict(net: nn.Module) -> dict[str, torch.Tensor]:
+    """``net``'s state_dict as contiguous CPU tensors (what checkpoints store)."""
+    return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+
+
+def training_state(trainer: CycleGANTrainer) -> dict[str, Any]:
+    """The full training state of ``trainer`` (weights-only loadable)."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "iteration": trainer.iteration,
+        "config": trainer.config.to_dict(),
+        "conditions": list(trainer.sampler.conditions),
+        **{k: cpu_state_dict(v) for k, v in trainer.nets.items()},
+        "opt_G": trainer.opt_G.state_dict(),
+        "opt_D": trainer.opt_D.state_dict(),
+        "sched_G": trainer.sched_G.state_dict(),
+        "sched_D": trainer.sched_D.state_dict(),
+        "pool_A": trainer.pool_A.state_dict(),
+        "pool_B": trainer.pool_B.state_dict(),
+        "rng": rng_state(),
+    }
+
+
+def load_training_state(trainer: CycleGANTrainer, state: Mapping[str, Any],
+                        where: str = "checkpoint") -> None:
+    """Restore :func:`training_state` output (networks, optimisers, pools, RNGs, ...).
+
+    Raises:
+        CheckpointError: Not a ganloc CycleGAN checkpoint, or it does not fit this
+            trainer's networks.
+    """
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{where}: not a ganloc CycleGAN training checkpoint "
+            f"(format={state.get('format')!r}); for bare generator weights "
+            f"use ganloc.models.load_generator"
+        )
+    if (
+        "digest" in state
+        and state_digest({k: v for k, v in state.items() if k != "digest"}) != state["digest"]
+    ):
+        raise CheckpointError(f"{where}: checksum mismatch, the checkpoint is corrupted")
+    if int(state.get("version", -1)) > CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{where}: checkpoint version {state.get('version')} is newer "
+            f"than this ganloc ({CHECKPOINT_VERSION})"
+        )
+    try:
+        for k, net in trainer.nets.items():
+            net.load_state_dict(state[k], strict=True)
+        trainer.opt_G.load_state_dict(state["opt_G"])
+        trainer.opt_D.load_state_dict(state["opt_D"])
+        trainer.sched_G.load_state_dict(state["sched_G"])
+        trainer.sched_D.load_state_dict(state["sched_D"])
+        trainer.pool_A.load_state_dict(state["pool_A"], trainer.device)
+        trainer.pool_B.load_state_dict(state["pool_B"], trainer.device)
+        trainer.iteration = int(state["iteration"])
+        set_rng_state(state["rng"])
+    except CheckpointError:
+        raise
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{where}: incomplete or mismatched training state: {e}") from e
+    # optimisers restore the lr of the saved param groups; the schedulers own it
+    for opt, sched in ((trainer.opt_G, trainer.sched_G), (trainer.opt_D, trainer.sched_D)):
+        for group, lr in zip(opt.param_groups, sched.get_last_lr()):
+            group["lr"] = lr
+    saved = list(state.get("conditions", []))
+    if saved != list(trainer.sampler.conditions):
+        logger.warning(
+            "%s: conditions %s differ from this run's %s; sampling changes",
+            where,
+            saved,
+            list(trainer.sampler.conditions),
+        )
+
+
+def truncate_loss_log(path: Path, iteration: int) -> None:
+    """Drop rows past ``iteration`` (left by a run that died after its checkpoint)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        path.unlink()
+        return
+    keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= iteration]
+    if len(keep) != len(rows):
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as fh:
+            csv.writer(fh).writerows(keep)
+        os.replace(tmp, path)
+
+
+def read_loss_log(path: Path, iteration: int) -> list[dict[str, float]]:
+    """The rows of a loss log up to ``iteration`` (empty when there is no log)."""
+    history: list[dict[str, float]] = []
+    if not path.exists():
+        return history
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            if int(r["iteration"]) <= iteration:
+                history.append(
+                    {k: float(r[k]) for k in ("iteration", *LOSS_COLUMNS, "lr", "seconds")}
+                )
+    return history
