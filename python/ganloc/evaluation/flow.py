@@ -29,7 +29,8 @@ import numpy.typing as npt
 
 import ganloc._core as _core
 from ganloc._logging import logger
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.evaluation.metrics import EvalResult, GroundTruth, evaluate_matches
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 
 __all__ = [
     "FlowMatches",
@@ -80,8 +81,9 @@ class FlowMatches:
         idx = self.best_index if hidden == "no_match" else self.position
         return idx.astype(np.int64), self.confidence.astype(np.float64)
 
-    def evaluate(self, gt: Any, *, hidden: Literal["no_match", "sweep"] = "no_match",
-                 **kwargs: Any) -> Any:
+    def evaluate(self, gt: Union[GroundTruth, npt.ArrayLike], *,
+                 hidden: Literal["no_match", "sweep"] = "no_match",
+                 **kwargs: Any) -> EvalResult:
         """Evaluate through :func:`ganloc.evaluation.metrics.evaluate_matches`.
 
         Args:
@@ -89,10 +91,8 @@ class FlowMatches:
             hidden: See :meth:`matches`.
             **kwargs: Passed on (``protocol``, ``soft``).
         """
-        from ganloc.evaluation import metrics
-
         idx, conf = self.matches(hidden)
-        return metrics.evaluate_matches(idx, conf, gt, higher_is_better=True, **kwargs)
+        return evaluate_matches(idx, conf, gt, higher_is_better=True, **kwargs)
 
 
 def _hog_numpy(a: npt.NDArray[np.float64], cell: int, block: int, nbins: int
@@ -170,8 +170,7 @@ def hog_descriptors(images: npt.ArrayLike, *, cell: int = 8, block: int = 2, nbi
         raise TypeError(f"images: expected dtype uint8 or float, got {a.dtype}")
     if a.ndim == 2:
         a = a[None]
-    if a.ndim != 3:
-        raise ShapeError(f"images: expected (N, H, W) grayscale images, got shape {a.shape}")
+    check_ndim(a, "images", 3, "(N, H, W) grayscale")
     if a.dtype.kind == "f":
         if a.size and (not np.isfinite(a).all() or a.min() < 0 or a.max() > 1):
             raise ParameterError("images: float images must be finite and lie in [0, 1]")
@@ -207,7 +206,9 @@ def cosine_similarity(a: npt.ArrayLike, b: npt.ArrayLike) -> npt.NDArray[np.floa
     """
     x = np.asarray(a, dtype=np.float32)
     y = np.asarray(b, dtype=np.float32)
-    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
+    check_ndim(x, "a", 2, "(Q, F)")
+    check_ndim(y, "b", 2, "(D, F)")
+    if x.shape[1] != y.shape[1]:
         raise ShapeError(f"b: descriptors must be (Q, F) and (D, F), got {x.shape} and {y.shape}")
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         raise NonFiniteError("a/b: descriptors contain non-finite values")
@@ -234,7 +235,8 @@ def similarity_to_cost(similarity: npt.ArrayLike, eps: float = 1e-3) -> npt.NDAr
     return (1.0 / np.clip(z, eps, 1.0)).astype(np.float32)
 
 
-def estimate_hidden_cost(cost: npt.ArrayLike, gt: Any = None) -> float:
+def estimate_hidden_cost(cost: npt.ArrayLike,
+                         gt: Union[GroundTruth, npt.ArrayLike, None] = None) -> float:
     """Estimate the non-matching cost W from the data (cf. PRBonn's estimate_non_match_cost).
 
     W is the threshold that best separates costs of likely matches from costs of
@@ -251,7 +253,8 @@ def estimate_hidden_cost(cost: npt.ArrayLike, gt: Any = None) -> float:
         The estimated W (finite).
     """
     c = np.asarray(cost, dtype=np.float64)
-    if c.ndim != 2 or c.size == 0:
+    check_ndim(c, "cost", 2, "(Q, D)")
+    if c.size == 0:
         raise ShapeError(f"cost: expected a non-empty (Q, D) array, got shape {c.shape}")
     if not np.isfinite(c).all():
         raise NonFiniteError("cost: contains non-finite values")
@@ -259,8 +262,8 @@ def estimate_hidden_cost(cost: npt.ArrayLike, gt: Any = None) -> float:
         pos = c.min(axis=1)
         neg = np.median(c, axis=1)
     else:
-        if hasattr(gt, "to_dense"):
-            mask = np.asarray(gt.to_dense("hard"), dtype=bool)
+        if isinstance(gt, GroundTruth):
+            mask = gt.to_dense("hard")
         else:
             mask = np.asarray(gt, dtype=bool)
         if mask.shape != c.shape:
@@ -305,8 +308,7 @@ def flow_match(
     c = np.asarray(cost)
     if c.dtype.kind not in "fiu" or c.dtype == np.bool_:
         raise TypeError(f"cost: expected a float array, got dtype {c.dtype}")
-    if c.ndim != 2:
-        raise TypeError(f"cost: expected a 2-D (Q, D) array, got shape {c.shape}")
+    check_ndim(c, "cost", 2, "(Q, D)")
     c = np.ascontiguousarray(c, dtype=np.float32)
     if isinstance(hidden_cost, str):
         if hidden_cost != "auto":

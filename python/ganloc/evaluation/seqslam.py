@@ -46,7 +46,8 @@ import numpy.typing as npt
 import ganloc._core as _core
 import ganloc.presets as _presets
 from ganloc._logging import logger
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.evaluation.metrics import EvalResult, GroundTruth, evaluate_matches
+from ganloc.exceptions import ParameterError, ShapeError, check_int, check_ndim
 
 __all__ = [
     "PRESETS",
@@ -157,8 +158,9 @@ class SequenceMatches:
         idx = np.where(self.valid, self.best_index, -1).astype(np.int64)
         return idx, np.where(self.valid, c, 1.0).astype(np.float64)
 
-    def evaluate(self, gt: Any, *, confidence: Literal["ratio", "score"] = "ratio",
-                 **kwargs: Any) -> Any:
+    def evaluate(self, gt: Union[GroundTruth, npt.ArrayLike], *,
+                 confidence: Literal["ratio", "score"] = "ratio",
+                 **kwargs: Any) -> EvalResult:
         """Evaluate through :func:`ganloc.evaluation.metrics.evaluate_matches`.
 
         Args:
@@ -169,10 +171,8 @@ class SequenceMatches:
         Returns:
             The metrics module's ``EvalResult``.
         """
-        from ganloc.evaluation import metrics
-
         idx, conf = self.matches(confidence)
-        return metrics.evaluate_matches(idx, conf, gt, higher_is_better=False, **kwargs)
+        return evaluate_matches(idx, conf, gt, higher_is_better=False, **kwargs)
 
     def score_matrix(self) -> npt.NDArray[np.float32]:
         """A finite copy of :attr:`scores` (lower = better) for the matrix metrics.
@@ -192,14 +192,6 @@ class SequenceMatches:
         return s
 
 
-def _check_int(x: Any, name: str, minimum: int) -> int:
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
-        raise TypeError(f"{name}: expected an int, got {type(x).__name__}")
-    if x < minimum:
-        raise ParameterError(f"{name}: must be >= {minimum}, got {x}")
-    return int(x)
-
-
 def _images(x: Any, name: str) -> npt.NDArray[Any]:
     """(N, H, W) or (N, H, W, 3) array of images, uint8 or float in [0, 1]."""
     if x is None or isinstance(x, (str, bytes)):
@@ -211,7 +203,8 @@ def _images(x: Any, name: str) -> npt.NDArray[Any]:
         a = a[None]
     if a.ndim == 4 and a.shape[-1] == 1:
         a = a[..., 0]
-    if a.ndim not in (3, 4) or (a.ndim == 4 and a.shape[-1] not in (3, 4)):
+    check_ndim(a, name, (3, 4), "(N, H, W[, 3])")
+    if a.ndim == 4 and a.shape[-1] not in (3, 4):
         raise ShapeError(f"{name}: expected (N, H, W) or (N, H, W, 3) images, got shape {a.shape}")
     if a.shape[1] == 0 or a.shape[2] == 0:
         raise ShapeError(f"{name}: images must be at least 1 x 1 pixels, got shape {a.shape}")
@@ -250,14 +243,13 @@ def patch_normalize(images: npt.ArrayLike, patch_size: int = 8, mode: int = 1
     Returns:
         (N, H, W) uint8.
     """
-    s = _check_int(patch_size, "patch_size", 1)
+    s = check_int(patch_size, "patch_size", 1)
     if mode not in (0, 1):
         raise ParameterError(f"mode: must be 0 or 1, got {mode!r}")
     x = np.asarray(images, dtype=np.float64)
     if x.ndim == 2:
         x = x[None]
-    if x.ndim != 3:
-        raise ShapeError(f"images: expected (N, H, W), got shape {x.shape}")
+    check_ndim(x, "images", 3, "(N, H, W)")
     out = np.empty(x.shape, dtype=np.float64)
     _, h, w = x.shape
     for r0 in range(0, h, s):
@@ -370,10 +362,9 @@ def sad_matrix(q: npt.ArrayLike, db: npt.ArrayLike, *, threads: Optional[int] = 
         a = np.asarray(x)
         if a.dtype.kind not in "uif" or a.dtype == np.bool_:
             raise TypeError(f"{name}: expected a uint8 or float array, got dtype {a.dtype}")
+        check_ndim(a, name, (2, 3))
         if a.ndim == 2:
             a = a[None]
-        if a.ndim != 3:
-            raise TypeError(f"{name}: expected a 2-D or 3-D array, got shape {a.shape}")
         arrs.append(a)
     qa, da = arrs
     if not (qa.dtype == np.uint8 and da.dtype == np.uint8):
@@ -399,12 +390,11 @@ def enhance_contrast(diff: npt.ArrayLike, r: int = 10, *, overwrite: bool = Fals
     Returns:
         (Q, D) float32, >= 0.
     """
-    r = _check_int(r, "r", 2)
+    r = check_int(r, "r", 2)
     a = np.asarray(diff)
     if a.dtype.kind not in "fiu" or a.dtype == np.bool_:
         raise TypeError(f"diff: expected a float array, got dtype {a.dtype}")
-    if a.ndim != 2:
-        raise TypeError(f"diff: expected a 2-D (Q, D) array, got shape {a.shape}")
+    check_ndim(a, "diff", 2, "(Q, D)")
     if not (overwrite and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable):
         a = np.array(a, dtype=np.float32, order="C", copy=True)
     _core.enhance_contrast_inplace(a, r, threads=threads)
@@ -417,7 +407,7 @@ def seqslam_velocities(ds: int = 10, vmin: float = 0.8, vmax: float = 1.2,
 
     ``(10, 0.8, 1.2)`` gives 0.8, 0.9, 1.0, 1.1, 1.2.
     """
-    return list(_core.seqslam_velocities(_check_int(ds, "ds", 0), float(vmin), float(vmax),
+    return list(_core.seqslam_velocities(check_int(ds, "ds", 0), float(vmin), float(vmax),
                                          None if v_step is None else float(v_step)))
 
 
@@ -465,13 +455,12 @@ def seqslam_search(
         ParameterError: Invalid options. ShapeError: a database shorter than every
         trajectory. NonFiniteError: NaN/Inf in ``dd``.
     """
-    ds = _check_int(ds, "ds", 0)
-    r_window = _check_int(r_window, "r_window", 0)
+    ds = check_int(ds, "ds", 0)
+    r_window = check_int(r_window, "r_window", 0)
     a = np.asarray(dd)
     if a.dtype.kind not in "fiu" or a.dtype == np.bool_:
         raise TypeError(f"dd: expected a float array, got dtype {a.dtype}")
-    if a.ndim != 2:
-        raise TypeError(f"dd: expected a 2-D (Q, D) array, got shape {a.shape}")
+    check_ndim(a, "dd", 2, "(Q, D)")
     a = np.ascontiguousarray(a, dtype=np.float32)
     if velocities is None:
         vel = seqslam_velocities(ds, vmin, vmax, v_step) if ds > 0 else [1.0]

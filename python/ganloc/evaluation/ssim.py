@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 import ganloc._core as _core
-from ganloc.exceptions import ShapeError
+from ganloc.exceptions import ShapeError, check_ndim
 
 __all__ = ["score_matrix", "ssim"]
 
@@ -29,9 +29,7 @@ def _as_maps(x: Any, name: str, ndims: tuple[int, ...]) -> npt.NDArray[np.floati
             f"{name}: expected dtype float32 or float64, got {arr.dtype} "
             f"(convert with .astype(np.float32))"
         )
-    if arr.ndim not in ndims:
-        want = " or ".join(f"{d}-D" for d in ndims)
-        raise TypeError(f"{name}: expected a {want} array, got shape {arr.shape}")
+    check_ndim(arr, name, ndims)
     if not arr.dtype.isnative:
         arr = arr.astype(arr.dtype.newbyteorder("="))
     return arr

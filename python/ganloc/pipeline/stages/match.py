@@ -97,7 +97,7 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
     Returns:
         Method -> :class:`ganloc.evaluation.metrics.Evaluation`.
     """
-    from ganloc import score_matrix
+    from ganloc.evaluation.ssim import score_matrix
     from ganloc.evaluation import metrics
     from ganloc.evaluation.flow import flow_baseline
     from ganloc.evaluation.seqslam import seqslam, seqslam_on_difference
