@@ -1,417 +1,44 @@
-"""Training PoseNet on fused feature maps ("ours") or RGB (PoseNet / PoseNet++).
-
-The loss is the paper's Eq. 5, ``||x_hat - x||_2 + beta * ||q_hat - q / ||q|| ||_2``
-(``loss="fixed"``), or Kendall & Cipolla's (2017) learned homoscedastic weighting
-``L_x * exp(-s_x) + s_x + L_q * exp(-s_q) + s_q`` with ``s_x = 0``, ``s_q = -3``
-initially (``loss="learned"``; this loss can go negative, which is expected).
-
-Positions are regressed in normalised units ``(x - mean) / scale`` (training
-statistics, stored in the model). The fixed loss is computed as Eq. 5 divided by
-``scale`` (``beta`` stays in metres per unit quaternion distance, as in PoseNet), which
-Adam's scale invariance makes equivalent to Eq. 5 in metres. Training quaternions are
-normalised and flipped into the hemisphere of their principal direction (``q_ref``,
-stored in the model), so ``q`` and ``-q`` never appear as two different targets.
-
-Inputs are arrays ``(N, C, H, W)`` float32 (fused maps: C = 1 at 64x64, resized to the
-model's ``input_size`` inside the model; RGB: C = 3 in [0, 1]). :class:`FeatureCache`
-runs a frozen feature extractor once per image (in memory and, optionally, on disk) so
-maps are never recomputed per epoch.
-
-Training is resumable: ``run_dir/last.pt`` holds the model, optimizer, learned loss
-weights, sampler and RNG states; ``run_dir/loss_log.csv`` the loss log.
-
-Example:
-    >>> cfg = PoseTrainConfig.from_preset("cpu-demo", iterations=20)          # doctest: +SKIP
-    >>> result = train_posenet(x_train, poses_train, cfg, run_dir="runs/p")  # doctest: +SKIP
-    >>> pred = predict_poses(result.model, x_test)                       # doctest: +SKIP
-"""
+"""Training, saving, loading and running a PoseNet: :func:`train_posenet` and friends."""
 
 from __future__ import annotations
 
 import csv
-import dataclasses
-import hashlib
 import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-import ganloc.presets as _presets
 from ganloc._logging import logger
 from ganloc.evaluation.pose import PoseErrors, check_poses, evaluate_poses
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.exceptions import CheckpointError, NonFiniteError, ParameterError, ShapeError
 from ganloc.models.posenet import PoseNet, PoseNetSpec
-from ganloc.utils import CheckpointError, load_checkpoint, resolve_device, save_checkpoint
+from ganloc.training.posenet.config import PoseTrainConfig
+from ganloc.training.posenet.data import align_quaternions, as_network_input, pose_statistics
 from ganloc.utils.budget import POSENET_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
-from ganloc.utils.checkpoint import check_finite_tensors, state_digest, verify_digest
+from ganloc.utils.checkpoint import (
+    check_finite_tensors,
+    load_checkpoint,
+    save_checkpoint,
+    state_digest,
+    verify_digest,
+)
+from ganloc.utils.rundir import resolve_device
 
-__all__ = [
-    "PRESETS",
-    "FeatureCache",
-    "PoseLoss",
-    "PoseTrainConfig",
-    "PoseTrainResult",
-    "align_quaternions",
-    "as_network_input",
-    "evaluate_model",
-    "fused_feature_fn",
-    "load_posenet",
-    "pose_statistics",
-    "predict_poses",
-    "save_posenet",
-    "train_posenet",
-]
+__all__ = ["PoseLoss", "PoseTrainResult", "evaluate_model", "load_posenet", "predict_poses",
+           "save_posenet", "train_posenet"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 _CKPT_KIND = "ganloc.posenet"
 _CKPT_VERSION = 1
 _LOG_FIELDS = ["iteration", "loss", "loss_x", "loss_q", "s_x", "s_q", "lr", "elapsed_s",
                "val_mean_t", "val_median_t", "val_mean_r", "val_median_r"]
-
-
-# ---------------------------------------------------------------------------- config
-@dataclass
-class PoseTrainConfig:
-    """Everything that defines a PoseNet training run.
-
-    Attributes:
-        iterations: Total optimizer steps (the paper: at most 15,000).
-        batch_size: Images per step (the paper: 75); capped at the training-set size.
-        lr: Adam learning rate (the paper: 1e-4, fixed).
-        weight_decay: Adam weight decay.
-        beta: Eq. 5's orientation weight, in metres per unit quaternion distance.
-        loss: ``"fixed"`` (Eq. 5) or ``"learned"`` (homoscedastic s_x, s_q).
-        s_x: Initial learned position log-variance (0).
-        s_q: Initial learned orientation log-variance (-3).
-        aux_weights: Loss weights of (aux1, aux2, main) regressors when ``aux_heads``.
-        width: Network width multiplier.
-        aux_heads: Use GoogLeNet's two auxiliary regressors during training.
-        norm: ``"lrn"``, ``"batch"`` or ``"none"`` (see :class:`PoseNetSpec`).
-        dropout: Dropout before the final regressors.
-        input_size: Model input size (inputs resized inside the model; paper: 256).
-        input_norm: ``"dataset"`` (training-set channel statistics, the default) or
-            ``"per_image"`` (see :class:`PoseNetSpec`).
-        checkpoint_every: Write ``last.pt`` every this many steps (and at the end).
-        log_every: Loss-log row every this many steps.
-        val_every: Validation every this many steps when validation data is given
-            (logged only; no model selection).
-        seed: Seed of initialisation, sampling and dropout.
-        pretrained: Optional path of a torchvision GoogLeNet ``state_dict`` (e.g. the
-            ImageNet weights a user has on disk): the network is built in torchvision's
-            layout and starts from those convolution weights
-            (:func:`ganloc.models.posenet_weights.load_googlenet_weights`); needs
-            ``width=1`` and ``norm="batch"``. None: Gaussian initialisation (the paper).
-        device: ``None``/``"auto"``, ``"cpu"`` or ``"cuda[:N]"``.
-        progress: Show a tqdm progress bar.
-    """
-
-    iterations: int = 15_000
-    batch_size: int = 75
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    beta: float = 500.0
-    loss: Literal["fixed", "learned"] = "fixed"
-    s_x: float = 0.0
-    s_q: float = -3.0
-    aux_weights: tuple[float, float, float] = (0.3, 0.3, 1.0)
-    width: float = 1.0
-    aux_heads: bool = True
-    norm: Literal["lrn", "batch", "none"] = "lrn"
-    dropout: float = 0.5
-    input_size: Optional[int] = 256
-    input_norm: Literal["dataset", "per_image"] = "dataset"
-    checkpoint_every: int = 1000
-    log_every: int = 10
-    val_every: int = 500
-    seed: int = 0
-    pretrained: Optional[str] = None
-    device: Optional[str] = None
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        self.aux_weights = tuple(float(w) for w in self.aux_weights)  # type: ignore[assignment]
-        for name in ("iterations", "batch_size", "checkpoint_every", "log_every", "val_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ParameterError(f"{name}: expected a positive int, got {v!r}")
-        for name in ("lr", "beta"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ParameterError(f"{name}: expected a positive finite number, got {v!r}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ParameterError(f"weight_decay: expected >= 0, got {self.weight_decay!r}")
-        if self.loss not in ("fixed", "learned"):
-            raise ParameterError(f"loss: expected 'fixed' or 'learned', got {self.loss!r}")
-        if not (math.isfinite(self.s_x) and math.isfinite(self.s_q)):
-            raise ParameterError("s_x, s_q: must be finite")
-        if len(self.aux_weights) != 3 or not all(w >= 0 for w in self.aux_weights):
-            raise ParameterError(f"aux_weights: expected three non-negative weights, "
-                                 f"got {self.aux_weights!r}")
-        if self.pretrained is not None:
-            if not isinstance(self.pretrained, str) or not self.pretrained:
-                raise ParameterError(f"pretrained: expected a file path or None, "
-                                     f"got {self.pretrained!r}")
-            if self.width != 1.0 or self.norm != "batch":
-                raise ParameterError(
-                    f"pretrained: a torchvision GoogLeNet state_dict needs the full network "
-                    f"with batch norm (width=1, norm='batch'), got width={self.width!r}, "
-                    f"norm={self.norm!r}")
-            if not Path(self.pretrained).is_file():
-                raise ParameterError(f"pretrained: no such file: {self.pretrained}")
-        self.spec(in_channels=1)  # validates width/norm/dropout/input_size
-
-    def spec(self, in_channels: int) -> PoseNetSpec:
-        """The network architecture this config trains for ``in_channels`` inputs."""
-        return PoseNetSpec(in_channels=in_channels, width=self.width, aux_heads=self.aux_heads,
-                           norm=self.norm, dropout=self.dropout, input_size=self.input_size,
-                           input_norm=self.input_norm,
-                           layout="torchvision" if self.pretrained else "inception-v1")
-
-    def to_dict(self) -> dict[str, Any]:
-        """The config as a plain dict (checkpoint-safe)."""
-        d = dataclasses.asdict(self)
-        d["aux_weights"] = list(self.aux_weights)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> PoseTrainConfig:
-        """Rebuild a config from :meth:`to_dict`; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ParameterError(f"PoseTrainConfig: unknown fields {sorted(unknown)}")
-        return cls(**dict(d))
-
-    @classmethod
-    def from_preset(cls, name: str, **overrides: Any) -> PoseTrainConfig:
-        """A preset of :data:`ganloc.presets.POSENET` with field overrides.
-
-        Presets: ``"paper"``, ``"cpu-demo"``, ``"tiny"``.
-
-        Raises:
-            ParameterError: Unknown preset or field.
-        """
-        return cls.from_dict({**_presets.get("posenet", name), **overrides})
-
-
-#: Named presets (field values on top of the dataclass defaults): :data:`ganloc.presets.POSENET`.
-PRESETS = _presets.POSENET
-
-
-# ---------------------------------------------------------------------------- statistics
-def align_quaternions(q: Any, q_ref: Optional[Any] = None) -> tuple[np.ndarray, np.ndarray]:
-    """Normalise quaternions and flip them into one hemisphere.
-
-    ``q`` and ``-q`` are the same rotation; a regressor must see one of them. Each row is
-    flipped so that ``<q, q_ref> >= 0``. Without ``q_ref`` the reference is the principal
-    eigenvector of ``sum q q^T`` (the quaternion mean of Markley et al.), with ``qw >= 0``.
-
-    Args:
-        q: (N, 4) quaternions ``[qw, qx, qy, qz]``, non-zero.
-        q_ref: Optional (4,) reference.
-
-    Returns:
-        ``(aligned (N, 4) float64 unit quaternions, q_ref (4,) unit)``.
-
-    Raises:
-        ShapeError: Wrong shapes. ParameterError: A zero-norm quaternion.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 4 or q.shape[0] == 0:
-        raise ShapeError(f"q: expected (N, 4) quaternions, got {q.shape}")
-    n = np.linalg.norm(q, axis=1, keepdims=True)
-    if (n < 1e-8).any() or not np.isfinite(n).all():
-        raise ParameterError("q: zero-norm or non-finite quaternion")
-    q = q / n
-    if q_ref is None:
-        _, vecs = np.linalg.eigh(q.T @ q)
-        ref = vecs[:, -1]
-        if ref[0] < 0 or (ref[0] == 0 and ref[np.argmax(np.abs(ref))] < 0):
-            ref = -ref
-    else:
-        ref = np.asarray(q_ref, dtype=np.float64).reshape(-1)
-        if ref.shape != (4,) or not np.isfinite(ref).all() or np.linalg.norm(ref) < 1e-8:
-            raise ParameterError(f"q_ref: expected a non-zero (4,) quaternion, got {ref}")
-        ref = ref / np.linalg.norm(ref)
-    sign = np.where(q @ ref < 0, -1.0, 1.0)[:, None]
-    return q * sign, ref
-
-
-def pose_statistics(poses: Any) -> dict[str, Any]:
-    """Position normalisation and quaternion reference of a training set.
-
-    Args:
-        poses: (N, 7) training poses.
-
-    Returns:
-        ``{"pos_mean": (3,), "pos_scale": float, "q_ref": (4,)}``; ``pos_scale`` is the
-        RMS distance to the mean divided by sqrt(3) (1 for a single pose).
-    """
-    p = check_poses(poses, "poses")
-    mean = p[:, :3].mean(axis=0)
-    scale = float(np.sqrt(np.mean(np.sum((p[:, :3] - mean) ** 2, axis=1)) / 3.0))
-    if not scale > 1e-9:
-        scale = 1.0
-    _, q_ref = align_quaternions(p[:, 3:])
-    return {"pos_mean": mean, "pos_scale": scale, "q_ref": q_ref}
-
-
-def as_network_input(x: Any, name: str = "inputs") -> torch.Tensor:
-    """Convert images or feature maps to a float32 (N, C, H, W) CPU tensor.
-
-    Accepted: (N, C, H, W) float arrays/tensors; (N, H, W) float maps (fused features;
-    C = 1); (N, H, W, 3) uint8 RGB images (scaled to [0, 1]).
-
-    Raises:
-        TypeError: Not an array/tensor, or an unsupported dtype.
-        ShapeError: Unsupported shape or N = 0.
-        NonFiniteError: NaN/inf values.
-    """
-    if isinstance(x, torch.Tensor):
-        t = x.detach().cpu()
-    elif isinstance(x, np.ndarray):
-        t = torch.from_numpy(np.ascontiguousarray(x))
-    else:
-        raise TypeError(f"{name}: expected a numpy array or torch tensor, got {type(x).__name__}")
-    if t.dtype == torch.uint8:
-        if t.ndim != 4 or t.shape[-1] != 3:
-            raise ShapeError(f"{name}: uint8 input must be (N, H, W, 3) RGB, got {tuple(t.shape)}")
-        t = t.permute(0, 3, 1, 2).float().div_(255.0)
-    elif t.is_floating_point():
-        if t.ndim == 3:
-            t = t.unsqueeze(1)
-        if t.ndim != 4:
-            raise ShapeError(f"{name}: expected (N, C, H, W) or (N, H, W) float maps, "
-                             f"got {tuple(t.shape)}")
-        t = t.float()
-    else:
-        raise TypeError(f"{name}: expected float32 maps or uint8 RGB images, got {t.dtype}")
-    if t.shape[0] == 0:
-        raise ShapeError(f"{name}: no inputs (N = 0)")
-    if not torch.isfinite(t).all():
-        raise NonFiniteError(f"{name}: contains NaN or infinite values")
-    return t.contiguous()
-
-
-# ---------------------------------------------------------------------------- features
-class FeatureCache:
-    """Runs a (frozen) feature function once per image set and caches the maps.
-
-    Maps are kept in memory by content hash of the images and, when ``cache_dir`` is
-    given, saved as ``<cache_dir>/<key>-<sha1>.npy`` so later runs load them instead of
-    recomputing. Training then sees fixed arrays: the extractor never runs per epoch.
-
-    Args:
-        fn: ``images (n, ...) -> maps (n, h, w)`` or ``(n, C, h, w)`` float32.
-        key: Identifies the extractor (e.g. checkpoint name + layer); part of the
-            file name and of the hash, so two extractors never share entries.
-        cache_dir: Optional directory for ``.npy`` files.
-        batch_size: Images per ``fn`` call.
-        progress: Show a tqdm bar while extracting.
-
-    Attributes:
-        calls: Number of images passed to ``fn`` so far (for checking the cache works).
-    """
-
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], key: str = "features", *,
-                 cache_dir: Optional[PathLike] = None, batch_size: int = 16,
-                 progress: bool = True) -> None:
-        if not callable(fn):
-            raise TypeError(f"fn: expected a callable, got {type(fn).__name__}")
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ParameterError(f"batch_size: expected a positive int, got {batch_size!r}")
-        self.fn = fn
-        self.key = "".join(c if c.isalnum() or c in "-_." else "_" for c in key) or "features"
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
-        self.batch_size = batch_size
-        self.progress = progress
-        self.calls = 0
-        self._memory: dict[str, np.ndarray] = {}
-
-    def _digest(self, images: np.ndarray) -> str:
-        h = hashlib.sha1(self.key.encode())
-        h.update(str((images.shape, images.dtype.str)).encode())
-        h.update(np.ascontiguousarray(images).tobytes())
-        return h.hexdigest()[:20]
-
-    def __call__(self, images: Any) -> np.ndarray:
-        """Maps of ``images`` (N, ...), computed at most once per distinct image set.
-
-        Returns:
-            float32 maps as returned by ``fn`` (N, h, w) or (N, C, h, w).
-
-        Raises:
-            TypeError: ``images`` is not an array. ShapeError: empty, or ``fn`` returned
-                the wrong number of maps. NonFiniteError: ``fn`` returned NaN/inf.
-        """
-        if not isinstance(images, np.ndarray):
-            raise TypeError(f"images: expected a numpy array, got {type(images).__name__}")
-        if images.ndim < 3 or images.shape[0] == 0:
-            raise ShapeError(f"images: expected a non-empty (N, H, W[, C]) array, "
-                             f"got {images.shape}")
-        digest = self._digest(images)
-        if digest in self._memory:
-            return self._memory[digest]
-        path = self.cache_dir / f"{self.key}-{digest}.npy" if self.cache_dir else None
-        if path is not None and path.is_file():
-            maps: np.ndarray = np.load(path)
-            if maps.shape[0] == images.shape[0]:
-                logger.info("features: loaded %d cached maps from %s", maps.shape[0], path)
-                self._memory[digest] = maps
-                return maps
-            logger.warning("features: ignoring %s (holds %d maps, expected %d)", path,
-                           maps.shape[0], images.shape[0])
-        chunks = []
-        starts = range(0, images.shape[0], self.batch_size)
-        for s in tqdm(starts, desc=f"features[{self.key}]", disable=not self.progress,
-                      leave=False):
-            batch = images[s:s + self.batch_size]
-            out = np.asarray(self.fn(batch), dtype=np.float32)
-            self.calls += batch.shape[0]
-            if out.shape[0] != batch.shape[0]:
-                raise ShapeError(f"fn: returned {out.shape[0]} maps for {batch.shape[0]} images")
-            chunks.append(out)
-        maps = np.concatenate(chunks, axis=0)
-        if not np.isfinite(maps).all():
-            raise NonFiniteError(f"fn: feature maps of {self.key!r} contain NaN/inf")
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npy")
-            np.save(tmp, maps)
-            os.replace(tmp, path)
-        self._memory[digest] = maps
-        return maps
-
-
-def fused_feature_fn(extractor: Any, layer: str = "conv3") -> Callable[[np.ndarray], np.ndarray]:
-    """Wrap a ``ganloc.features.FeatureExtractor`` as ``images -> (n, h, w)`` fused maps.
-
-    Args:
-        extractor: An object with ``extract(images) -> {layer: (n, h, w) float32}``.
-        layer: The tapped layer ("conv3" in the paper).
-
-    Raises:
-        TypeError: ``extractor`` has no ``extract`` method.
-    """
-    if not callable(getattr(extractor, "extract", None)):
-        raise TypeError(f"extractor: expected an object with .extract(images), "
-                        f"got {type(extractor).__name__}")
-
-    def fn(images: np.ndarray) -> np.ndarray:
-        out = extractor.extract(images)
-        if layer not in out:
-            raise ParameterError(f"layer: {layer!r} not produced by the extractor "
-                                 f"(has {sorted(out)})")
-        return np.asarray(out[layer], dtype=np.float32)
-
-    return fn
 
 
 # ---------------------------------------------------------------------------- loss
