@@ -9,6 +9,7 @@ pipeline   a whole run (``ganloc experiment --preset NAME``): one table  ``load_
            per stage, naming the component presets below
 cyclegan   :class:`ganloc.training.CycleGANConfig` fields               ``from_preset``
 posenet    :class:`ganloc.training.PoseTrainConfig` fields              ``from_preset``
+netvlad    :class:`ganloc.training.netvlad.NetVLADTrainConfig` fields   ``from_preset``
 seqslam    :class:`ganloc.evaluation.seqslam.SeqSLAMParams` fields      ``seqslam(..., preset)``
 ========== ============================================================ ==================
 
@@ -27,7 +28,8 @@ from typing import Any, Mapping
 
 from ganloc.exceptions import ParameterError
 
-__all__ = ["COMPONENTS", "CYCLEGAN", "PIPELINE", "POSENET", "SEQSLAM", "get", "names"]
+__all__ = ["COMPONENTS", "CYCLEGAN", "NETVLAD", "PIPELINE", "POSENET", "SEQSLAM", "get",
+           "names"]
 
 #: CycleGAN presets: field values on top of the CycleGANConfig defaults (the paper's).
 CYCLEGAN: dict[str, dict[str, Any]] = {
@@ -107,6 +109,18 @@ POSENET: dict[str, dict[str, Any]] = {
              "checkpoint_every": 100, "log_every": 10, "val_every": 100},
 }
 
+#: Route-trained NetVLAD presets: NetVLADTrainConfig field values on top of its defaults.
+NETVLAD: dict[str, dict[str, Any]] = {
+    # The CPU demo's baseline: small backbone at width 0.5 (D = 64), K = 16 (1,024-D
+    # descriptors), 64 x 64 inputs, 200 steps of 8 triplets with 4 hard negatives.
+    "cpu-demo": {},
+    # Unit tests: a few steps of a tiny network.
+    "tiny": {"width": 0.25, "clusters": 4, "image_size": [32, 32], "iterations": 4,
+             "batch_size": 4, "n_negatives": 2, "negative_pool": 8, "refresh_every": 2,
+             "kmeans_images": 8, "kmeans_iters": 3, "checkpoint_every": 2, "log_every": 1,
+             "device": "cpu"},
+}
+
 #: SeqSLAM presets: SeqSLAMParams field values on top of its defaults (OpenSeqSLAM's).
 SEQSLAM: dict[str, dict[str, Any]] = {
     "openseqslam": {},
@@ -139,6 +153,7 @@ COMPONENTS: dict[str, Mapping[str, Mapping[str, Any]]] = {
     "cyclegan": CYCLEGAN,
     "posenet": POSENET,
     "seqslam": SEQSLAM,
+    "netvlad": NETVLAD,
 }
 
 

@@ -36,6 +36,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal, Mapping, Optional, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -47,6 +48,7 @@ __all__ = [
     "IMAGENET_STD",
     "SMALL_CFG",
     "VGG16_CFG",
+    "as_image_tensor",
     "NetVLAD",
     "NetVLADModel",
     "NetVLADSpec",
@@ -287,6 +289,21 @@ class NetVLADModel(nn.Module):
         self.register_buffer("_mean", mean, persistent=False)
         self.register_buffer("_std", std, persistent=False)
 
+    @torch.no_grad()
+    def reset_backbone(self, generator: Optional[torch.Generator] = None) -> None:
+        """Re-initialise the backbone as torchvision's VGG does (seeded by ``generator``).
+
+        Convolutions: He-normal weights ``N(0, 2 / fan_out)``, zero biases (PyTorch's
+        default uniform init shrinks the signal layer by layer, so a random backbone's
+        local descriptors would all point the same way, dominated by the biases).
+        """
+        for m in self.encoder.modules():
+            if isinstance(m, nn.Conv2d):
+                fan_out = m.out_channels * m.kernel_size[0] * m.kernel_size[1]
+                m.weight.normal_(0.0, math.sqrt(2.0 / fan_out), generator=generator)
+                if m.bias is not None:
+                    m.bias.zero_()
+
     def _check(self, x: torch.Tensor) -> None:
         if not isinstance(x, torch.Tensor):
             raise TypeError(f"x: expected a torch tensor, got {type(x).__name__}")
@@ -331,4 +348,94 @@ class NetVLADModel(nn.Module):
         if self.whiten is not None:
             v = F.normalize(self.whiten(v), p=2, dim=1)
         return v
+
+    @torch.no_grad()
+    def describe(self, images: Any, *, image_size: Optional[tuple[int, int]] = None,
+                 batch_size: int = 32, amp: bool = False, device: Optional[str] = None,
+                 progress: bool = False) -> np.ndarray:
+        """Global descriptors of a stack of images, in eval mode, batch by batch.
+
+        Args:
+            images: (N, H, W, 3) uint8 RGB, (N, H, W) uint8 / float grayscale (replicated to
+                RGB) or (N, 3, H, W) float RGB in [0, 1]; a numpy array or torch tensor.
+            image_size: (h, w) the images are resized to (bilinear, antialiased) before
+                the network; None keeps their size.
+            batch_size: Images per forward pass.
+            amp: bfloat16 autocast of the backbone.
+            device: Where to run (None: where the model is).
+            progress: Show a tqdm bar over batches.
+
+        Returns:
+            (N, :attr:`NetVLADSpec.output_dim`) float32 unit-norm descriptors.
+
+        Raises:
+            TypeError: Not an array, or an unsupported dtype / ndim.
+            ParameterError: ``batch_size`` < 1 or a bad ``image_size``.
+            ShapeError: No images, or images smaller than the backbone's stride.
+        """
+        from tqdm.auto import tqdm
+
+        from ganloc.utils import resolve_device
+
+        x = as_image_tensor(images)
+        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+            raise ParameterError(f"batch_size: expected a positive int, got {batch_size!r}")
+        if image_size is not None:
+            hw = tuple(int(v) for v in image_size)
+            if len(hw) != 2 or min(hw) < 1:
+                raise ParameterError(f"image_size: expected (h, w) > 0, got {image_size!r}")
+        dev = resolve_device(device) if device is not None else next(self.parameters()).device
+        was = self.training
+        self.eval().to(dev)
+        out = np.empty((x.shape[0], self.spec.output_dim), np.float32)
+        try:
+            for s in tqdm(range(0, x.shape[0], batch_size), desc="netvlad", leave=False,
+                          disable=not progress):
+                xb = x[s:s + batch_size].to(dev).float()
+                if image_size is not None and tuple(xb.shape[2:]) != hw:
+                    xb = F.interpolate(xb, size=hw, mode="bilinear", align_corners=False,
+                                       antialias=True).clamp_(0.0, 1.0)
+                out[s:s + xb.shape[0]] = self(xb, amp=amp).cpu().numpy()
+        finally:
+            self.train(was)
+        return out
+
+
+def as_image_tensor(images: Any) -> torch.Tensor:
+    """Images as a float32 (N, 3, H, W) CPU tensor in [0, 1].
+
+    Args:
+        images: (N, H, W, 3) uint8 RGB, (N, H, W) uint8 or float grayscale, or
+            (N, 3, H, W) float RGB in [0, 1]; numpy or torch.
+
+    Raises:
+        TypeError: Not an array / tensor, an unsupported dtype or shape.
+        ShapeError: No images.
+    """
+    if isinstance(images, np.ndarray):
+        t = torch.from_numpy(np.ascontiguousarray(images))
+    elif isinstance(images, torch.Tensor):
+        t = images.detach().cpu()
+    else:
+        raise TypeError(f"images: expected a numpy array or torch tensor, got "
+                        f"{type(images).__name__}")
+    if t.dtype == torch.uint8:
+        if t.ndim == 3:
+            t = t.unsqueeze(-1).expand(*t.shape, 3)
+        if t.ndim != 4 or t.shape[-1] != 3:
+            raise TypeError(f"images: uint8 images must be (N, H, W, 3) RGB or (N, H, W) "
+                            f"grayscale, got shape {tuple(t.shape)}")
+        t = t.permute(0, 3, 1, 2).float().div_(255.0)
+    elif t.is_floating_point():
+        if t.ndim == 3:
+            t = t.unsqueeze(1).expand(-1, 3, -1, -1)
+        if t.ndim != 4 or t.shape[1] != 3:
+            raise TypeError(f"images: float images must be (N, 3, H, W) RGB or (N, H, W) "
+                            f"grayscale in [0, 1], got shape {tuple(t.shape)}")
+        t = t.float()
+    else:
+        raise TypeError(f"images: expected uint8 or float images, got {t.dtype}")
+    if t.shape[0] == 0:
+        raise ShapeError("images: no images (N = 0)")
+    return t.contiguous()
 
