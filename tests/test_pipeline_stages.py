@@ -36,7 +36,8 @@ NO_POSE = ("--set", "pose.enabled=false")
 
 
 def test_stage_order():
-    assert STAGE_NAMES == ("synth", "train-gan", "select-layer", "extract", "match", "pose")
+    assert STAGE_NAMES == ("synth", "train-gan", "select-layer", "extract", "netvlad", "match",
+                           "pose")
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,7 @@ def test_gan_change_recomputes_everything_downstream(tiny_run, tmp_path):
                "--set", "gan.overrides.n_iters=6")
     assert r.returncode == 0, r.stderr[-3000:]
     s = summary(run)
-    assert s["reused_stages"] == ["synth"]
+    assert s["reused_stages"] == ["synth", "netvlad"]  # NetVLAD does not read the GAN
     for name in ("train-gan", "select-layer", "extract", "match"):
         assert list(run.glob(f"{name}.old-*")), name  # the old results are kept aside
     cfg = json.loads(next(run.glob("train-gan/cyclegan/config.json")).read_text())
@@ -85,7 +86,7 @@ def test_unchanged_resume_reuses_every_stage(tiny_run, tmp_path):
     r = ganloc("experiment", "--preset", "tiny", "--resume", str(run), *NO_POSE)
     assert r.returncode == 0, r.stderr[-3000:]
     assert set(summary(run)["reused_stages"]) == {"synth", "train-gan", "select-layer",
-                                                  "extract", "match"}
+                                                  "extract", "netvlad", "match"}
 
 
 def test_same_configuration_resume_continues_training(tmp_path):
@@ -166,6 +167,9 @@ def test_stage_runner_resume_semantics(tmp_path):
     (['pose.test_conditions=["snowstorm"]'], "unknown condition 'snowstorm'"),
     (['experiment.methods=["ours", "magic"]'], "experiment.methods: unknown 'magic'"),
     (["gan.overrides.n_iters=abc"], "gan.overrides: n_iters"),
+    (["netvlad.overrides.margin=-1"], "netvlad.overrides: margin"),
+    (['netvlad.weights="/nonexistent/Pitts30K_struct.mat"'], "netvlad.weights: file not found"),
+    (['netvlad.format="caffe"'], "netvlad.format"),
 ])
 def test_user_errors_leave_nothing_behind(tmp_path, sets, message):
     args = ["experiment", "--preset", "tiny", "--runs-root", str(tmp_path / "runs")]

@@ -143,6 +143,7 @@ PIPELINE: dict[str, dict[str, Any]] = {
         "gan": {"preset": "tiny"},
         "features": {"image_size": 32, "out_size": 16},
         "experiment": {"queries": ["rain"], "raw_size": [16, 32]},
+        "netvlad": {"preset": "tiny"},
         "pose": {"preset": "tiny", "image_size": 32, "test_conditions": ["rain"]},
     },
 }

@@ -25,7 +25,7 @@ A configuration has one table per stage::
     [gan.overrides]              # CycleGANConfig fields changed on top of gan.preset
     n_iters = 3000
 
-    [features]  ...  [experiment]  ...  [pose]  ...
+    [features]  ...  [experiment]  ...  [netvlad]  ...  [pose]  ...
 
 Layers, in order: :data:`DEFAULTS` (the ``"cpu-demo"`` run), the named pipeline preset
 (:data:`ganloc.presets.PIPELINE`), the file, then ``--set`` overrides. Ordinary keys of a
@@ -128,12 +128,27 @@ DEFAULTS: dict[str, Any] = {
         "database": "summer",
         "queries": ["rain", "fog", "night"],
         # ganloc.pipeline.stages.match.METHOD_LABELS; *_seqslam: SeqSLAM's search on 1 - S
-        "methods": ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam"],
+        "methods": ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam",
+                    "netvlad"],
         "pairs": [],              # explicit [["db", "query"], ...] pairs instead
         "raw_size": [32, 64],     # (h, w) of raw-pixel SSIM, SeqSLAM and HOG inputs
         "seqslam_preset": "openseqslam",
         "flow_fan_out": 5,
         "ks": [1, 5],
+    },
+    "netvlad": {                  # the "netvlad" method (ganloc.pipeline.stages.netvlad)
+        # NetVLAD weights: a MATLAB *_struct.mat, a pytorch-NetVlad .pth(.tar) or a ganloc
+        # model.pt; "" = train NetVLAD on data.train_range (the preset below)
+        "weights": "",
+        "format": "auto",         # auto | matlab | pytorch | ganloc
+        "name": "",               # label "NetVLAD (<name> weights)"; "" = the file name
+        "whiten": True,           # use the file's PCA whitening layer when it has one
+        "image_size": 0,          # weights only: network input, int or [h, w] (0 = as loaded)
+        "batch_size": 32,         # images per forward pass when describing
+        "amp": "none",            # "bf16": bfloat16 autocast of the backbone
+        "preset": "cpu-demo",     # ganloc.presets.NETVLAD (route-trained variant)
+        "train_conditions": [],   # [] = gan.domain_a + gan.domain_b
+        "overrides": {},          # NetVLADTrainConfig fields on top of the preset
     },
     "pose": {
         "enabled": True,
@@ -166,7 +181,7 @@ _FREE_TABLES = {"overrides", "options"}
 #: Table -> (the key naming its component, its free table): a layer that sets the first
 #: replaces the free table of earlier layers (module docstring).
 _OWNERS = {"gan": ("preset", "overrides"), "pose": ("preset", "overrides"),
-           "data": ("kind", "options")}
+           "netvlad": ("preset", "overrides"), "data": ("kind", "options")}
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bool) -> None:
@@ -204,7 +219,8 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bo
 
 
 #: Keys that take an int (square) or [height, width].
-_SIZE_KEYS = {"synth.size", "features.image_size", "features.out_size", "pose.image_size"}
+_SIZE_KEYS = {"synth.size", "features.image_size", "features.out_size", "pose.image_size",
+              "netvlad.image_size"}
 
 
 def _flatten(d: Mapping[str, Any], where: str = "") -> dict[str, Any]:

@@ -18,6 +18,7 @@ from ganloc.pipeline.config import check_config
 from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.runner import StageRunner
 from ganloc.pipeline.stages import STAGE_NAMES, Context, run_stages
+from ganloc.pipeline.stages import netvlad
 from ganloc.pipeline.stages.match import METHOD_LABELS, check_methods
 
 __all__ = ["METHOD_LABELS", "STAGE_NAMES", "run_pipeline", "validate"]
@@ -39,6 +40,7 @@ def validate(cfg: Mapping[str, Any]) -> None:
     check_methods(list(cfg["experiment"]["methods"]))
     resolve_device(cfg["device"])
     check_data(cfg)
+    netvlad.check(cfg)  # [netvlad]: weights loaded strictly (nothing written) or training config
 
 
 def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[str] = None
@@ -80,6 +82,9 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
             "architecture": f"ngf {g.ngf}, {g.n_blocks} residual blocks",
             "input": f"{gc.get('image_size')} x {gc.get('image_size')} crops",
             "iterations": gc.get("n_iters")}}
+    nv = ctx.results.get("netvlad") or {}
+    if nv.get("network"):  # the route-trained NetVLAD
+        summary.setdefault("networks", {})[nv["label"]] = nv["network"]
     if stop_after is None:
         summary.setdefault("pose", None)
     summary["stage_seconds"] = runner.timings

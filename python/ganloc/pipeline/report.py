@@ -24,7 +24,8 @@ def f1_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     methods: list[str] = []
     for p in pr["pairs"]:
         methods += [m for m in p["results"] if m not in methods]
-    header = ["query vs database", *[METHOD_LABELS.get(m, m) for m in methods]]
+    labels = {**METHOD_LABELS, **(pr.get("labels") or {})}  # the run's own (NetVLAD variant)
+    header = ["query vs database", *[labels.get(m, m) for m in methods]]
     rows = []
     for p in pr["pairs"]:
         cells = [f"{p['query']} vs {p['database']}"]
@@ -42,10 +43,11 @@ def _metric_rows(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]
     ks = sorted({k for p in pr["pairs"] for r in p["results"].values() for k in r["recall_at_k"]},
                 key=int)
     header = ["pair", "method", "max F1", "AUC-PR", "R@100P", *[f"R@{k}" for k in ks]]
+    labels = {**METHOD_LABELS, **(pr.get("labels") or {})}
     rows = []
     for p in pr["pairs"]:
         for m, r in p["results"].items():
-            rows.append([f"{p['query']} vs {p['database']}", METHOD_LABELS.get(m, m),
+            rows.append([f"{p['query']} vs {p['database']}", labels.get(m, m),
                          f"{r['max_f1']:.3f}", f"{r['auc_pr']:.3f}",
                          f"{r['recall_at_100_precision']:.3f}",
                          *[f"{r['recall_at_k'][k]:.3f}" if k in r["recall_at_k"] else "–"

@@ -28,7 +28,15 @@ import numpy as np
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import dataset
 from ganloc.pipeline.runner import StageRunner
-from ganloc.pipeline.stages import extract, match, pose, select_layer, synth, train_gan
+from ganloc.pipeline.stages import (
+    extract,
+    match,
+    netvlad,
+    pose,
+    select_layer,
+    synth,
+    train_gan,
+)
 
 if TYPE_CHECKING:
     from ganloc.data.base import Route
@@ -38,7 +46,8 @@ if TYPE_CHECKING:
 __all__ = ["STAGES", "STAGE_NAMES", "Context", "run_stages"]
 
 #: The stages in run order.
-STAGES: tuple[ModuleType, ...] = (synth, train_gan, select_layer, extract, match, pose)
+STAGES: tuple[ModuleType, ...] = (synth, train_gan, select_layer, extract, netvlad, match,
+                                  pose)
 STAGE_NAMES: tuple[str, ...] = tuple(m.NAME for m in STAGES)
 
 

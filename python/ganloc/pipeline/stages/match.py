@@ -31,6 +31,9 @@ METHOD_LABELS = {
     "flow": "HOG + network flow",
     "ours_seqslam": "Ours + SeqSLAM search",
     "ssim_seqslam": "Raw SSIM + SeqSLAM search",
+    # cosine scores of NetVLAD descriptors (stage netvlad); the report names the variant:
+    # "NetVLAD (trained on route)" or "NetVLAD (<name> weights)" (method_label)
+    "netvlad": "NetVLAD",
 }
 
 
@@ -40,9 +43,20 @@ def applies(ctx: Context) -> bool:
 
 
 def key(ctx: Context) -> dict[str, Any]:
-    """The fused maps, the experiment table, the tolerance and the evaluation images."""
-    return {"features": ctx.token("extract"), "experiment": ctx.cfg["experiment"],
-            "tolerance": ctx.cfg["data"]["tolerance"], "data": ctx.data_key("eval")}
+    """The fused maps (and NetVLAD descriptors), the experiment table, the tolerance and the
+    evaluation images."""
+    k = {"features": ctx.token("extract"), "experiment": ctx.cfg["experiment"],
+         "tolerance": ctx.cfg["data"]["tolerance"], "data": ctx.data_key("eval")}
+    if "netvlad" in ctx.cfg["experiment"]["methods"]:
+        k["netvlad"] = ctx.token("netvlad")
+    return k
+
+
+def method_label(ctx: Context, method: str) -> str:
+    """The display name of ``method`` in this run (NetVLAD: which network)."""
+    if method == "netvlad" and "netvlad" in ctx.results:
+        return str(ctx.results["netvlad"]["label"])
+    return METHOD_LABELS.get(method, method)
 
 
 def check_methods(methods: list[str]) -> None:
@@ -75,11 +89,12 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
         lists = route.ground_truth(qc, dbc, None if tol < 0 else tol)
         gt = metrics.gt_from_lists(lists, route.n_images(dbc))
         res = evaluate_pair(ctx, qc, dbc, gt, gray)
-        fig = plot_pr({METHOD_LABELS[m]: r for m, r in res.items()},
+        fig = plot_pr({method_label(ctx, m): r for m, r in res.items()},
                       f"query {qc} vs database {dbc}", stage / f"pr_{dbc}_{qc}.png")
         out["pairs"].append({"database": dbc, "query": qc, "figure": ctx.runner.rel(fig),
                              "results": {m: eval_summary(r) for m, r in res.items()}})
     out["tolerance"] = (route.tolerance if tol < 0 else tol, route.tolerance_unit)
+    out["labels"] = {m: method_label(ctx, m) for m in e["methods"]}
     return out
 
 
@@ -120,6 +135,13 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
             scores["ssim"] = score_matrix(gray(qc), gray(dbc))
         return scores["ssim"]
 
+    def netvlad() -> np.ndarray:  # cosine similarities of the NetVLAD descriptors
+        from ganloc.evaluation.retrieval import cosine_scores
+
+        files = ctx.results["netvlad"]["files"]
+        return cosine_scores(np.load(ctx.runner.path(files[qc])),
+                             np.load(ctx.runner.path(files[dbc])))
+
     runs: Mapping[str, Callable[[], Any]] = {
         "ours": lambda: metrics.evaluate(ours(), gt, ks=ks),
         "ssim": lambda: metrics.evaluate(ssim(), gt, ks=ks),
@@ -130,6 +152,7 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
             1.0 - ours(), e["seqslam_preset"], overwrite=True).evaluate(gt),
         "ssim_seqslam": lambda: seqslam_on_difference(
             1.0 - ssim(), e["seqslam_preset"], overwrite=True).evaluate(gt),
+        "netvlad": lambda: metrics.evaluate(netvlad(), gt, ks=ks),
     }
     res: dict[str, Any] = {}
     for m in e["methods"]:
