@@ -17,8 +17,7 @@ from typing import Any, Mapping, Optional
 from ganloc.pipeline.config import check_config
 from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.runner import StageRunner
-from ganloc.pipeline.stages import STAGE_NAMES, Context, run_stages
-from ganloc.pipeline.stages import netvlad
+from ganloc.pipeline.stages import STAGE_NAMES, Context, netvlad, run_stages
 from ganloc.pipeline.stages.match import METHOD_LABELS, check_methods
 
 __all__ = ["METHOD_LABELS", "STAGE_NAMES", "run_pipeline", "validate"]

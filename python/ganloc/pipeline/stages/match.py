@@ -43,8 +43,7 @@ def applies(ctx: Context) -> bool:
 
 
 def key(ctx: Context) -> dict[str, Any]:
-    """The fused maps (and NetVLAD descriptors), the experiment table, the tolerance and the
-    evaluation images."""
+    """The fused maps (and NetVLAD descriptors), experiment table, tolerance, evaluation images."""
     k = {"features": ctx.token("extract"), "experiment": ctx.cfg["experiment"],
          "tolerance": ctx.cfg["data"]["tolerance"], "data": ctx.data_key("eval")}
     if "netvlad" in ctx.cfg["experiment"]["methods"]:
@@ -112,10 +111,10 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
     Returns:
         Method -> :class:`ganloc.evaluation.metrics.Evaluation`.
     """
-    from ganloc.evaluation.ssim import score_matrix
     from ganloc.evaluation import metrics
     from ganloc.evaluation.flow import flow_baseline
     from ganloc.evaluation.seqslam import seqslam, seqslam_on_difference
+    from ganloc.evaluation.ssim import score_matrix
     from ganloc.features import fused_score_matrix
 
     e = ctx.cfg["experiment"]
