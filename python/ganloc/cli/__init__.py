@@ -147,6 +147,8 @@ def _cmd_extract(args: argparse.Namespace) -> int:
         if not 1 <= v <= _MAX_IMAGE_SIDE:
             raise ParameterError(f"{opt}: must be in 1..={_MAX_IMAGE_SIDE} pixels, got {v}")
     _check_out(args.out)
+    if args.method == "netvlad":
+        return _extract_netvlad(args)
     gen = load_generator(args.checkpoint)
     fx = FeatureExtractor(gen, layers=(args.layer,), tap=args.tap, out_size=args.out_size,
                           image_size=args.image_size, device=args.device, progress=True)
@@ -159,6 +161,28 @@ def _cmd_extract(args: argparse.Namespace) -> int:
                           "use a smaller --image-size or another --device") from e
     out = _save_npy(args.out, np.asarray(maps, dtype=np.float32))
     print(f"{out}: {maps.shape[0]} fused {args.layer} maps of {maps.shape[1:]}")
+    return 0
+
+
+def _extract_netvlad(args: argparse.Namespace) -> int:
+    """NetVLAD descriptors (N, dim) float32 of a folder, from the weights in --checkpoint."""
+    import numpy as np
+
+    from ganloc.models.netvlad_weights import load_netvlad, weights_name
+
+    model = load_netvlad(args.checkpoint, args.format, whiten=not args.no_whiten,
+                         device=args.device)
+    try:
+        d = model.describe(_load_images(args.images),
+                           image_size=(args.image_size, args.image_size), progress=True)
+    except RuntimeError as e:
+        if "memory" not in str(e).lower():
+            raise
+        raise MemoryError(f"out of memory describing at --image-size {args.image_size}; "
+                          "use a smaller --image-size or another --device") from e
+    out = _save_npy(args.out, np.asarray(d, dtype=np.float32))
+    print(f"{out}: {d.shape[0]} NetVLAD ({weights_name(args.checkpoint)} weights) "
+          f"descriptors of {d.shape[1]} dimensions")
     return 0
 
 
@@ -315,10 +339,19 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--jitter", type=float, default=1.0, help="traversal pose jitter scale")
     sp.set_defaults(func=_cmd_synth)
 
-    sp = sub.add_parser("extract", help="fused feature maps of a folder of images",
-                        formatter_class=_FMT)
+    sp = sub.add_parser("extract", help="fused feature maps (or NetVLAD descriptors) of a "
+                        "folder of images", formatter_class=_FMT)
+    sp.add_argument("--method", default="fused", choices=["fused", "netvlad"],
+                    help="fused: CycleGAN fused maps (N, h, w); netvlad: NetVLAD global "
+                         "descriptors (N, dim) of the weights in --checkpoint")
     sp.add_argument("--checkpoint", type=Path, required=True,
-                    help="ganloc CycleGAN checkpoint or official latest_net_G_A.pth")
+                    help="ganloc CycleGAN checkpoint or official latest_net_G_A.pth; with "
+                         "--method netvlad: NetVLAD weights (MATLAB *_struct.mat, "
+                         "pytorch-NetVlad .pth[.tar] or a ganloc NetVLAD model.pt)")
+    sp.add_argument("--format", default="auto", choices=["auto", "matlab", "pytorch", "ganloc"],
+                    help="--method netvlad: the weights format (auto: detected)")
+    sp.add_argument("--no-whiten", action="store_true",
+                    help="--method netvlad: skip the file's PCA whitening layer")
     sp.add_argument("--images", type=Path, required=True, help="folder of images")
     sp.add_argument("--out", type=Path, required=True,
                     help="output .npy, (N, h, w) float32, written under exactly this name")
