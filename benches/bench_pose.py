@@ -94,7 +94,10 @@ def run_variant(base: Path, work: Path, variant: str, seed: int) -> dict[str, An
     from ganloc.pipeline.experiment import run_pipeline, validate
 
     cfg = json.loads((base / "config.json").read_text())
-    cfg["pose"].setdefault("ours_conditions", [])  # runs made before the setting existed
+    from ganloc.pipeline.config import DEFAULTS
+
+    for k, v in DEFAULTS["pose"].items():  # runs made before a setting existed
+        cfg["pose"].setdefault(k, v)
     cfg["pose"] = _apply(cfg["pose"], VARIANTS[variant][1], seed)
     cfg["pose"]["enabled"] = True
     validate(cfg)

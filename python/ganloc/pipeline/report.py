@@ -114,8 +114,13 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
     if pose:
         b.append(("h2", "4. 6-DoF pose regression"))
         trained = ", ".join(f"{m}: {'+'.join(c)}" for m, c in pose["train_conditions"].items())
+        extra = ""
+        if pose.get("augment"):
+            extra += f" Each training image also enters as {pose['augment']} photometric copies."
+        if pose.get("init"):
+            extra += f" Initialisation: {pose['init']}."
         b.append(("p", "Mean translation (m) and rotation (°) error on held-out conditions "
-                       f"(Table 3's layout). Trained on {trained}."))
+                       f"(Table 3's layout). Trained on {trained}.{extra}"))
         b.append(("md", pose["table"]))
         for t, fig in pose["figures"].items():
             b.append(("img", Path(fig), f"Top-down trajectories, test on {t} (cf. Fig. 8)"))

@@ -100,6 +100,9 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
             "errors": {t: {m: er.summary() for m, er in per.items()}
                        for t, per in cmp.errors.items()},
             "train_conditions": cmp.train_conditions,
+            "augment": p["augment"],
+            "init": (f"torchvision GoogLeNet weights ({Path(p['pretrained']).name})"
+                     if p["pretrained"] else "Gaussian (no pretrained weights)"),
             "iterations_per_second": cmp.iterations_per_second,
             "networks": {m: {"parameters": cmp.parameters[m], "preset": p["preset"],
                              "input": " x ".join(map(str, cmp.input_shape[m])),
