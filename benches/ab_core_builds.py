@@ -53,10 +53,12 @@ def main() -> None:
     if args.op == "score_matrix":
         q = rng.random((nq, 64, 64), dtype=np.float32)
         db = rng.random((nd, 64, 64), dtype=np.float32)
-        kw = dict(window=args.window, threads=args.threads)
 
         def call(m):
-            m.score_matrix(q, db, **kw)
+            if hasattr(m, "SsimOptions"):  # builds since the options object (issue 15)
+                m.score_matrix(q, db, m.SsimOptions(window=args.window), threads=args.threads)
+            else:
+                m.score_matrix(q, db, window=args.window, threads=args.threads)
     else:
         dd = rng.random((3576, 3576), dtype=np.float32)
         imgs = rng.integers(0, 256, (1000, 32, 64), dtype=np.uint8)

@@ -150,7 +150,7 @@ def _cycles(edges: dict[str, dict[str, bool]]) -> list[list[str]]:
 
 def test_the_graph_is_read() -> None:
     # a few edges every version of the package has: the reader itself works
-    assert "ganloc.evaluation.ssim" in EDGES["ganloc"]
+    assert "ganloc.evaluation.seqslam" in EDGES["ganloc"]
     assert "ganloc._core" in EDGES["ganloc.evaluation.ssim"]
     assert EDGES["ganloc.data.torch_dataset"].get("ganloc.data.base") is True  # typing only
 

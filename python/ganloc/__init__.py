@@ -7,35 +7,21 @@ exposed here as plain NumPy functions::
     >>> q = np.random.rand(4, 64, 64).astype(np.float32)
     >>> ganloc.score_matrix(q, q).shape
     (4, 4)
+
+This facade re-exports the evaluation API (:mod:`ganloc.evaluation`: score matrices and
+metrics; SeqSLAM, network flow and pose errors) and the exception types; nothing inside the
+package imports it.
 """
 
+from ganloc import evaluation as _evaluation
 from ganloc._core import __version__
 from ganloc._logging import logger
+from ganloc.evaluation import *  # noqa: F403 - score matrices and metrics, name for name
 from ganloc.evaluation.flow import flow_baseline, flow_match
-from ganloc.evaluation.metrics import (
-    EvalResult,
-    GroundTruth,
-    PRCurve,
-    auc_pr,
-    average_precision,
-    best_matches,
-    binary_pr_curve,
-    evaluate,
-    evaluate_matches,
-    extended_precision,
-    gt_from_bool,
-    gt_from_lists,
-    gt_from_tolerance,
-    max_f1,
-    pr_curve,
-    pr_from_matches,
-    recall_at_100_precision,
-    recall_at_k,
-)
 from ganloc.evaluation.pose import PoseErrors, evaluate_poses, plot_trajectories, pose_table
 from ganloc.evaluation.seqslam import sad_matrix, seqslam, seqslam_search
-from ganloc.evaluation.ssim import score_matrix, ssim
 from ganloc.exceptions import (
+    DimensionError,
     GanlocValueError,
     NonFiniteError,
     ParameterError,
@@ -43,39 +29,21 @@ from ganloc.exceptions import (
 )
 
 __all__ = [
-    "EvalResult",
-    "GroundTruth",
-    "PRCurve",
-    "PoseErrors",
+    "DimensionError",
     "GanlocValueError",
     "NonFiniteError",
     "ParameterError",
+    "PoseErrors",
     "ShapeError",
     "__version__",
-    "logger",
-    "auc_pr",
-    "average_precision",
-    "best_matches",
-    "binary_pr_curve",
-    "evaluate",
-    "evaluate_matches",
     "evaluate_poses",
-    "extended_precision",
     "flow_baseline",
     "flow_match",
-    "gt_from_bool",
-    "gt_from_lists",
-    "gt_from_tolerance",
-    "max_f1",
+    "logger",
     "plot_trajectories",
     "pose_table",
-    "pr_curve",
-    "pr_from_matches",
-    "recall_at_100_precision",
-    "recall_at_k",
     "sad_matrix",
-    "score_matrix",
     "seqslam",
     "seqslam_search",
-    "ssim",
 ]
+__all__ += _evaluation.__all__

@@ -8,7 +8,7 @@ import numpy.typing as npt
 __version__: str
 __all__ = [
     "Curve", "FlowMatch", "GanlocValueError", "NonFiniteError", "ParameterError", "RowScan",
-    "SeqSearch", "ShapeError", "__version__",
+    "SeqSearch", "ShapeError", "SsimOptions", "__version__",
     "default_threads", "enhance_contrast_inplace", "flow_match", "pr_binary_curve", "pr_counts",
     "pr_matches_curve", "pr_multi_curve", "pr_scan_rows", "sad_matrix", "score_matrix",
     "seqslam_search", "seqslam_velocities", "simd_kernel", "ssim",
@@ -22,31 +22,33 @@ class NonFiniteError(GanlocValueError): ...
 def default_threads() -> int: ...
 
 # --- ssim (rust/src/ssim.rs) ---
+@final
+class SsimOptions:
+    """The SSIM options of ``score_matrix`` and ``ssim``, converted once."""
+    def __new__(
+        cls,
+        *,
+        window: Literal["gaussian", "uniform"] = "gaussian",
+        win_size: Optional[int] = None,
+        sigma: float = 1.5,
+        data_range: float = 1.0,
+        normalize: bool = True,
+        k1: float = 0.01,
+        k2: float = 0.03,
+    ) -> SsimOptions: ...
+
 def score_matrix(
     q: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     db: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    options: SsimOptions,
     *,
-    window: Literal["gaussian", "uniform"] = "gaussian",
-    win_size: Optional[int] = None,
-    sigma: float = 1.5,
-    data_range: float = 1.0,
-    normalize: bool = True,
-    k1: float = 0.01,
-    k2: float = 0.03,
     out: Optional[npt.NDArray[np.float32]] = None,
     threads: Optional[int] = None,
 ) -> Optional[npt.NDArray[np.float32]]: ...
 def ssim(
     a: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     b: npt.NDArray[np.float32] | npt.NDArray[np.float64],
-    *,
-    window: Literal["gaussian", "uniform"] = "gaussian",
-    win_size: Optional[int] = None,
-    sigma: float = 1.5,
-    data_range: float = 1.0,
-    normalize: bool = True,
-    k1: float = 0.01,
-    k2: float = 0.03,
+    options: SsimOptions,
 ) -> float: ...
 def simd_kernel() -> str: ...
 

@@ -634,51 +634,42 @@ struct KernelConsts<'a> {
 /// Output columns computed together: independent FMA chains hide the FMA latency.
 const CB: usize = 8;
 
-/// The vertical pass in difference form: `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[offs[m] + c + j]`.
+/// `Σ_{k ≥ skip} w[k] src[off_k + c + j]` for the `N` outputs `j` starting at column `c`, where
+/// `off_k` is the `k`-th item of `offs`: every filter pass of both kernels, in one loop.
 #[inline(always)]
-fn taps_rows<const N: usize, V: Simd>(
+fn weighted<const N: usize, V: Simd>(
     t: V::Token,
-    coef: &[f32],
-    diff: &[Lane],
-    offs: &[usize],
+    w: &[f32],
+    src: &[Lane],
+    offs: impl Iterator<Item = usize>,
+    skip: usize,
     c: usize,
-    centre: &[Lane],
 ) -> [V; N] {
     let mut acc = [V::splat(t, 0.0); N];
-    for (&cm, &off) in coef.iter().zip(offs).skip(1) {
-        let cv = V::splat(t, cm);
-        let s = &diff[off + c..off + c + N];
+    for (&wk, off) in w.iter().zip(offs).skip(skip) {
+        let wv = V::splat(t, wk);
+        let s = &src[off + c..off + c + N];
         for j in 0..N {
-            acc[j] = cv.fma(V::load(t, &s[j]), acc[j]);
+            acc[j] = wv.fma(V::load(t, &s[j]), acc[j]);
         }
-    }
-    let ctr = &centre[c..c + N];
-    for j in 0..N {
-        acc[j] = acc[j].add(V::load(t, &ctr[j]));
     }
     acc
 }
 
 /// One filter pass in difference form for the `N` outputs `j` starting at column `c`:
-/// `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[m·stride + c + j]` (see [`diff_coefficients`]); the
-/// small terms are summed first and the centre value added last.
+/// `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[off_m + c + j]` (see [`diff_coefficients`]; `off_m`
+/// the `m`-th item of `offs`: `m` along a row, the ring slots down a column); the small terms
+/// are summed first and the centre value added last.
 #[inline(always)]
 fn taps<const N: usize, V: Simd>(
     t: V::Token,
     coef: &[f32],
     diff: &[Lane],
-    stride: usize,
+    offs: impl Iterator<Item = usize>,
     c: usize,
     centre: &[Lane],
 ) -> [V; N] {
-    let mut acc = [V::splat(t, 0.0); N];
-    for (m, &cm) in coef.iter().enumerate().skip(1) {
-        let cv = V::splat(t, cm);
-        let s = &diff[m * stride + c..m * stride + c + N];
-        for j in 0..N {
-            acc[j] = cv.fma(V::load(t, &s[j]), acc[j]);
-        }
-    }
+    let mut acc = weighted::<N, V>(t, coef, diff, offs, 1, c);
     let ctr = &centre[c..c + N];
     for j in 0..N {
         acc[j] = acc[j].add(V::load(t, &ctr[j]));
@@ -770,7 +761,7 @@ fn unit<const W: usize, V: Simd>(
         for ((h, hp), d) in
             hcur.as_chunks_mut::<CB>().0.iter_mut().zip(hprev.as_chunks::<CB>().0).zip(drow.as_chunks_mut::<CB>().0)
         {
-            let acc = taps::<CB, V>(t, coef, diff, 1, c, centre);
+            let acc = taps::<CB, V>(t, coef, diff, 0.., c, centre);
             for j in 0..CB {
                 acc[j].store(&mut h[j]);
                 acc[j].sub(V::load(t, &hp[j])).store(&mut d[j]);
@@ -778,7 +769,7 @@ fn unit<const W: usize, V: Simd>(
             c += CB;
         }
         while c < wo {
-            let [a] = taps::<1, V>(t, coef, diff, 1, c, centre);
+            let [a] = taps::<1, V>(t, coef, diff, 0.., c, centre);
             a.store(&mut hcur[c]);
             a.sub(V::load(t, &hprev[c])).store(&mut drow[c]);
             c += 1;
@@ -800,14 +791,14 @@ fn unit<const W: usize, V: Simd>(
         let mut row_acc = [V::splat(t, 0.0); 2];
         let mut c = 0;
         for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = taps_rows::<CB, V>(t, coef, rows, offs, c, centre);
+            let v = taps::<CB, V>(t, coef, rows, offs.iter().copied(), c, centre);
             for (j, vj) in v.into_iter().enumerate() {
                 row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
             }
             c += CB;
         }
         while c < wo {
-            let [v] = taps_rows::<1, V>(t, coef, rows, offs, c, centre);
+            let [v] = taps::<1, V>(t, coef, rows, offs.iter().copied(), c, centre);
             row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
             c += 1;
         }
@@ -857,34 +848,6 @@ fn run_task<V: Simd, const W: usize>(
     out
 }
 
-/// `Σ_k w[k] src[offs[k] + c + j]` for the `N` outputs `j` starting at column `c`.
-#[inline(always)]
-fn taps_plain<const N: usize, V: Simd>(t: V::Token, w: &[f32], src: &[Lane], offs: &[usize], c: usize) -> [V; N] {
-    let mut acc = [V::splat(t, 0.0); N];
-    for (&wk, &off) in w.iter().zip(offs) {
-        let wv = V::splat(t, wk);
-        let s = &src[off + c..off + c + N];
-        for j in 0..N {
-            acc[j] = wv.fma(V::load(t, &s[j]), acc[j]);
-        }
-    }
-    acc
-}
-
-/// `Σ_k w[k] src[k + c + j]` for the `N` outputs `j` starting at column `c` (one row).
-#[inline(always)]
-fn taps_row<const N: usize, V: Simd>(t: V::Token, w: &[f32], src: &[Lane], c: usize) -> [V; N] {
-    let mut acc = [V::splat(t, 0.0); N];
-    for (k, &wk) in w.iter().enumerate() {
-        let wv = V::splat(t, wk);
-        let s = &src[k + c..k + c + N];
-        for j in 0..N {
-            acc[j] = wv.fma(V::load(t, &s[j]), acc[j]);
-        }
-    }
-    acc
-}
-
 /// [`unit`] with plain direct sums (both passes `Σ_k w[k] x[k]`): for pairs whose
 /// [`cancellation_risk`] product is at most [`risk_max`]. `ring` holds `win` rows of the
 /// horizontal pass (row `r` at slot `r % win`).
@@ -915,14 +878,14 @@ fn unit_plain<const W: usize, V: Simd>(
         let hrow = &mut ring[slot * wo..(slot + 1) * wo];
         let mut c = 0;
         for h in hrow.as_chunks_mut::<CB>().0 {
-            let acc = taps_row::<CB, V>(t, w, prod, c);
+            let acc = weighted::<CB, V>(t, w, prod, 0.., 0, c);
             for j in 0..CB {
                 acc[j].store(&mut h[j]);
             }
             c += CB;
         }
         while c < wo {
-            let [a] = taps_row::<1, V>(t, w, prod, c);
+            let [a] = weighted::<1, V>(t, w, prod, 0.., 0, c);
             a.store(&mut hrow[c]);
             c += 1;
         }
@@ -940,14 +903,14 @@ fn unit_plain<const W: usize, V: Simd>(
         let mut row_acc = [V::splat(t, 0.0); 2];
         let mut c = 0;
         for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = taps_plain::<CB, V>(t, w, rows, offs, c);
+            let v = weighted::<CB, V>(t, w, rows, offs.iter().copied(), 0, c);
             for (j, vj) in v.into_iter().enumerate() {
                 row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
             }
             c += CB;
         }
         while c < wo {
-            let [v] = taps_plain::<1, V>(t, w, rows, offs, c);
+            let [v] = weighted::<1, V>(t, w, rows, offs.iter().copied(), 0, c);
             row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
             c += 1;
         }

@@ -1,46 +1,12 @@
-"""Scoring and evaluation: score matrices and the metrics computed from them."""
+"""Scoring and evaluation: score matrices and the metrics computed from them.
 
-from ganloc.evaluation.metrics import (
-    EvalResult,
-    GroundTruth,
-    PRCurve,
-    auc_pr,
-    average_precision,
-    best_matches,
-    binary_pr_curve,
-    evaluate,
-    evaluate_matches,
-    extended_precision,
-    gt_from_bool,
-    gt_from_lists,
-    gt_from_tolerance,
-    max_f1,
-    pr_curve,
-    pr_from_matches,
-    recall_at_100_precision,
-    recall_at_k,
-)
+The package re-exports :mod:`ganloc.evaluation.metrics` (every name of its ``__all__``) and
+the score matrix of :mod:`ganloc.evaluation.ssim`.
+"""
+
+from ganloc.evaluation import metrics as _metrics
+from ganloc.evaluation.metrics import *  # noqa: F403 - the metrics API, name for name
 from ganloc.evaluation.ssim import score_matrix, ssim
 
-__all__ = [
-    "EvalResult",
-    "GroundTruth",
-    "PRCurve",
-    "auc_pr",
-    "average_precision",
-    "best_matches",
-    "binary_pr_curve",
-    "evaluate",
-    "evaluate_matches",
-    "extended_precision",
-    "gt_from_bool",
-    "gt_from_lists",
-    "gt_from_tolerance",
-    "max_f1",
-    "pr_curve",
-    "pr_from_matches",
-    "recall_at_100_precision",
-    "recall_at_k",
-    "score_matrix",
-    "ssim",
-]
+__all__ = ["score_matrix", "ssim"]
+__all__ += _metrics.__all__

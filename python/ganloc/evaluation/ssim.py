@@ -122,10 +122,9 @@ def score_matrix(
     if da.ndim == 2:
         da = da[None]
     # The core checks every option (types and ranges, `out` included) and names it.
-    res = _core.score_matrix(
-        qa, da, window=window, win_size=win_size, sigma=sigma, data_range=data_range,
-        normalize=bool(normalize), k1=k1, k2=k2, out=out, threads=threads,
-    )
+    opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
+                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+    res = _core.score_matrix(qa, da, opts, out=out, threads=threads)
     if out is not None:
         return out
     assert res is not None  # the core returns a new array when no `out` is given
@@ -171,7 +170,6 @@ def ssim(
     ba = _as_maps(b, "b", (2,))
     if aa.shape != ba.shape:
         raise ShapeError(f"b: must have the shape of a {aa.shape}, got {ba.shape}")
-    return float(_core.ssim(
-        aa, ba, window=window, win_size=win_size, sigma=sigma, data_range=data_range,
-        normalize=bool(normalize), k1=k1, k2=k2,
-    ))
+    opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
+                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+    return float(_core.ssim(aa, ba, opts))

@@ -20,18 +20,31 @@ enum Map2<'py> {
     F64(PyReadonlyArray2<'py, f64>),
 }
 
-#[allow(clippy::too_many_arguments)]
-fn params(
-    window: &str,
-    win_size: Option<usize>,
-    sigma: f64,
-    data_range: f64,
-    normalize: bool,
-    k1: f64,
-    k2: f64,
-) -> PyResult<SsimParams> {
-    let window: Window = window.parse().map_err(to_py)?;
-    Ok(SsimParams { window, win_size, sigma, data_range, normalize, k1, k2 })
+/// The SSIM options of `score_matrix` and `ssim`, converted once (`args.rs`; ranges are
+/// checked by the core when they are used).
+#[pyclass(frozen, module = "ganloc._core")]
+pub(super) struct SsimOptions(SsimParams);
+
+#[pymethods]
+impl SsimOptions {
+    #[new]
+    #[pyo3(
+        signature = (*, window="gaussian".to_owned(), win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03),
+        text_signature = "(*, window='gaussian', win_size=None, sigma=1.5, data_range=1.0, normalize=True, k1=0.01, k2=0.03)"
+    )]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        #[pyo3(from_py_with = args::window_arg)] window: String,
+        #[pyo3(from_py_with = args::win_size_arg)] win_size: Option<usize>,
+        #[pyo3(from_py_with = args::sigma_arg)] sigma: f64,
+        #[pyo3(from_py_with = args::data_range_arg)] data_range: f64,
+        #[pyo3(from_py_with = args::normalize_arg)] normalize: bool,
+        #[pyo3(from_py_with = args::k1_arg)] k1: f64,
+        #[pyo3(from_py_with = args::k2_arg)] k2: f64,
+    ) -> PyResult<Self> {
+        let window: Window = window.parse().map_err(to_py)?;
+        Ok(SsimOptions(SsimParams { window, win_size, sigma, data_range, normalize, k1, k2 }))
+    }
 }
 
 /// Binds `$v` to the `ndarray` view of either float dtype of `$m` (an enum `$e` with
@@ -68,35 +81,28 @@ fn fill(
 /// See `ganloc.score_matrix`.
 #[pyfunction]
 #[pyo3(
-    signature = (q, db, *, window="gaussian".to_owned(), win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03, out=None, threads=None),
-    text_signature = "(q, db, *, window='gaussian', win_size=None, sigma=1.5, data_range=1.0, normalize=True, k1=0.01, k2=0.03, out=None, threads=None)"
+    signature = (q, db, options, *, out=None, threads=None),
+    text_signature = "(q, db, options, *, out=None, threads=None)"
 )]
-#[allow(clippy::too_many_arguments)]
 fn score_matrix<'py>(
     py: Python<'py>,
     q: Maps3<'py>,
     db: Maps3<'py>,
-    #[pyo3(from_py_with = args::window_arg)] window: String,
-    #[pyo3(from_py_with = args::win_size_arg)] win_size: Option<usize>,
-    #[pyo3(from_py_with = args::sigma_arg)] sigma: f64,
-    #[pyo3(from_py_with = args::data_range_arg)] data_range: f64,
-    #[pyo3(from_py_with = args::normalize_arg)] normalize: bool,
-    #[pyo3(from_py_with = args::k1_arg)] k1: f64,
-    #[pyo3(from_py_with = args::k2_arg)] k2: f64,
+    options: PyRef<'py, SsimOptions>,
     out: Option<Bound<'py, PyAny>>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Option<Bound<'py, PyArray2<f32>>>> {
-    let p = params(&window, win_size, sigma, data_range, normalize, k1, k2)?;
+    let p = &options.0;
     match out.filter(|o| !o.is_none()) {
         Some(out) => {
             let mut out = args::writable_f32(&out, "out")?;
-            fill(py, &q, &db, &p, threads, out.as_array_mut())?;
+            fill(py, &q, &db, p, threads, out.as_array_mut())?;
             Ok(None)
         }
         None => {
             let (nq, nd) = (with_view!(Maps3, &q, |v| v.dim().0), with_view!(Maps3, &db, |v| v.dim().0));
             let mut res = ndarray::Array2::<f32>::zeros((nq, nd));
-            fill(py, &q, &db, &p, threads, res.view_mut())?;
+            fill(py, &q, &db, p, threads, res.view_mut())?;
             Ok(Some(res.into_pyarray(py)))
         }
     }
@@ -105,24 +111,12 @@ fn score_matrix<'py>(
 /// See `ganloc.ssim`.
 #[pyfunction]
 #[pyo3(
-    signature = (a, b, *, window="gaussian".to_owned(), win_size=None, sigma=1.5, data_range=1.0, normalize=true, k1=0.01, k2=0.03),
-    text_signature = "(a, b, *, window='gaussian', win_size=None, sigma=1.5, data_range=1.0, normalize=True, k1=0.01, k2=0.03)"
+    signature = (a, b, options),
+    text_signature = "(a, b, options)"
 )]
-#[allow(clippy::too_many_arguments)]
-fn ssim(
-    py: Python<'_>,
-    a: Map2<'_>,
-    b: Map2<'_>,
-    #[pyo3(from_py_with = args::window_arg)] window: String,
-    #[pyo3(from_py_with = args::win_size_arg)] win_size: Option<usize>,
-    #[pyo3(from_py_with = args::sigma_arg)] sigma: f64,
-    #[pyo3(from_py_with = args::data_range_arg)] data_range: f64,
-    #[pyo3(from_py_with = args::normalize_arg)] normalize: bool,
-    #[pyo3(from_py_with = args::k1_arg)] k1: f64,
-    #[pyo3(from_py_with = args::k2_arg)] k2: f64,
-) -> PyResult<f64> {
-    let p = params(&window, win_size, sigma, data_range, normalize, k1, k2)?;
-    with_view!(Map2, &a, |av| with_view!(Map2, &b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, &p)))).map_err(to_py)
+fn ssim(py: Python<'_>, a: Map2<'_>, b: Map2<'_>, options: PyRef<'_, SsimOptions>) -> PyResult<f64> {
+    let p = &options.0;
+    with_view!(Map2, &a, |av| with_view!(Map2, &b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, p)))).map_err(to_py)
 }
 
 /// The SIMD kernel the score matrix uses on this CPU ("avx512", "avx2" or "portable").
@@ -132,6 +126,7 @@ fn simd_kernel() -> &'static str {
 }
 
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<SsimOptions>()?;
     m.add_function(wrap_pyfunction!(score_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(ssim, m)?)?;
     m.add_function(wrap_pyfunction!(simd_kernel, m)?)?;
