@@ -40,11 +40,17 @@ def _fitted1(cfg: dict[str, Any]) -> None:
     cfg["features"].update(combine=1)
 
 
+def _untrained(cfg: dict[str, Any]) -> None:
+    cfg["gan"]["overrides"] = {**cfg["gan"]["overrides"], "n_iters": 1}
+
+
 #: name -> (description, change to the resolved demo configuration; None = the shipped one).
 VARIANTS: dict[str, tuple[str, Callable[[dict[str, Any]], None] | None]] = {
     "shipped": ("shipped demo: fitted channel weights, 3 best layers", None),
     "fitted1": ("fitted channel weights, best layer only", _fitted1),
     "paper": ("the paper's read-out: channel sum of the best layer", _paper),
+    "untrained": ("control: the shipped read-out of a CycleGAN trained for 1 iteration "
+                  "(random generator)", _untrained),
 }
 METHODS = ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam"]
 _REUSED = ("synth", "train-gan")
@@ -76,7 +82,8 @@ def run_seed(work: Path, seed: int, variants: list[str]) -> list[dict[str, Any]]
             run = work / f"seed{seed}-{v}"
             if not run.exists():
                 run.mkdir()
-                for stage in _REUSED:  # hard links: the cached stages are only read
+                reused = ("synth",) if v == "untrained" else _REUSED
+                for stage in reused:  # hard links: the cached stages are only read
                     subprocess.run(["cp", "-al", str(base / stage), str(run / stage)],
                                    check=True)
         t0 = time.perf_counter()

@@ -146,7 +146,8 @@ def train(variant: str, seed: int, data: dict[str, Any], work: Path
     if not (done.exists() and info_path.exists()):
         conf = CycleGANConfig.from_preset(fields.pop("preset"), **fields)
         route, ckpt = data["route"], run / "checkpoints" / "latest.pt"
-        if ckpt.exists():  # an interrupted study continues where it stopped
+        resumed = ckpt.exists()
+        if resumed:  # an interrupted study continues where it stopped
             trainer = CycleGANTrainer.resume(
                 ckpt, {c: list(route.images[c]) for c in dom_a}, list(route.images[dom_b]),
                 run_dir=run, reader=getattr(route, "reader", None))
@@ -156,6 +157,7 @@ def train(variant: str, seed: int, data: dict[str, Any], work: Path
         trainer.train(progress=False)
         info_path.write_text(json.dumps({"iterations": n_iters,
                                          "train_seconds": time.perf_counter() - t0,
+                                         "resumed": resumed,
                                          "key": key}))
     info = json.loads(info_path.read_text())
     g_a = load_generator(done).eval()
@@ -344,12 +346,18 @@ def baselines(data: dict[str, Any], raw: dict[str, np.ndarray]) -> dict[str, flo
 
 
 # ----------------------------------------------------------------------------- report
+def _train_time(rs: list[dict[str, Any]]) -> str:
+    """Median training seconds of fresh runs (a resumed run timed only its last part)."""
+    fresh = [r["train_seconds"] for r in rs if not r.get("resumed")]
+    return f"{np.median(fresh):.0f}" if fresh else "(resumed)"
+
+
 def _stat(vals: list[float]) -> str:
     if not vals:
         return "–"
     if len(vals) == 1:
         return f"{vals[0]:.3f}"
-    return f"{np.mean(vals):.3f} ± {np.std(vals):.3f} (n={len(vals)})"
+    return f"{np.mean(vals):.3f} ± {np.std(vals, ddof=1):.3f} (n={len(vals)})"
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
@@ -362,7 +370,11 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         "Nordland 64×32, winter queries vs summer database, held-out second half "
         f"({rows[0]['n_eval'] if rows else '?'} places, dark frames dropped), tolerance "
         "±1 frame, protocol \"single\", max F1. Layers, channel weights and every other "
-        "choice use first-half places only. Controls on the same frames: raw-pixel SSIM "
+        "choice use first-half places only; mean ± sample standard deviation over seeds "
+        "(n = seeds; the seed sets the CycleGAN's initialisation and sampling). train s: "
+        "median training seconds on this shared 2-core machine (load varied from 1 to 7 "
+        "busy processes, so times compare only roughly). Controls on the same frames: "
+        "raw-pixel SSIM "
         f"**{base.get('ssim', nan):.3f}**, SeqSLAM {base.get('seqslam', nan):.3f}, "
         f"SeqSLAM search on raw-SSIM differences {base.get('ssim_seqslam', nan):.3f}.",
         "",
@@ -389,7 +401,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                if "ours_fitted3_seqslam" in r["readouts"]]
         lines.append(
             f"| {VARIANTS[v][0]} | {rs[0]['iterations']} | "
-            f"{np.median([r['train_seconds'] for r in rs]):.0f} | "
+            f"{_train_time(rs)} | "
             f"{col('sum/minmax')} ({', '.join(layers)}) | {col('sum/zscore')} | "
             f"{col('sum/patch')} | {col('zsum/minmax')} | {col('fitted/minmax')} | "
             f"{_stat(fk)} ({', '.join(kl)}) | **{_stat(fk3)}** | "
@@ -428,6 +440,7 @@ def main() -> None:
                 ro = evaluate_model(g_a, g_b, data, raw)
                 row = {"variant": v, "seed": seed, "iterations": info["iterations"],
                        "train_seconds": info["train_seconds"], "key": info["key"],
+                       "resumed": info.get("resumed", False),
                        "n_eval": data["n_eval"], "n_train": data["n_train"],
                        "baselines": base, "readouts": ro,
                        "eval_seconds": time.perf_counter() - t0 - 0.0}
