@@ -54,6 +54,12 @@ def _value_noise(rng: np.random.Generator, shape: tuple[int, int], cells: Sequen
     return out / m if m > 0 else out
 
 
+def _upright_quad(a0: np.ndarray, a1: np.ndarray, z0: float, z1: float) -> np.ndarray:
+    """``(4, 3)`` corners of the upright rectangle over ground points ``a0 -> a1``, ``z0..z1``."""
+    return np.array([[a0[0], a0[1], z0], [a1[0], a1[1], z0], [a1[0], a1[1], z1],
+                     [a0[0], a0[1], z1]])
+
+
 class SyntheticScene:
     """A seeded procedural route with fixed geometry, renderable under any condition.
 
@@ -184,8 +190,7 @@ class SyntheticScene:
                 for k in range(n_split):
                     u0, u1 = k / n_split, (k + 1) / n_split
                     a0, a1 = p + (q - p) * u0, p + (q - p) * u1
-                    v = np.array([[a0[0], a0[1], 0], [a1[0], a1[1], 0],
-                                  [a1[0], a1[1], height], [a0[0], a0[1], height]])
+                    v = _upright_quad(a0, a1, 0, height)
                     faces.append((v, mat, albedo, oid, 0, False))
                     facing_road = a == 0
                     if windows and (facing_road or rng.random() < 0.5):
@@ -209,15 +214,13 @@ class SyntheticScene:
                                 b0 = a0 + d * t0 + off
                                 b1 = b0 + d * 1.2
                                 z1 = z0 + 1.4
-                                vw = np.array([[b0[0], b0[1], z0], [b1[0], b1[1], z0],
-                                               [b1[0], b1[1], z1], [b0[0], b0[1], z1]])
+                                vw = _upright_quad(b0, b1, z0, z1)
                                 faces.append((vw, M_WINDOW, (0.22, 0.26, 0.32), oid, 1,
                                               bool(rng.random() < lit_p)))
                         if facing_road and k == n_split // 2 and height < 20:
                             b0 = a0 + d * (seg / 2 - 0.5) + off
                             b1 = b0 + d * 1.0
-                            vd = np.array([[b0[0], b0[1], 0], [b1[0], b1[1], 0],
-                                           [b1[0], b1[1], 2.1], [b0[0], b0[1], 2.1]])
+                            vd = _upright_quad(b0, b1, 0, 2.1)
                             faces.append((vd, M_DOOR, (0.35, 0.22, 0.12), oid, 1, False))
             ra = roof_albedo or (0.35, 0.33, 0.32)
             if roof == "flat":
@@ -244,8 +247,7 @@ class SyntheticScene:
             for dd in (d, np.array([0.0, 1.0])):
                 a0 = base[:2] - dd * tw
                 a1 = base[:2] + dd * tw
-                v = np.array([[a0[0], a0[1], 0], [a1[0], a1[1], 0], [a1[0], a1[1], th],
-                              [a0[0], a0[1], th]])
+                v = _upright_quad(a0, a1, 0, th)
                 faces.append((v, M_TRUNK, (0.30, 0.22, 0.15), oid, 0, False))
             k = 12
             trees.append({
@@ -263,8 +265,7 @@ class SyntheticScene:
             w = 0.08
             for dd in (np.array([1.0, 0.0]), np.array([0.0, 1.0])):
                 a0, a1 = base[:2] - dd * w, base[:2] + dd * w
-                v = np.array([[a0[0], a0[1], 0], [a1[0], a1[1], 0], [a1[0], a1[1], 6.5],
-                              [a0[0], a0[1], 6.5]])
+                v = _upright_quad(a0, a1, 0, 6.5)
                 faces.append((v, M_POLE, (0.35, 0.36, 0.38), oid, 0, False))
             head = self.to_world(np.array([s_c - 0.4, s_c + 0.4, s_c + 0.4, s_c - 0.4]),
                                  np.array([l_c - side * 1.4, l_c - side * 1.4, l_c - side * 0.2,
@@ -278,14 +279,12 @@ class SyntheticScene:
                 p = self.to_world(np.array(sc), np.array(side * l_c))
                 oid = new_obj(p + np.array([0, 0, 0.6]))
                 a0, a1 = p[:2] - 0.06, p[:2] + 0.06
-                v = np.array([[a0[0], a0[1], 0], [a1[0], a1[1], 0], [a1[0], a1[1], 1.2],
-                              [a0[0], a0[1], 1.2]])
+                v = _upright_quad(a0, a1, 0, 1.2)
                 faces.append((v, M_FENCE, (0.45, 0.33, 0.20), oid, 0, False))
                 if i < n_post:
                     q = self.to_world(np.array(sc + 3.0), np.array(side * l_c))
                     for zr in (0.5, 1.0):
-                        v = np.array([[p[0], p[1], zr], [q[0], q[1], zr],
-                                      [q[0], q[1], zr + 0.1], [p[0], p[1], zr + 0.1]])
+                        v = _upright_quad(p, q, zr, zr + 0.1)
                         faces.append((v, M_FENCE, (0.50, 0.38, 0.24), oid, 1, False))
 
         facade = [(0.75, 0.68, 0.58), (0.62, 0.35, 0.28), (0.85, 0.82, 0.74), (0.55, 0.55, 0.58),
