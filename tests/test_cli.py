@@ -102,7 +102,9 @@ def test_whole_demo_with_tiny_budget_then_resume(tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     pairs = summary["place_recognition"]["pairs"]
     assert {m for p in pairs for m in p["results"]} == {"ours", "ssim", "seqslam", "flow",
-                                                         "ours_seqslam", "ssim_seqslam"}
+                                                         "ours_seqslam", "ssim_seqslam",
+                                                         "netvlad"}
+    assert summary["place_recognition"]["labels"]["netvlad"] == "NetVLAD (trained on route)"
     for p in pairs:
         for res in p["results"].values():
             assert 0.0 <= res["max_f1"] <= 1.0
