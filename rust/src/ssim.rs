@@ -634,20 +634,21 @@ struct KernelConsts<'a> {
 /// Output columns computed together: independent FMA chains hide the FMA latency.
 const CB: usize = 8;
 
-/// `Σ_{k ≥ skip} w[k] src[off_k + c + j]` for the `N` outputs `j` starting at column `c`, where
-/// `off_k` is the `k`-th item of `offs`: every filter pass of both kernels, in one loop.
+/// `Σ_{k ≥ SKIP} w[k] src[at(k) + c + j]` for the `N` outputs `j` starting at column `c`:
+/// every filter pass of both kernels, in one loop (`at` is `|k| k` along a row, the ring
+/// slots `|k| offs[k]` down a column).
 #[inline(always)]
-fn weighted<const N: usize, V: Simd>(
+fn weighted<const N: usize, const SKIP: usize, V: Simd>(
     t: V::Token,
     w: &[f32],
     src: &[Lane],
-    offs: impl Iterator<Item = usize>,
-    skip: usize,
+    at: impl Fn(usize) -> usize,
     c: usize,
 ) -> [V; N] {
     let mut acc = [V::splat(t, 0.0); N];
-    for (&wk, off) in w.iter().zip(offs).skip(skip) {
+    for (k, &wk) in w.iter().enumerate().skip(SKIP) {
         let wv = V::splat(t, wk);
+        let off = at(k);
         let s = &src[off + c..off + c + N];
         for j in 0..N {
             acc[j] = wv.fma(V::load(t, &s[j]), acc[j]);
@@ -657,19 +658,18 @@ fn weighted<const N: usize, V: Simd>(
 }
 
 /// One filter pass in difference form for the `N` outputs `j` starting at column `c`:
-/// `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[off_m + c + j]` (see [`diff_coefficients`]; `off_m`
-/// the `m`-th item of `offs`: `m` along a row, the ring slots down a column); the small terms
-/// are summed first and the centre value added last.
+/// `centre[c + j] + Σ_{m ≥ 1} coef[m] diff[at(m) + c + j]` (see [`diff_coefficients`] and
+/// [`weighted`]); the small terms are summed first and the centre value added last.
 #[inline(always)]
 fn taps<const N: usize, V: Simd>(
     t: V::Token,
     coef: &[f32],
     diff: &[Lane],
-    offs: impl Iterator<Item = usize>,
+    at: impl Fn(usize) -> usize,
     c: usize,
     centre: &[Lane],
 ) -> [V; N] {
-    let mut acc = weighted::<N, V>(t, coef, diff, offs, 1, c);
+    let mut acc = weighted::<N, 1, V>(t, coef, diff, at, c);
     let ctr = &centre[c..c + N];
     for j in 0..N {
         acc[j] = acc[j].add(V::load(t, &ctr[j]));
@@ -761,7 +761,7 @@ fn unit<const W: usize, V: Simd>(
         for ((h, hp), d) in
             hcur.as_chunks_mut::<CB>().0.iter_mut().zip(hprev.as_chunks::<CB>().0).zip(drow.as_chunks_mut::<CB>().0)
         {
-            let acc = taps::<CB, V>(t, coef, diff, 0.., c, centre);
+            let acc = taps::<CB, V>(t, coef, diff, |m| m, c, centre);
             for j in 0..CB {
                 acc[j].store(&mut h[j]);
                 acc[j].sub(V::load(t, &hp[j])).store(&mut d[j]);
@@ -769,7 +769,7 @@ fn unit<const W: usize, V: Simd>(
             c += CB;
         }
         while c < wo {
-            let [a] = taps::<1, V>(t, coef, diff, 0.., c, centre);
+            let [a] = taps::<1, V>(t, coef, diff, |m| m, c, centre);
             a.store(&mut hcur[c]);
             a.sub(V::load(t, &hprev[c])).store(&mut drow[c]);
             c += 1;
@@ -791,14 +791,14 @@ fn unit<const W: usize, V: Simd>(
         let mut row_acc = [V::splat(t, 0.0); 2];
         let mut c = 0;
         for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = taps::<CB, V>(t, coef, rows, offs.iter().copied(), c, centre);
+            let v = taps::<CB, V>(t, coef, rows, |m| offs[m], c, centre);
             for (j, vj) in v.into_iter().enumerate() {
                 row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
             }
             c += CB;
         }
         while c < wo {
-            let [v] = taps::<1, V>(t, coef, rows, offs.iter().copied(), c, centre);
+            let [v] = taps::<1, V>(t, coef, rows, |m| offs[m], c, centre);
             row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
             c += 1;
         }
@@ -878,14 +878,14 @@ fn unit_plain<const W: usize, V: Simd>(
         let hrow = &mut ring[slot * wo..(slot + 1) * wo];
         let mut c = 0;
         for h in hrow.as_chunks_mut::<CB>().0 {
-            let acc = weighted::<CB, V>(t, w, prod, 0.., 0, c);
+            let acc = weighted::<CB, 0, V>(t, w, prod, |k| k, c);
             for j in 0..CB {
                 acc[j].store(&mut h[j]);
             }
             c += CB;
         }
         while c < wo {
-            let [a] = weighted::<1, V>(t, w, prod, 0.., 0, c);
+            let [a] = weighted::<1, 0, V>(t, w, prod, |k| k, c);
             a.store(&mut hrow[c]);
             c += 1;
         }
@@ -903,14 +903,14 @@ fn unit_plain<const W: usize, V: Simd>(
         let mut row_acc = [V::splat(t, 0.0); 2];
         let mut c = 0;
         for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = weighted::<CB, V>(t, w, rows, offs.iter().copied(), 0, c);
+            let v = weighted::<CB, 0, V>(t, w, rows, |k| offs[k], c);
             for (j, vj) in v.into_iter().enumerate() {
                 row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
             }
             c += CB;
         }
         while c < wo {
-            let [v] = weighted::<1, V>(t, w, rows, offs.iter().copied(), 0, c);
+            let [v] = weighted::<1, 0, V>(t, w, rows, |k| offs[k], c);
             row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
             c += 1;
         }
