@@ -64,4 +64,5 @@ def photometric_copies(images: np.ndarray, copies: int, seed: int = 0) -> np.nda
         x[i] = cv2.GaussianBlur(x[i], (0, 0), float(sigmas[i]))
     x = x + rng.normal(0.0, 1.0, x.shape).astype(np.float32) \
         * rng.uniform(0.0, 0.05, shape).astype(np.float32)
-    return np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8)
+    out: np.ndarray = np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8)
+    return out

@@ -172,13 +172,15 @@ class Inception(nn.Module):
     def __init__(self, cin: int, c1: int, c3r: int, c3: int, c5r: int, c5: int, cp: int,
                  batch_norm: bool = False, bn_eps: float = 1e-5, k5: int = 5) -> None:
         super().__init__()
-        kw = {"batch_norm": batch_norm, "bn_eps": bn_eps}
-        self.b1 = _ConvReLU(cin, c1, 1, **kw)
-        self.b3 = nn.Sequential(_ConvReLU(cin, c3r, 1, **kw),
-                                _ConvReLU(c3r, c3, 3, padding=1, **kw))
-        self.b5 = nn.Sequential(_ConvReLU(cin, c5r, 1, **kw),
-                                _ConvReLU(c5r, c5, k5, padding=k5 // 2, **kw))
-        self.bp = nn.Sequential(nn.MaxPool2d(3, 1, 1), _ConvReLU(cin, cp, 1, **kw))
+        bn, eps = batch_norm, bn_eps
+        self.b1 = _ConvReLU(cin, c1, 1, batch_norm=bn, bn_eps=eps)
+        self.b3 = nn.Sequential(_ConvReLU(cin, c3r, 1, batch_norm=bn, bn_eps=eps),
+                                _ConvReLU(c3r, c3, 3, padding=1, batch_norm=bn, bn_eps=eps))
+        self.b5 = nn.Sequential(_ConvReLU(cin, c5r, 1, batch_norm=bn, bn_eps=eps),
+                                _ConvReLU(c5r, c5, k5, padding=k5 // 2, batch_norm=bn,
+                                          bn_eps=eps))
+        self.bp = nn.Sequential(nn.MaxPool2d(3, 1, 1),
+                                _ConvReLU(cin, cp, 1, batch_norm=bn, bn_eps=eps))
         self.out_channels = c1 + c3 + c5 + cp
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
