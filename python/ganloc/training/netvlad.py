@@ -58,11 +58,7 @@ from ganloc.utils.checkpoint import (
     state_digest,
     verify_digest,
 )
-
-try:  # ganloc.utils.files (torch-free leaf); older trees keep it in utils.checkpoint
-    from ganloc.utils.files import atomic_file
-except ImportError:  # pragma: no cover
-    from ganloc.utils.checkpoint import atomic_file  # type: ignore[attr-defined,no-redef]
+from ganloc.utils.files import atomic_file
 
 if TYPE_CHECKING:
     from ganloc.data.base import Route

@@ -27,10 +27,7 @@ if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
     from ganloc.training.netvlad import NetVLADTrainConfig
 
-try:  # ganloc.utils.files (torch-free leaf); older trees keep it in utils.checkpoint
-    from ganloc.utils.files import atomic_file
-except ImportError:  # pragma: no cover
-    from ganloc.utils.checkpoint import atomic_file  # type: ignore[attr-defined,no-redef]
+from ganloc.utils.files import atomic_file
 
 NAME = "netvlad"
 SUMMARY = "netvlad"
