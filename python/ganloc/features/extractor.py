@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from ganloc._logging import logger
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 from ganloc.features.fusion import DEFAULT_TAP, _check_tap, fused_features, tap_index
 from ganloc.features.images import as_rgb_uint8, to_network_input
 from ganloc.models.cyclegan import ResnetGenerator, load_generator
@@ -264,7 +264,8 @@ class FeatureExtractor:
             FileNotFoundError: A path that does not exist.
         """
         if isinstance(images, torch.Tensor):
-            if images.ndim != 4 or images.shape[0] == 0:
+            check_ndim(images, "images", 4, "(N, 3, H, W)")
+            if images.shape[0] == 0:
                 raise ShapeError(
                     f"images: expected a non-empty (N, 3, H, W) tensor, got {tuple(images.shape)}"
                 )
@@ -275,10 +276,9 @@ class FeatureExtractor:
             get = None
         else:
             if isinstance(images, np.ndarray):
+                check_ndim(images, "images", (3, 4), "(N, H, W, 3)")
                 if images.ndim == 3:
                     images = images[None]
-                if images.ndim != 4:
-                    raise ShapeError(f"images: expected (N, H, W, 3), got {images.shape}")
             elif isinstance(images, (str, os.PathLike)) or not isinstance(images, Sequence):
                 raise TypeError(
                     f"images: expected an array, a sequence of arrays/paths or a "

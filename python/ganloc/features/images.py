@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ganloc.data.images import read_rgb
-from ganloc.exceptions import ShapeError
+from ganloc.exceptions import ShapeError, check_ndim
 
 __all__ = ["ImageLike", "as_rgb_uint8", "to_network_input"]
 
@@ -31,9 +31,10 @@ def as_rgb_uint8(img: Any, name: str = "image") -> np.ndarray:
         )
     if img.dtype != np.uint8:
         raise TypeError(f"{name}: expected dtype uint8, got {img.dtype}")
+    check_ndim(img, name, (2, 3), "(H, W[, 3])")
     if img.ndim == 2:
         img = img[:, :, None]
-    if img.ndim != 3 or img.shape[2] not in (1, 3) or img.shape[0] < 1 or img.shape[1] < 1:
+    if img.shape[2] not in (1, 3) or img.shape[0] < 1 or img.shape[1] < 1:
         raise ShapeError(f"{name}: expected shape (H, W, 3), got {img.shape}")
     if img.shape[2] == 1:
         img = np.repeat(img, 3, axis=2)

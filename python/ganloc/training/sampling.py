@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 from ganloc.features.images import ImageLike, as_rgb_uint8
 
 __all__ = ["UnpairedSampler", "augment", "center_view"]
@@ -85,7 +85,8 @@ def center_view(img: np.ndarray, image_size: int, preprocess: str) -> np.ndarray
 
 def _as_items(x: Any, name: str) -> Any:
     if isinstance(x, np.ndarray):
-        if x.ndim != 4 or x.shape[-1] not in (1, 3):
+        check_ndim(x, name, 4, "(N, H, W, 3)")
+        if x.shape[-1] not in (1, 3):
             raise ShapeError(
                 f"{name}: an array of images must have shape (N, H, W, 3), got {x.shape}"
             )

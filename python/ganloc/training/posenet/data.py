@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from ganloc._logging import logger
 from ganloc.evaluation.pose import check_poses
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 
 __all__ = ["FeatureCache", "MapExtractor", "align_quaternions", "as_network_input",
            "fused_feature_fn", "pose_statistics"]
@@ -44,7 +44,8 @@ def align_quaternions(q: Any, q_ref: Optional[Any] = None) -> tuple[np.ndarray, 
         ShapeError: Wrong shapes. ParameterError: A zero-norm quaternion.
     """
     q = np.asarray(q, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 4 or q.shape[0] == 0:
+    check_ndim(q, "q", 2, "(N, 4)")
+    if q.shape[1] != 4 or q.shape[0] == 0:
         raise ShapeError(f"q: expected (N, 4) quaternions, got {q.shape}")
     n = np.linalg.norm(q, axis=1, keepdims=True)
     if (n < 1e-8).any() or not np.isfinite(n).all():
@@ -101,15 +102,14 @@ def as_network_input(x: Any, name: str = "inputs") -> torch.Tensor:
     else:
         raise TypeError(f"{name}: expected a numpy array or torch tensor, got {type(x).__name__}")
     if t.dtype == torch.uint8:
-        if t.ndim != 4 or t.shape[-1] != 3:
+        check_ndim(t, name, 4, "(N, H, W, 3) uint8")
+        if t.shape[-1] != 3:
             raise ShapeError(f"{name}: uint8 input must be (N, H, W, 3) RGB, got {tuple(t.shape)}")
         t = t.permute(0, 3, 1, 2).float().div_(255.0)
     elif t.is_floating_point():
+        check_ndim(t, name, (3, 4), "(N, H, W) or (N, C, H, W) float")
         if t.ndim == 3:
             t = t.unsqueeze(1)
-        if t.ndim != 4:
-            raise ShapeError(f"{name}: expected (N, C, H, W) or (N, H, W) float maps, "
-                             f"got {tuple(t.shape)}")
         t = t.float()
     else:
         raise TypeError(f"{name}: expected float32 maps or uint8 RGB images, got {t.dtype}")
