@@ -112,3 +112,36 @@ def test_bad_weights_fail_before_anything_is_written(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and msg in lines[0], r.stderr[-2000:]
         assert not runs.exists()
+
+
+def test_weights_key_is_the_file_content(tmp_path):
+    import os
+    from types import SimpleNamespace
+
+    from ganloc.exceptions import ParameterError
+    from ganloc.pipeline.config import load_config, parse_override
+    from ganloc.pipeline.stages import netvlad as stage
+
+    def key(path: Path) -> dict:
+        cfg = load_config(overrides=(parse_override(f'netvlad.weights="{path}"'),))
+        return stage.key(SimpleNamespace(cfg=cfg, data_key=lambda part: {"part": part}))
+
+    torch.manual_seed(0)
+    w = save_netvlad(tmp_path / "a.pt", NetVLADModel(NetVLADSpec(backbone="small", width=0.25,
+                                                                 clusters=4)))
+    k = key(w)
+    # a copy elsewhere, then touched: the same content, the same key (nothing is redone)
+    copy = tmp_path / "sub" / "b.pt"
+    copy.parent.mkdir()
+    copy.write_bytes(w.read_bytes())
+    os.utime(copy, ns=(1, 1))
+    assert key(copy) == k
+    # one byte changed, same size and modification time: another key (never stale)
+    st = copy.stat()
+    data = bytearray(copy.read_bytes())
+    data[-1] ^= 1
+    copy.write_bytes(bytes(data))
+    os.utime(copy, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert copy.stat().st_size == st.st_size and key(copy) != k
+    with pytest.raises(ParameterError, match="netvlad.weights: cannot read"):
+        key(tmp_path / "absent.pt")

@@ -10,14 +10,14 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from ganloc.exceptions import CheckpointError
-from ganloc.utils.files import atomic_file
+from ganloc.utils.files import atomic_file, file_sha256
 
 if TYPE_CHECKING:
     from ganloc.utils.checkpoint import load_checkpoint, save_checkpoint
     from ganloc.utils.rundir import new_run_dir, resolve_device
 
-__all__ = ["CheckpointError", "atomic_file", "load_checkpoint", "new_run_dir", "resolve_device",
-           "save_checkpoint"]
+__all__ = ["CheckpointError", "atomic_file", "file_sha256", "load_checkpoint", "new_run_dir",
+           "resolve_device", "save_checkpoint"]
 
 _LAZY = {"load_checkpoint": "checkpoint", "save_checkpoint": "checkpoint",
          "new_run_dir": "rundir", "resolve_device": "rundir"}

@@ -1,4 +1,4 @@
-"""Files that appear complete or not at all: :func:`atomic_file`.
+"""Files that appear complete or not at all (:func:`atomic_file`), and file identities.
 
 A leaf module (standard library only), so writing a figure or a table never imports torch.
 """
@@ -6,13 +6,14 @@ A leaf module (standard library only), so writing a figure or a table never impo
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO, Union
 
-__all__ = ["atomic_file"]
+__all__ = ["atomic_file", "file_sha256"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -51,3 +52,25 @@ def atomic_file(path: PathLike) -> Iterator[BinaryIO]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def file_sha256(path: PathLike) -> str:
+    """The SHA-256 hex digest of a file's bytes (read in 1 MiB chunks).
+
+    What a cached pipeline stage that reads a user's file (weights) is keyed by: the
+    content, so a changed file recomputes the stage and a moved or touched one does not.
+
+    Args:
+        path: The file.
+
+    Returns:
+        64 hex digits.
+
+    Raises:
+        OSError: The file cannot be read (callers name the setting it came from).
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

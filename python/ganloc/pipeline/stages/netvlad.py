@@ -21,13 +21,12 @@ import numpy as np
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import dataset
+from ganloc.utils.files import atomic_file, file_sha256
 
 if TYPE_CHECKING:
     from ganloc.models.netvlad import NetVLADModel
     from ganloc.pipeline.stages import Context
     from ganloc.training.netvlad import NetVLADTrainConfig
-
-from ganloc.utils.files import atomic_file
 
 NAME = "netvlad"
 SUMMARY = "netvlad"
@@ -147,18 +146,26 @@ def label(cfg: Mapping[str, Any]) -> str:
 
 
 def key(ctx: Context) -> dict[str, Any]:
-    """The table, the weights file's identity or the training data, the evaluation images."""
+    """The table, the weights file's content or the training data, the evaluation images.
+
+    ``netvlad.weights`` enters by content (SHA-256), as ``pose.pretrained`` does: a changed
+    file recomputes the descriptors, a moved, copied or touched one does not.
+
+    Raises:
+        ParameterError: The weights file cannot be read.
+    """
     cfg = ctx.cfg
     n = dict(cfg["netvlad"])
     k: dict[str, Any] = {"eval": ctx.data_key("eval"),
                          "conditions": dataset.needed_conditions(cfg)}
     p = _weights_path(cfg)
     if p is not None:
-        st = p.stat() if p.is_file() else None
-        k["weights"] = {"path": str(p), "size": st.st_size if st else None,
-                        "mtime_ns": st.st_mtime_ns if st else None, "format": n["format"],
-                        "whiten": n["whiten"], "image_size": n["image_size"],
-                        "name": n["name"]}
+        try:
+            digest = file_sha256(p)
+        except OSError as e:
+            raise ParameterError(f"netvlad.weights: cannot read {p}: {e}") from None
+        k["weights"] = {"sha256": digest, "format": n["format"], "whiten": n["whiten"],
+                        "image_size": n["image_size"], "name": n["name"]}
     else:
         k["train"] = {"config": train_config(cfg).to_dict(), "data": ctx.data_key("train"),
                       "conditions": train_conditions(cfg),

@@ -23,6 +23,7 @@ import numpy as np
 
 from ganloc._logging import logger
 from ganloc.exceptions import GanlocValueError, ParameterError
+from ganloc.utils.files import file_sha256
 
 if TYPE_CHECKING:
     from ganloc.data.base import Route
@@ -62,16 +63,10 @@ def key(ctx: Context) -> dict[str, Any]:
 
 
 def _file_sha256(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
     try:
-        with open(path, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
+        return file_sha256(path)
     except OSError as e:
         raise ParameterError(f"pose.pretrained: cannot read {path}: {e}") from None
-    return h.hexdigest()
 
 
 def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
