@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from ganloc.data.augment import photometric_copies
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import DimensionError, ParameterError, ShapeError
 
 
 def _images(n: int = 5, seed: int = 0) -> np.ndarray:
@@ -41,8 +41,12 @@ def test_layout_seed_and_structure() -> None:
 def test_bad_arguments() -> None:
     with pytest.raises(TypeError, match="images"):
         photometric_copies(_images().astype(np.float32), 1)
-    with pytest.raises(ShapeError, match="images"):
+    with pytest.raises(DimensionError, match="images"):  # wrong ndim: a TypeError
         photometric_copies(_images()[..., 0], 1)
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ParameterError, match="copies"):
+    with pytest.raises(ShapeError, match=r"images: expected \(N, H, W, 3\)"):
+        photometric_copies(_images()[..., :2], 1)
+    with pytest.raises(ParameterError, match="copies"):
+        photometric_copies(_images(), -1)
+    for bad in (1.5, True):  # not an int: a TypeError
+        with pytest.raises(TypeError, match="copies"):
             photometric_copies(_images(), bad)  # type: ignore[arg-type]

@@ -9,7 +9,10 @@ import ganloc
 import ganloc.exceptions as exc
 import numpy as np
 import pytest
-from ganloc.evaluation import flow, metrics, seqslam
+import torch
+from ganloc.data import augment
+from ganloc.evaluation import flow, metrics, retrieval, seqslam
+from ganloc.models import netvlad
 
 PKG = Path(ganloc.__file__).resolve().parent
 
@@ -50,7 +53,23 @@ def test_dimension_error_is_a_type_error_and_a_shape_error() -> None:
     lambda: seqslam.enhance_contrast(np.ones(3)),
     lambda: seqslam.sad_matrix(np.ones((1, 1, 4, 4)), np.ones((1, 4, 4))),
     lambda: ganloc.score_matrix(np.zeros(16, np.float32), np.zeros((1, 16, 16), np.float32)),
+    lambda: retrieval.cosine_scores(np.ones((1, 2, 3), np.float32), np.ones((2, 3), np.float32)),
+    lambda: augment.photometric_copies(np.zeros((4, 4, 3), np.uint8), 1),
+    lambda: netvlad.as_image_tensor(np.zeros((1, 1, 4, 4, 3), np.uint8)),
+    lambda: netvlad.as_image_tensor(np.zeros((4, 4), np.float32)),
+    lambda: netvlad.NetVLADModel(netvlad.NetVLADSpec(backbone="small", width=0.25, clusters=2))(
+        torch.zeros(3, 16, 16)),
 ])
 def test_a_wrong_ndim_is_one_error_everywhere(call) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(exc.DimensionError):
         call()
+
+
+def test_a_wrong_channel_count_is_a_shape_error_not_a_type_error() -> None:
+    m = netvlad.NetVLADModel(netvlad.NetVLADSpec(backbone="small", width=0.25, clusters=2))
+    for call in (lambda: m(torch.zeros(1, 4, 16, 16)),
+                 lambda: netvlad.as_image_tensor(np.zeros((1, 8, 8, 4), np.uint8)),
+                 lambda: augment.photometric_copies(np.zeros((1, 8, 8, 4), np.uint8), 1)):
+        with pytest.raises(exc.ShapeError) as info:
+            call()
+        assert not isinstance(info.value, TypeError)

@@ -73,7 +73,7 @@ def check_ndim(a: Any, name: str, ndims: Union[int, tuple[int, ...]], layout: st
     if a.ndim not in want:
         dims = " or ".join(f"{d}-D" for d in want)
         raise DimensionError(f"{name}: expected a {dims}{' ' + layout if layout else ''} array, "
-                             f"got shape {a.shape}")
+                             f"got shape {tuple(a.shape)}")
 
 
 def check_int(value: Any, name: str, minimum: int) -> int:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ShapeError, check_int, check_ndim
 
 __all__ = ["photometric_copies"]
 
@@ -34,19 +34,20 @@ def photometric_copies(images: np.ndarray, copies: int, seed: int = 0) -> np.nda
         (copies * N, H, W, 3) uint8: copy ``k`` of image ``i`` at row ``k * N + i``.
 
     Raises:
-        TypeError: ``images`` is not a uint8 array.
+        TypeError: ``images`` is not a uint8 array; ``copies`` is not an int.
+        DimensionError: ``images`` is not 4-D (a TypeError and a ShapeError).
         ShapeError: ``images`` is not (N, H, W, 3).
-        ParameterError: ``copies`` is not a non-negative int.
+        ParameterError: ``copies`` < 0.
     """
     import cv2
 
     if not isinstance(images, np.ndarray) or images.dtype != np.uint8:
         raise TypeError(f"images: expected a uint8 numpy array, got "
                         f"{getattr(images, 'dtype', type(images).__name__)}")
-    if images.ndim != 4 or images.shape[3] != 3:
+    check_ndim(images, "images", 4, "(N, H, W, 3)")
+    if images.shape[3] != 3:
         raise ShapeError(f"images: expected (N, H, W, 3), got {images.shape}")
-    if isinstance(copies, bool) or not isinstance(copies, (int, np.integer)) or copies < 0:
-        raise ParameterError(f"copies: expected a non-negative int, got {copies!r}")
+    copies = check_int(copies, "copies", 0)
     n = images.shape[0]
     rng = np.random.default_rng(seed)
     x = np.broadcast_to(images.astype(np.float32) / 255.0,

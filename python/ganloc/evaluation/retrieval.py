@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 
 __all__ = ["check_descriptors", "cosine_scores", "top_k"]
 
@@ -23,7 +23,8 @@ def check_descriptors(x: Any, name: str) -> np.ndarray:
     """A (N, dim) float32 C-contiguous copy-free view of descriptors.
 
     Raises:
-        TypeError: Not a numpy array, not float32/float64, or not 2-D.
+        TypeError: Not a numpy array or not float32/float64.
+        DimensionError: Not 2-D (a TypeError and a ShapeError).
         ShapeError: No rows or no columns.
         NonFiniteError: NaN / Inf values.
     """
@@ -31,8 +32,7 @@ def check_descriptors(x: Any, name: str) -> np.ndarray:
         raise TypeError(f"{name}: expected a numpy array, got {type(x).__name__}")
     if x.dtype not in (np.float32, np.float64):
         raise TypeError(f"{name}: expected float32 or float64 descriptors, got {x.dtype}")
-    if x.ndim != 2:
-        raise TypeError(f"{name}: expected (N, dim) descriptors, got shape {x.shape}")
+    check_ndim(x, name, 2, "(N, dim)")
     if x.shape[0] == 0 or x.shape[1] == 0:
         raise ShapeError(f"{name}: empty descriptor array {x.shape}")
     a = np.ascontiguousarray(x, dtype=np.float32)

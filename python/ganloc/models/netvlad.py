@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -309,8 +309,9 @@ class NetVLADModel(nn.Module):
             raise TypeError(f"x: expected a torch tensor, got {type(x).__name__}")
         if not x.is_floating_point():
             raise TypeError(f"x: expected float images in [0, 1], got {x.dtype}")
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise TypeError(f"x: expected (N, 3, H, W) RGB images, got shape {tuple(x.shape)}")
+        check_ndim(x, "x", 4, "(N, 3, H, W)")
+        if x.shape[1] != 3:
+            raise ShapeError(f"x: expected (N, 3, H, W) RGB images, got shape {tuple(x.shape)}")
         s = self.spec.stride
         if x.shape[2] < s or x.shape[3] < s:
             raise ShapeError(f"x: images of {x.shape[2]} x {x.shape[3]} pixels are smaller "
@@ -381,9 +382,13 @@ class NetVLADModel(nn.Module):
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ParameterError(f"batch_size: expected a positive int, got {batch_size!r}")
         if image_size is not None:
-            hw = tuple(int(v) for v in image_size)
-            if len(hw) != 2 or min(hw) < 1:
-                raise ParameterError(f"image_size: expected (h, w) > 0, got {image_size!r}")
+            ok = (isinstance(image_size, (tuple, list)) and len(image_size) == 2
+                  and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                          and v >= 1 for v in image_size))
+            if not ok:
+                raise ParameterError(f"image_size: expected (h, w) ints > 0, got "
+                                     f"{image_size!r}")
+            hw = (int(image_size[0]), int(image_size[1]))
         dev = resolve_device(device) if device is not None else next(self.parameters()).device
         was = self.training
         self.eval().to(dev)
@@ -409,8 +414,9 @@ def as_image_tensor(images: Any) -> torch.Tensor:
             (N, 3, H, W) float RGB in [0, 1]; numpy or torch.
 
     Raises:
-        TypeError: Not an array / tensor, an unsupported dtype or shape.
-        ShapeError: No images.
+        TypeError: Not an array / tensor or an unsupported dtype.
+        DimensionError: Not 3-D or 4-D (a TypeError and a ShapeError).
+        ShapeError: No images, or not 3 colour channels.
     """
     if isinstance(images, np.ndarray):
         t = torch.from_numpy(np.ascontiguousarray(images))
@@ -420,18 +426,20 @@ def as_image_tensor(images: Any) -> torch.Tensor:
         raise TypeError(f"images: expected a numpy array or torch tensor, got "
                         f"{type(images).__name__}")
     if t.dtype == torch.uint8:
+        check_ndim(t, "images", (3, 4), "uint8 (N, H, W, 3) RGB or (N, H, W) grayscale")
         if t.ndim == 3:
             t = t.unsqueeze(-1).expand(*t.shape, 3)
-        if t.ndim != 4 or t.shape[-1] != 3:
-            raise TypeError(f"images: uint8 images must be (N, H, W, 3) RGB or (N, H, W) "
-                            f"grayscale, got shape {tuple(t.shape)}")
+        if t.shape[-1] != 3:
+            raise ShapeError(f"images: uint8 images must be (N, H, W, 3) RGB or (N, H, W) "
+                             f"grayscale, got shape {tuple(t.shape)}")
         t = t.permute(0, 3, 1, 2).float().div_(255.0)
     elif t.is_floating_point():
+        check_ndim(t, "images", (3, 4), "float (N, 3, H, W) RGB or (N, H, W) grayscale")
         if t.ndim == 3:
             t = t.unsqueeze(1).expand(-1, 3, -1, -1)
-        if t.ndim != 4 or t.shape[1] != 3:
-            raise TypeError(f"images: float images must be (N, 3, H, W) RGB or (N, H, W) "
-                            f"grayscale in [0, 1], got shape {tuple(t.shape)}")
+        if t.shape[1] != 3:
+            raise ShapeError(f"images: float images must be (N, 3, H, W) RGB or (N, H, W) "
+                             f"grayscale in [0, 1], got shape {tuple(t.shape)}")
         t = t.float()
     else:
         raise TypeError(f"images: expected uint8 or float images, got {t.dtype}")
