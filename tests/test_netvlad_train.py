@@ -85,6 +85,32 @@ def test_training_learns_and_resumes_exactly(tmp_path):
         [(r["iteration"], r["loss"], r["active"]) for r in res.log]
 
 
+def test_resume_between_log_rows_writes_the_same_log(tmp_path, monkeypatch):
+    # killed right after the checkpoint at 6, between the log rows at 4 and 8: the resumed
+    # run's row at 8 still averages steps 5..8
+    import ganloc.training.netvlad as tn
+
+    imgs, pos, neg = _toy_data(12)
+    cfg = NetVLADTrainConfig.from_preset("tiny", iterations=12, checkpoint_every=6,
+                                         log_every=4, refresh_every=5, progress=False)
+    res = train_netvlad(imgs, pos, neg, cfg, run_dir=tmp_path / "full")
+    write_log = tn._write_log
+
+    def killed(*a, **kw):
+        write_log(*a, **kw)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tn, "_write_log", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_netvlad(imgs, pos, neg, cfg, run_dir=tmp_path / "split")
+    monkeypatch.setattr(tn, "_write_log", write_log)
+    res2 = train_netvlad(imgs, pos, neg, cfg, run_dir=tmp_path / "split")
+    assert res2.new_iterations == 6
+    assert [r["iteration"] for r in res.log] == [4.0, 8.0, 12.0]
+    assert [(r["iteration"], r["loss"], r["active"]) for r in res2.log] == \
+        [(r["iteration"], r["loss"], r["active"]) for r in res.log]
+
+
 def test_resume_refuses_other_setups(tmp_path):
     imgs, pos, neg = _toy_data(12)
     cfg = NetVLADTrainConfig.from_preset("tiny", progress=False)

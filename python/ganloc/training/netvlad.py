@@ -21,8 +21,9 @@ assignment initialisation (:meth:`NetVLAD.init_from_centres`).
 
 Runs are seeded and resumable like :func:`ganloc.training.posenet.train_posenet`:
 ``run_dir/last.pt`` (written atomically every ``checkpoint_every`` steps and at the end)
-holds the model, optimizer, sampler and RNG states and the mining cache, so a resumed run
-continues as an uninterrupted one would; ``run_dir/model.pt`` is the final model
+holds the model, optimizer, sampler and RNG states, the mining cache and the loss sums
+since the last log row, so a resumed run continues (weights and log) as an uninterrupted
+one would; ``run_dir/model.pt`` is the final model
 (:func:`ganloc.models.netvlad_weights.load_netvlad` reads it) and ``loss_log.csv`` the log.
 """
 
@@ -420,6 +421,9 @@ def train_netvlad(images: Any, positive: np.ndarray, negative: np.ndarray,
     cursor = 0
     cache: Optional[torch.Tensor] = None
     log: list[dict[str, float]] = []
+    # loss / violated-fraction sums of the steps since the last log row (checkpointed, so a
+    # run resumed between two log rows writes the rows an uninterrupted one would)
+    acc: dict[str, float] = {"loss": 0.0, "active": 0.0, "k": 0}
     rd = Path(run_dir) if run_dir is not None else None
     ckpt_path = rd / "last.pt" if rd is not None else None
     log_path = rd / "loss_log.csv" if rd is not None else None
@@ -448,6 +452,7 @@ def train_netvlad(images: Any, positive: np.ndarray, negative: np.ndarray,
         torch.set_rng_state(ck["torch_rng"])
         perm, cursor, start = ck["perm"], int(ck["cursor"]), int(ck["iteration"])
         cache = ck["cache"].to(device)
+        acc = {k: float(v) for k, v in ck.get("log_acc", acc).items()}
         log = _read_log(log_path, start) if log_path is not None else []
         logger.info("netvlad: resumed %s at iteration %d", ckpt_path, start)
 
@@ -466,7 +471,8 @@ def train_netvlad(images: Any, positive: np.ndarray, negative: np.ndarray,
                  "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                  "optimizer": opt.state_dict(), "iteration": it, "perm": perm,
                  "cursor": cursor, "sampler_rng": gen.get_state(),
-                 "torch_rng": torch.get_rng_state(), "cache": cache.cpu()}
+                 "torch_rng": torch.get_rng_state(), "cache": cache.cpu(),
+                 "log_acc": dict(acc)}
         state["digest"] = state_digest(state)
         save_checkpoint(ckpt_path, state)
         _write_log(log_path, log)
@@ -479,7 +485,6 @@ def train_netvlad(images: Any, positive: np.ndarray, negative: np.ndarray,
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations,
                desc="netvlad", disable=not cfg.progress, leave=False)
-    acc = {"loss": 0.0, "active": 0.0, "k": 0}
     for it in bar:
         if cache is None or it % cfg.refresh_every == 0:  # the same steps when resumed
             cache = refresh()
