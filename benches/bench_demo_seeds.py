@@ -52,7 +52,7 @@ VARIANTS: dict[str, tuple[str, Callable[[dict[str, Any]], None] | None]] = {
     "untrained": ("control: the shipped read-out of a CycleGAN trained for 1 iteration "
                   "(random generator)", _untrained),
 }
-METHODS = ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam"]
+METHODS = ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam", "netvlad"]
 _REUSED = ("synth", "train-gan")
 
 
