@@ -19,6 +19,11 @@ Gaussian initialisation. A network with ``in_channels != 3`` (fused feature maps
 conv1's RGB filters summed over colour and spread evenly over its channels, so a map
 repeated in every channel responds as a gray image would.
 
+Inputs: torchvision's ImageNet weights expect images standardised with ImageNet's channel
+statistics; PoseNet standardises with the training set's own (``input_norm="dataset"``) —
+the same scale (zero mean, unit variance per channel), not the same numbers, which is
+what fine-tuning from an initialisation needs.
+
 The file is read with ``torch.load(..., weights_only=True)``; a missing or mis-shaped
 tensor raises :class:`~ganloc.exceptions.CheckpointError` naming the tensor and the shape
 expected, before anything in the network is changed.
