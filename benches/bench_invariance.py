@@ -77,6 +77,8 @@ NATIVE = {"preprocess": "none"}
 VARIANTS: dict[str, tuple[str, list[str], str, dict[str, Any]]] = {
     "untrained": ("control: random generator (no training)", ["summer"], "winter",
                   {"n_iters": 0}),
+    "untrained_wide": ("control: random ngf-32, 6-block generator (no training)", ["summer"],
+                       "winter", {"n_iters": 0, "ngf": 32, "ndf": 32, "n_blocks": 6}),
     "shipped": ("shipped: A = summer, B = winter, 64 x 64 crops, 1,500 it", ["summer"],
                 "winter", {}),
     "a_both": ("domain: A = summer + winter, B = winter", ["summer", "winter"], "winter", {}),
