@@ -13,6 +13,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,17 @@ HERE = Path(__file__).resolve().parent
 RESULTS_DIR = HERE / "results"
 README = HERE / "README.md"
 
-__all__ = ["README", "RESULTS_DIR", "load_rows", "merged_rows", "save_rows", "write_block"]
+__all__ = ["README", "RESULTS_DIR", "load_rows", "mean_sd", "merged_rows", "save_rows",
+           "write_block"]
+
+
+def mean_sd(xs: list[float], digits: int = 3) -> str:
+    """A table cell: the value (one run), mean ± sample standard deviation, or "–" (none)."""
+    if not xs:
+        return "–"
+    if len(xs) == 1:
+        return f"{xs[0]:.{digits}f}"
+    return f"{statistics.mean(xs):.{digits}f} ± {statistics.stdev(xs):.{digits}f}"
 
 
 def load_rows(path: Path) -> list[dict[str, Any]]:

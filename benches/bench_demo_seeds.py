@@ -20,13 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-from _results import load_rows, merged_rows, save_rows, write_block
+from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "demo_seeds.json"
@@ -95,14 +94,6 @@ def run_seed(work: Path, seed: int, variants: list[str]) -> list[dict[str, Any]]
     return rows
 
 
-def _cell(xs: list[float]) -> str:
-    if not xs:
-        return "–"
-    if len(xs) == 1:
-        return f"{xs[0]:.3f}"
-    return f"{statistics.mean(xs):.3f} ± {statistics.stdev(xs):.3f}"
-
-
 def markdown(rows: list[dict[str, Any]]) -> str:
     if not rows:
         return "(no results yet)"
@@ -119,7 +110,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             rs = [r for r in rows if r["variant"] == v and q in r["f1"]]
             if rs:
                 lines.append(f"| {desc} | {len(rs)} | " + " | ".join(
-                    _cell([r["f1"][q][m] for r in rs if m in r["f1"][q]]) for m in METHODS)
+                    mean_sd([r["f1"][q][m] for r in rs if m in r["f1"][q]]) for m in METHODS)
                     + " |")
         lines.append("")
     return "\n".join(lines).rstrip()

@@ -49,7 +49,7 @@ import ganloc
 import numpy as np
 import torch
 import torch.nn.functional as F
-from _results import load_rows, merged_rows, save_rows, write_block
+from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import patch_normalize, seqslam, seqslam_on_difference
@@ -355,11 +355,7 @@ def _train_time(rs: list[dict[str, Any]]) -> str:
 
 
 def _stat(vals: list[float]) -> str:
-    if not vals:
-        return "–"
-    if len(vals) == 1:
-        return f"{vals[0]:.3f}"
-    return f"{np.mean(vals):.3f} ± {np.std(vals, ddof=1):.3f} (n={len(vals)})"
+    return mean_sd(vals) + (f" (n={len(vals)})" if len(vals) > 1 else "")
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:

@@ -24,13 +24,12 @@ import argparse
 import copy
 import json
 import shutil
-import statistics
 import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
-from _results import load_rows, merged_rows, save_rows, write_block
+from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "pose.json"
@@ -119,12 +118,6 @@ def run_variant(base: Path, work: Path, variant: str, seed: int) -> dict[str, An
 
 
 # ----------------------------------------------------------------------------- results
-def _cell(xs: list[float]) -> str:
-    if len(xs) == 1:
-        return f"{xs[0]:.1f}"
-    return f"{statistics.mean(xs):.1f} ± {statistics.stdev(xs):.1f}"
-
-
 def markdown(rows: list[dict[str, Any]]) -> str:
     if not rows:
         return "(no results yet)"
@@ -142,7 +135,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             rs = [r for r in rows if r["variant"] == v and t in r["errors"]]
             if not rs:
                 continue
-            cells = [_cell([r["errors"][t][m]["t"] for r in rs if m in r["errors"][t]])
+            cells = [mean_sd([r["errors"][t][m]["t"] for r in rs if m in r["errors"][t]], 1)
                      for m in methods]
             lines.append(f"| {desc} | {len(rs)} | " + " | ".join(cells) + " |")
         lines.append("")
