@@ -39,3 +39,12 @@ def load_nordland(root: Path, season: str, names: list[str]) -> np.ndarray:
         assert img is not None, f"cannot read {root / season / name}"
         out.append(img.astype(np.float32) / 255.0)
     return np.stack(out)
+
+
+def plateau_maps(n: int, levels: tuple[float, ...], noise: float, seed: int) -> np.ndarray:
+    """(n, 64, 64) float64 maps of random rectangular plateaus at ``levels`` plus Gaussian
+    noise of std ``noise``: flat regions far from the map's mean (issue 16.12)."""
+    r = np.random.default_rng(seed)
+    rows, cols = np.arange(64)[:, None] // 16, np.arange(64)[None, :] // 21
+    maps = [np.asarray(levels)[r.integers(0, len(levels), (4, 4))][rows, cols] for _ in range(n)]
+    return np.stack(maps) + noise * r.standard_normal((n, 64, 64))

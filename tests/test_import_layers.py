@@ -33,6 +33,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ganloc",),  # the facade
     ("ganloc.pipeline",),
     ("ganloc.training",),
+    ("ganloc.distributed",),  # optional (dask): runs features / evaluation on a cluster
     ("ganloc.features",),
     ("ganloc.models", "ganloc.data"),
     ("ganloc.evaluation",),

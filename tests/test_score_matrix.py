@@ -9,7 +9,7 @@ import time
 import ganloc
 import numpy as np
 import pytest
-from conftest import load_nordland
+from conftest import load_nordland, plateau_maps
 from ganloc import NonFiniteError, ParameterError, ShapeError
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -116,14 +116,6 @@ def test_every_nordland_frame_pair_family_is_exact(nordland_64x64, window, famil
     assert worst <= TOL, worst
 
 
-def _plateaus(n, levels, noise, seed):
-    """Maps of random rectangular plateaus at ``levels`` plus Gaussian noise of std ``noise``."""
-    r = np.random.default_rng(seed)
-    rows, cols = np.arange(64)[:, None] // 16, np.arange(64)[None, :] // 21
-    maps = [np.asarray(levels)[r.integers(0, len(levels), (4, 4))][rows, cols] for _ in range(n)]
-    return np.stack(maps) + noise * r.standard_normal((n, 64, 64))
-
-
 @pytest.mark.parametrize("window", ["uniform", "gaussian"])
 @pytest.mark.parametrize("noise", [0.0, 1e-7, 1e-5, 1e-3])
 @pytest.mark.parametrize(("levels", "normalize", "data_range"), [
@@ -137,8 +129,8 @@ def test_nearly_constant_plateaus_far_from_the_mean_are_exact(window, noise, lev
     """Issue 16.12: the adversarial kind of map (nearly constant regions, large offsets from
     the mean), where the float32 cross term is a small difference of large products."""
     scale = 1.0 if normalize else data_range
-    q = _plateaus(4, levels, noise * scale, 1)
-    db = np.concatenate([q, _plateaus(14, levels, noise * scale, 2)])  # identical pairs too
+    q = plateau_maps(4, levels, noise * scale, 1)
+    db = np.concatenate([q, plateau_maps(14, levels, noise * scale, 2)])  # identical pairs too
     for dtype in (np.float32, np.float64):
         qd, dd = q.astype(dtype), db.astype(dtype)
         got = ganloc.score_matrix(qd, dd, window=window, normalize=normalize,

@@ -30,6 +30,14 @@ import numpy as np
 
 from ganloc._core import GanlocValueError, NonFiniteError, ParameterError, ShapeError
 
+# The extension creates these classes in a module named plain "_core", which pickle cannot
+# import: name them by this module, where they live for users, so that they pickle by
+# reference (errors raised in Dask workers or multiprocessing children arrive as these very
+# classes, not as look-alike copies).
+for _cls in (GanlocValueError, NonFiniteError, ParameterError, ShapeError):
+    _cls.__module__ = __name__
+del _cls
+
 __all__ = [
     "CheckpointError",
     "DatasetError",

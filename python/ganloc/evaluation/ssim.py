@@ -1,18 +1,23 @@
 """SSIM between fused feature maps, and the query x database SSIM score matrix.
 
 The work runs in ganloc's Rust core (``ganloc._core``) with the GIL released; this module
-checks arguments so every mistake is reported with the argument's name.
+checks arguments so every mistake is reported with the argument's name. With ``device=``,
+:func:`score_matrix` runs the same formulation in PyTorch instead
+(:mod:`ganloc.evaluation.ssim_torch`, imported only then), after the same validation.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal, Optional
+from typing import TYPE_CHECKING, Any, Literal, Optional, Union
 
 import numpy as np
 import numpy.typing as npt
 
 import ganloc._core as _core
-from ganloc.exceptions import ShapeError, check_ndim
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["score_matrix", "ssim"]
 
@@ -48,6 +53,7 @@ def score_matrix(
     k2: float = 0.03,
     out: Optional[npt.NDArray[np.float32]] = None,
     threads: Optional[int] = None,
+    device: Union[str, torch.device, None] = None,
 ) -> npt.NDArray[np.float32]:
     """Mean SSIM between every query map and every database map.
 
@@ -89,7 +95,18 @@ def score_matrix(
             then holds the finished (query block x database block) tiles and its old values
             elsewhere (nothing is written by a call that fits one block).
         threads: Number of worker threads, 1 ..= 4 x the cores (at least 8); ``None``
-            uses all cores (or ``RAYON_NUM_THREADS``).
+            uses all cores (or ``RAYON_NUM_THREADS``). Rust path only: with ``device`` set
+            it must be ``None`` (torch's own thread setting, ``torch.set_num_threads``,
+            applies on the CPU).
+        device: ``None`` (default): the Rust core. ``"cuda"``, ``"cuda:1"``, ``"cpu"`` or a
+            ``torch.device``: the same per-map statistics + cross-term formulation in
+            PyTorch on that device (difference-form banded matrix products in IEEE
+            float32, per-map statistics in float64), equal to the Rust result within 1e-5
+            (``"cpu"`` runs that code on the CPU, for testing). Inputs stay host arrays;
+            they are sent to the device one block at a time, and the device holds at most
+            about 3 x 256 MiB of intermediate tensors whatever Q and D. Arguments are
+            validated exactly as on the Rust path. Ctrl-C stops the call between chunks
+            (``out`` then holds the finished tiles).
 
     Returns:
         The (Q, D) float32 score matrix (``out`` itself when given). Values lie in [-1, 1];
@@ -97,12 +114,14 @@ def score_matrix(
 
     Raises:
         TypeError: ``q``, ``db`` not float32/float64, or not 2-D/3-D; an option of the
-            wrong type (e.g. ``sigma="abc"``, ``threads=True``), named in the message.
+            wrong type (e.g. ``sigma="abc"``, ``threads=True``, ``device=0``), named in the
+            message.
         ShapeError: Different H, W; maps smaller than the window; ``out`` of the wrong
             shape.
         ParameterError: Even or too small ``win_size``; ``sigma``, ``data_range`` not finite
             and positive, values more than 1e8 x ``data_range``; ``k1``, ``k2`` outside
-            [1e-8, 1e4]; bad ``threads`` or ``window``.
+            [1e-8, 1e4]; bad ``threads`` or ``window``; ``threads`` with ``device``; a
+            ``device`` that is not the CPU or an available CUDA device.
         NonFiniteError: NaN or Inf in ``q`` or ``db`` (found before anything is written).
         ValueError: ``out`` not a writable float32 ndarray (all of the above except
             TypeError are ValueErrors too).
@@ -124,11 +143,62 @@ def score_matrix(
     # The core checks every option (types and ranges, `out` included) and names it.
     opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
                              data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+    if device is not None:
+        return _score_matrix_torch(qa, da, opts, out, threads, device, dict(
+            window=window, win_size=win_size, sigma=sigma, data_range=data_range,
+            normalize=bool(normalize), k1=k1, k2=k2))
     res = _core.score_matrix(qa, da, opts, out=out, threads=threads)
     if out is not None:
         return out
     assert res is not None  # the core returns a new array when no `out` is given
     return res
+
+
+def _score_matrix_torch(
+    qa: npt.NDArray[np.floating[Any]],
+    da: npt.NDArray[np.floating[Any]],
+    opts: _core.SsimOptions,
+    out: Optional[npt.NDArray[np.float32]],
+    threads: Optional[int],
+    device: Any,
+    options: dict[str, Any],
+) -> npt.NDArray[np.float32]:
+    """:func:`score_matrix` with ``device`` set: validated by the Rust core, run by torch.
+
+    Args:
+        qa: Query maps, shape (Q, H, W).
+        da: Database maps, shape (D, H, W).
+        opts: The options, converted (types checked) by the core.
+        out: Optional (Q, D) float32 output.
+        threads: Must be ``None`` (checked by the core's rule first).
+        device: The ``device`` argument.
+        options: The SSIM keyword arguments, as given.
+
+    Returns:
+        The (Q, D) score matrix (``out`` when given).
+    """
+    from ganloc.evaluation import ssim_torch  # torch is imported only when asked for
+
+    dev = ssim_torch.resolve_device(device)
+    # The Rust path's own checks, on calls with no pair to score: options and their ranges,
+    # shapes, the window size, `out`'s type (on an empty view of it) and `threads`...
+    probe = out[:0, :0] if isinstance(out, np.ndarray) and out.ndim == 2 else out
+    _core.score_matrix(qa[:0], da[:0], opts, out=probe, threads=threads)
+    if threads is not None:
+        raise ParameterError(
+            f"threads: applies to the Rust path (device=None) only, got threads={threads} with "
+            f"device={str(dev)!r}; torch's own setting (torch.set_num_threads) applies there")
+    nq, nd = qa.shape[0], da.shape[0]
+    if out is not None:
+        if out.shape != (nq, nd):
+            raise ShapeError(f"out: must have shape ({nq}, {nd}), got {tuple(out.shape)}")
+        if np.may_share_memory(out, qa) or np.may_share_memory(out, da):
+            raise ShapeError("out: shares memory with an input array; pass a separate array")
+    # ... then the values of each input (finite, within 1e8 x data_range).
+    _core.score_matrix(qa, da[:0], opts)
+    _core.score_matrix(qa[:0], da, opts)
+    k = ssim_torch.TorchSsim.from_options(**options)
+    return ssim_torch.score_matrix_torch(qa, da, k, dev, out=out)
 
 
 def ssim(

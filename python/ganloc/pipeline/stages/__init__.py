@@ -3,6 +3,8 @@
 Every stage module defines:
 
 * ``NAME``: its folder and stage name; ``SUMMARY``: its key in ``summary.json`` (or None);
+  optionally ``COLLECTIVE = True``: under DDP every rank runs it (its trainers use DDP;
+  rank 0 alone writes), else rank 0 runs it while the others wait;
 * ``applies(ctx) -> bool``: whether the configuration runs it;
 * ``key(ctx) -> dict``: exactly what its result depends on - its own settings, the identity
   of the data it reads (:meth:`Context.data_key`) and the tokens of the upstream stages
@@ -175,7 +177,8 @@ def run_stages(ctx: Context, stop_after: Optional[str] = None) -> dict[str, Any]
     out: dict[str, Any] = {}
     for stage in STAGES:
         if stage.applies(ctx):
-            res = ctx.runner.run(stage.NAME, stage.key(ctx), partial(stage.run, ctx))
+            res = ctx.runner.run(stage.NAME, stage.key(ctx), partial(stage.run, ctx),
+                                 collective=getattr(stage, "COLLECTIVE", False))
             ctx.results[stage.NAME] = res
             if stage.SUMMARY:
                 out[stage.SUMMARY] = res

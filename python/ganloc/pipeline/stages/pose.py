@@ -33,6 +33,9 @@ if TYPE_CHECKING:
 
 NAME = "pose"
 SUMMARY = "pose"
+#: Under DDP every rank trains (:func:`ganloc.training.posenet.train_posenet` uses DDP) and
+#: evaluates; rank 0 alone writes the figures.
+COLLECTIVE = True
 
 #: Regressors (trained).
 METHODS = ("PoseNet", "PoseNet++", "Ours")
@@ -73,6 +76,7 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     """Train and evaluate every method; Table 3, trajectories (Fig. 8) and network sizes."""
     from ganloc.evaluation.pose import plot_trajectories, pose_table
     from ganloc.pipeline.config import pose_config
+    from ganloc.utils import ddp
 
     p = ctx.cfg["pose"]
     conf = pose_config(ctx.cfg, ctx.device)
@@ -88,6 +92,8 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
                            run_dir=stage, resume=resume)
     figs = {}
     for i, t in enumerate(cmp.gt):
+        if not ddp.is_main():  # the other ranks' results are dropped for rank 0's
+            continue
         fig = plot_trajectories(cmp.gt[t], cmp.predictions[t], stage / f"trajectories_{i}.png",
                                 title=f"{full.name}: test on {t}")
         figs[t] = ctx.runner.rel(fig)

@@ -23,6 +23,7 @@ from torch import nn
 from ganloc._logging import logger
 from ganloc.exceptions import CheckpointError
 from ganloc.models.cyclegan import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+from ganloc.utils import ddp
 from ganloc.utils.checkpoint import state_digest
 
 if TYPE_CHECKING:
@@ -50,6 +51,7 @@ LOSS_COLUMNS: tuple[str, ...] = (
     "idt_A",
     "idt_B",
     "feat",
+    "place",
     "D_A",
     "D_B",
 )
@@ -102,8 +104,13 @@ def cpu_state_dict(net: nn.Module) -> dict[str, torch.Tensor]:
 
 
 def training_state(trainer: CycleGANTrainer) -> dict[str, Any]:
-    """The full training state of ``trainer`` (weights-only loadable)."""
-    return {
+    """The full training state of ``trainer`` (weights-only loadable).
+
+    Under DDP (a collective: every rank calls it) the state also holds ``world_size`` and
+    ``pools_by_rank``, every rank's two image pools in rank order (``pool_A`` / ``pool_B``
+    are rank 0's), so a resume with as many ranks restores each rank's own history.
+    """
+    state = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
         "iteration": trainer.iteration,
@@ -118,6 +125,11 @@ def training_state(trainer: CycleGANTrainer) -> dict[str, Any]:
         "pool_B": trainer.pool_B.state_dict(),
         "rng": rng_state(),
     }
+    if ddp.is_distributed():
+        mine = {"pool_A": state["pool_A"], "pool_B": state["pool_B"]}
+        state["world_size"] = ddp.world_size()
+        state["pools_by_rank"] = ddp.gather_objects(mine)
+    return state
 
 
 def load_training_state(trainer: CycleGANTrainer, state: Mapping[str, Any],
@@ -151,8 +163,9 @@ def load_training_state(trainer: CycleGANTrainer, state: Mapping[str, Any],
         trainer.opt_D.load_state_dict(state["opt_D"])
         trainer.sched_G.load_state_dict(state["sched_G"])
         trainer.sched_D.load_state_dict(state["sched_D"])
-        trainer.pool_A.load_state_dict(state["pool_A"], trainer.device)
-        trainer.pool_B.load_state_dict(state["pool_B"], trainer.device)
+        pools = _pools_for_rank(state, where)
+        trainer.pool_A.load_state_dict(pools["pool_A"], trainer.device)
+        trainer.pool_B.load_state_dict(pools["pool_B"], trainer.device)
         trainer.iteration = int(state["iteration"])
         set_rng_state(state["rng"])
     except CheckpointError:
@@ -171,6 +184,20 @@ def load_training_state(trainer: CycleGANTrainer, state: Mapping[str, Any],
             saved,
             list(trainer.sampler.conditions),
         )
+
+
+def _pools_for_rank(state: Mapping[str, Any], where: str) -> Mapping[str, Any]:
+    """This rank's image pools in a checkpoint (rank 0's when the world size changed)."""
+    by_rank = state.get("pools_by_rank")
+    world, r = ddp.world_size(), ddp.rank()
+    if by_rank is not None and len(by_rank) == world:
+        return by_rank[r]  # type: ignore[no-any-return]
+    saved = int(state.get("world_size", 1))
+    if saved != world:
+        logger.warning("%s: written by %d process(es), resumed by %d: the global batch and "
+                       "the image pools change (every rank starts from rank 0's pools)",
+                       where, saved, world)
+    return state
 
 
 def truncate_loss_log(path: Path, iteration: int) -> None:
@@ -199,6 +226,8 @@ def read_loss_log(path: Path, iteration: int) -> list[dict[str, float]]:
         for r in csv.DictReader(fh):
             if int(r["iteration"]) <= iteration:
                 history.append(
-                    {k: float(r[k]) for k in ("iteration", *LOSS_COLUMNS, "lr", "seconds")}
+                    # (a log written before a column existed reads it as 0)
+                    {k: float(r.get(k) or 0.0)
+                     for k in ("iteration", *LOSS_COLUMNS, "lr", "seconds")}
                 )
     return history
