@@ -39,15 +39,49 @@ def _fitted1(cfg: dict[str, Any]) -> None:
     cfg["features"].update(combine=1)
 
 
+def _gan(cfg: dict[str, Any], **fields: Any) -> None:
+    cfg["gan"]["overrides"] = {**cfg["gan"]["overrides"], **fields}
+
+
 def _untrained(cfg: dict[str, Any]) -> None:
-    cfg["gan"]["overrides"] = {**cfg["gan"]["overrides"], "n_iters": 1}
+    _gan(cfg, n_iters=1)
+
+
+def _noplace(cfg: dict[str, Any]) -> None:
+    _gan(cfg, lambda_place=0.0)
+
+
+def _noplace_paper(cfg: dict[str, Any]) -> None:
+    _noplace(cfg)
+    _paper(cfg)
+
+
+def _noplace_fitted1(cfg: dict[str, Any]) -> None:
+    _noplace(cfg)
+    _fitted1(cfg)
+
+
+def _place128(cfg: dict[str, Any]) -> None:
+    _gan(cfg, place_size=[128, 128])
 
 
 #: name -> (description, change to the resolved demo configuration; None = the shipped one).
+#: The demo trains with the place term since 2026-12-20; rows up to 2026-12-15 (Xeon VM)
+#: are of the CycleGAN without it and carry the ``noplace`` names.
 VARIANTS: dict[str, tuple[str, Callable[[dict[str, Any]], None] | None]] = {
-    "shipped": ("shipped demo: fitted channel weights, 3 best layers", None),
-    "fitted1": ("fitted channel weights, best layer only", _fitted1),
-    "paper": ("the paper's read-out: channel sum of the best layer", _paper),
+    "shipped": ("shipped demo: CycleGAN + place term (lambda_p = 1, 8 places of the 4 "
+                "training conditions per iteration at 64 x 64), fitted read-out, 3 best layers",
+                None),
+    "place128": ("the same place term at the 128 x 128 feature input (3x its training cost)",
+                 _place128),
+    "noplace": ("CycleGAN without the place term (the paper's; the demo until 2026-12-15), "
+                "fitted read-out", _noplace),
+    "noplace_epyc": ("the same, rerun 2026-12-20 on the AMD EPYC VM of the place rows (the row "
+                     "above ran on a Xeon; bf16 kernels differ, so trainings do)", _noplace),
+    "noplace_fitted1": ("without the place term, fitted weights, best layer only",
+                        _noplace_fitted1),
+    "noplace_paper": ("without the place term, the paper's read-out: channel sum of the best "
+                      "layer", _noplace_paper),
     "untrained": ("control: the shipped read-out of a CycleGAN trained for 1 iteration "
                   "(random generator)", _untrained),
 }
@@ -81,7 +115,8 @@ def run_seed(work: Path, seed: int, variants: list[str]) -> list[dict[str, Any]]
             run = work / f"seed{seed}-{v}"
             if not run.exists():
                 run.mkdir()
-                reused = ("synth",) if v == "untrained" else _REUSED
+                retrains = ("untrained", "place128", "noplace", "noplace_epyc")
+                reused = ("synth",) if v in retrains else _REUSED
                 for stage in reused:  # hard links: the cached stages are only read
                     subprocess.run(["cp", "-al", str(base / stage), str(run / stage)],
                                    check=True)

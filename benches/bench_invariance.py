@@ -72,6 +72,9 @@ BASE: dict[str, Any] = {"preset": "cpu", "image_size": 64, "load_size": 72, "ngf
                         "sample_every": 0, "plot_every": 0}
 #: Native-aspect training: the 32 x 64 frames as they are (no stretching to squares).
 NATIVE = {"preprocess": "none"}
+#: The place-contrastive term (beyond the paper) on the first half's paired summer/winter
+#: frames, at the read-out's native 32 x 64 input.
+PLACE: dict[str, Any] = {"lambda_place": 1.0, "place_size": [32, 64]}
 
 #: name -> (description, domain A, domain B, CycleGANConfig changes on top of BASE).
 VARIANTS: dict[str, tuple[str, list[str], str, dict[str, Any]]] = {
@@ -81,6 +84,9 @@ VARIANTS: dict[str, tuple[str, list[str], str, dict[str, Any]]] = {
                        "winter", {"n_iters": 0, "ngf": 32, "ndf": 32, "n_blocks": 6}),
     "shipped": ("shipped: A = summer, B = winter, 64 x 64 crops, 1,500 it", ["summer"],
                 "winter", {}),
+    "shipped_epyc": ("shipped, rerun 2026-12-20 on the AMD EPYC VM of the place rows (the "
+                     "rows above ran on a Xeon: bf16 kernels differ, so trainings do)",
+                     ["summer"], "winter", {}),
     "a_both": ("domain: A = summer + winter, B = winter", ["summer", "winter"], "winter", {}),
     "a_winter": ("domain: A = winter, B = summer (queries through G_AB)", ["winter"],
                  "summer", {}),
@@ -97,6 +103,12 @@ VARIANTS: dict[str, tuple[str, list[str], str, dict[str, Any]]] = {
                {"lambda_feature": 10.0}),
     "native_feat10": ("native 32 x 64 + feature consistency lambda_f = 10", ["summer"],
                       "winter", {**NATIVE, "lambda_feature": 10.0}),
+    "place1": ("place-contrastive term lambda_p = 1 (paired first-half places)", ["summer"],
+               "winter", PLACE),
+    "place10": ("place-contrastive term lambda_p = 10", ["summer"], "winter",
+                {**PLACE, "lambda_place": 10.0}),
+    "placeonly": ("control: place term alone (no adversarial or cycle loss)", ["summer"],
+                  "winter", {**PLACE, "lambda_gan": 0.0, "lambda_cycle": 0.0}),
 }
 
 #: Read-out variants: (fusion, normalisation) plus the special ones.
@@ -150,9 +162,11 @@ def train(variant: str, seed: int, data: dict[str, Any], work: Path
         route, ckpt = data["route"], run / "checkpoints" / "latest.pt"
         resumed = ckpt.exists()
         if resumed:  # an interrupted study continues where it stopped
+            places = (route.paired_images([*dom_a, dom_b])
+                      if conf.lambda_place > 0 else None)
             trainer = CycleGANTrainer.resume(
                 ckpt, {c: list(route.images[c]) for c in dom_a}, list(route.images[dom_b]),
-                run_dir=run, reader=getattr(route, "reader", None))
+                run_dir=run, reader=getattr(route, "reader", None), places=places)
         else:
             trainer = CycleGANTrainer.from_route(conf, route, dom_a, dom_b, run_dir=run)
         t0 = time.perf_counter()

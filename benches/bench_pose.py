@@ -58,6 +58,26 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "beta50": ("orientation weight beta 50 (instead of 500)", {"overrides": {"beta": 50.0}}),
     "lr3e-4": ("lr 3e-4", {"overrides": {"lr": 3e-4}}),
 }
+#: The rows above ran on the paper CycleGAN's encoder (the demo until 2026-12-20); these on
+#: the demo's place-trained encoder (CycleGAN + ``lambda_place``), the base run of today.
+_ALL = ["summer", "fall", "winter"]
+VARIANTS.update({
+    "place": ("place-trained encoder: cpu-demo preset, Ours on summer only", {}),
+    "place_ours_all": ("place-trained encoder, Ours on all training conditions",
+                       {"ours_conditions": _ALL}),
+    "place_ours_all_augment3": ("place-trained encoder, Ours on all conditions + 3 copies",
+                                {"ours_conditions": _ALL, "augment": 3}),
+    "place_ours_all_per_image": ("place-trained encoder, Ours on all conditions + per-image "
+                                 "std.", {"ours_conditions": _ALL,
+                                          "overrides": {"input_norm": "per_image"}}),
+    "place_local": ("place-trained encoder, SSIM's local normalisation of every input "
+                    "(input_norm local, all regressors)", {"overrides": {"input_norm": "local"}}),
+    "place_ours_all_local": ("place-trained encoder, Ours on all conditions + local "
+                             "normalisation (all regressors)",
+                             {"ours_conditions": _ALL, "overrides": {"input_norm": "local"}}),
+    "place_ours_all_long": ("place-trained encoder, Ours on all conditions, 1,200 iterations",
+                            {"ours_conditions": _ALL, "overrides": {"iterations": 1200}}),
+})
 
 
 def _apply(pose: dict[str, Any], changes: dict[str, Any], seed: int) -> dict[str, Any]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from ganloc import geometry as P
 from ganloc.exceptions import GanlocValueError, ParameterError
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
@@ -87,6 +87,10 @@ def test_zero_quaternion_rejected() -> None:
 
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(-3, 3), min_size=4, max_size=4), st.floats(0, 1))
+# nearly parallel (|dot| > 0.9995): constant angular speed there too (an nlerp fallback was
+# 5e-5 degrees off at 3.6 degrees; CI found it)
+@example(qv=[1.0, 0.0, 0.0, 0.03125], t=0.25)
+@example(qv=[1.0, 1e-9, 0.0, 0.0], t=0.5)
 def test_slerp_stays_unit_and_between(qv: list[float], t: float) -> None:
     q = np.array(qv)
     if np.linalg.norm(q) < 1e-3:

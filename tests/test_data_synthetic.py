@@ -57,6 +57,31 @@ def test_parallel_workers_give_identical_images(tmp_path: Path, small_route) -> 
     np.testing.assert_array_equal(r.load_images("summer"), small_route.load_images("summer"))
 
 
+def test_script_without_main_guard_renders_once(tmp_path: Path) -> None:
+    """Spawned workers re-import an unguarded script: they must not rerun it.
+
+    Each worker that re-imports the script reaches the call again; it has to fail there
+    (so the parent renders in-process, with a warning naming the guard) instead of
+    rendering and running the rest of the script a second time.
+    """
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    marker = tmp_path / "after.txt"
+    script.write_text(
+        "from ganloc.data import generate_synthetic_route\n"
+        f"r = generate_synthetic_route({str(tmp_path / 'route')!r}, n_frames=8, size=16, "
+        "conditions=['summer'], seed=1, workers=2, progress=False)\n"
+        f"open({str(marker)!r}, 'a').write('done %d\\n' % len(r.images['summer']))\n")
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert marker.read_text() == "done 8\n"  # the rest of the script ran once
+    assert "__main__" in out.stderr  # the parent's warning names the guard
+    assert len(list((tmp_path / "route" / "summer").glob("*.png"))) == 8
+
+
 def test_poses_follow_the_road() -> None:
     sc = SyntheticScene(seed=1, length=200.0, spacing=2.0)
     p = sc.traversal(100, "summer", jitter=0.0)

@@ -121,6 +121,49 @@ def test_per_image_input_norm_is_gain_invariant() -> None:
     assert r.model.input_std.tolist() == [1.0] and r.model.spec.input_norm == "per_image"
 
 
+def test_local_input_norm_matches_a_scipy_reference() -> None:
+    """``local_normalize`` against scipy's Gaussian filter (zero padding, renormalised)."""
+    from ganloc.models.posenet import local_normalize
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(4)
+    x = rng.random((2, 3, 20, 17)) * rng.uniform(0.5, 50, (2, 3, 1, 1))
+    got = local_normalize(torch.from_numpy(x)).numpy()
+    for i in range(2):
+        for c in range(3):
+            v = (x[i, c] - x[i, c].min()) / (x[i, c].max() - x[i, c].min())
+
+            def g(a):
+                return gaussian_filter(a, 1.5, mode="constant", cval=0.0, truncate=3.5)
+
+            w = g(np.ones_like(v))
+            mu = g(v) / w
+            var = np.maximum(g(v * v) / w - mu ** 2, 0)
+            np.testing.assert_allclose(got[i, c], (v - mu) / np.sqrt(var + 0.03 ** 2),
+                                       atol=1e-9, rtol=0)
+
+
+def test_local_input_norm_is_gain_invariant_and_local() -> None:
+    net = PoseNet(in_channels=1, width=0.0625, aux_heads=False, input_norm="local").eval()
+    a = torch.rand(2, 1, 32, 32)
+    torch.testing.assert_close(net(a), net(3.0 * a + 7.0), atol=1e-4, rtol=1e-4)
+    # a smooth brightness ramp across the image: per-image standardisation keeps it, the
+    # local view removes nearly all of it
+    from ganloc.models.posenet import local_normalize
+
+    ramp = torch.linspace(0, 4, 32).view(1, 1, 1, 32)
+    a64 = a.double()
+    moved = local_normalize(a64 + ramp.double()) - local_normalize(a64)
+    per_image = ((a64 + ramp) - (a64 + ramp).mean()) / (a64 + ramp).std() \
+        - (a64 - a64.mean()) / a64.std()
+    assert moved.abs().mean() < 0.5 * per_image.abs().mean()
+    cfg = PoseTrainConfig(iterations=1, **dict(TINY, input_norm="local"))  # type: ignore[arg-type]
+    r = train_posenet(_maps(6), _route_poses(6), cfg)
+    assert r.model.input_std.tolist() == [1.0] and r.model.spec.input_norm == "local"
+    with pytest.raises(ParameterError, match="input_norm"):
+        PoseNet(in_channels=1, input_norm="patch")  # type: ignore[arg-type]
+
+
 def test_model_bad_input() -> None:
     net = PoseNet(in_channels=1, width=0.0625, aux_heads=False)
     with pytest.raises(ShapeError, match=r"\(N, 1, H, W\)"):

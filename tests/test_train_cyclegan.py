@@ -403,8 +403,10 @@ def test_bad_checkpoints(domains, tmp_path) -> None:
     (tmp_path / "trunc.pt").write_bytes(data[: len(data) * 2 // 3])
     with pytest.raises(CheckpointError, match="trunc.pt"):
         CycleGANTrainer.resume(tmp_path / "trunc.pt", *domains)
+    # 4 KiB of garbage mid-file: whatever the layout, it hits tensor payloads (64 bytes can
+    # land in a zip entry's header padding, which the reader skips: the content is intact)
     flipped = bytearray(data)
-    flipped[len(flipped) // 2 : len(flipped) // 2 + 64] = b"\xff" * 64
+    flipped[len(flipped) // 2 : len(flipped) // 2 + 4096] = b"\xff" * 4096
     (tmp_path / "corrupt.pt").write_bytes(bytes(flipped))
     with pytest.raises(CheckpointError):
         CycleGANTrainer.resume(tmp_path / "corrupt.pt", *domains)

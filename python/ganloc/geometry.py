@@ -166,8 +166,11 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
 def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray | float) -> np.ndarray:
     """Spherical linear interpolation between unit quaternions (shortest arc).
 
-    ``t = 0`` gives ``q0``, ``t = 1`` gives ``q1`` (up to sign). When the quaternions are
-    nearly parallel (``|dot| > 0.9995``) normalised linear interpolation is used.
+    ``t = 0`` gives ``q0``, ``t = 1`` gives ``q1`` (up to sign), at constant angular speed
+    for every angle: the arc angle comes from ``2 atan2(|q0 - q1|, |q0 + q1|)``, which stays
+    accurate for nearly parallel quaternions (``arccos`` of the dot product loses half the
+    digits there); only below 1e-12 rad, where both agree to rounding, is normalised linear
+    interpolation used.
 
     Args:
         q0: ``(..., 4)`` start quaternions.
@@ -182,14 +185,14 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray | float) -> np.ndar
     t = np.asarray(t, dtype=np.float64)[..., None]
     dot = np.sum(q0 * q1, axis=-1, keepdims=True)
     q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    theta = 2.0 * np.arctan2(np.linalg.norm(q0 - q1, axis=-1, keepdims=True),
+                             np.linalg.norm(q0 + q1, axis=-1, keepdims=True))
     sin_t = np.sin(theta)
-    near = dot > 0.9995
+    near = theta < 1e-12
     safe = np.where(near, 1.0, sin_t)
     w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
     w1 = np.where(near, t, np.sin(t * theta) / safe)
-    return canonical_quat(w0 * q0 + w1 * q1)
+    return normalize_quat(canonical_quat(w0 * q0 + w1 * q1))
 
 
 def se3_from_xyzrpy(xyzrpy: np.ndarray) -> np.ndarray:

@@ -49,7 +49,11 @@ CYCLEGAN: dict[str, dict[str, Any]] = {
         "n_iters": 100_000,
         "n_iters_decay": 100_000,
     },
-    # The CPU demo's network: ngf 16, 4 blocks, 128 x 128 crops, 1,500 iterations.
+    # The CPU demo's network: ngf 16, 4 blocks, 128 x 128 crops, 1,500 iterations, plus the
+    # place-contrastive term (beyond the paper, issue 12): 8 places of the route per
+    # iteration at 64 x 64 (a third of its cost at the 128 x 128 feature input; measured in
+    # benches/README.md, "Synthetic-route study"). It needs place-aligned training images,
+    # which the pipeline takes from the route; lambda_place = 0 is the paper's CycleGAN.
     "cpu-demo": {
         "image_size": 128,
         "load_size": 140,
@@ -57,6 +61,9 @@ CYCLEGAN: dict[str, dict[str, Any]] = {
         "ndf": 16,
         "n_blocks": 4,
         "n_iters": 1500,
+        "lambda_place": 1.0,
+        "place_batch": 8,
+        "place_size": [64, 64],
         "checkpoint_every": 100,
         "sample_every": 0,
         "plot_every": 0,

@@ -4,6 +4,10 @@ Pipeline commands (``demo``, ``experiment``, ``train-gan``, ``select-layer``, ``
 run the stages of :func:`ganloc.pipeline.run_pipeline` in a new timestamped run directory
 (or resume one with ``--resume``); utility commands (``synth``, ``extract``, ``match``,
 ``evaluate``, ``eval-pose``) work on files.
+
+Under ``torchrun --nproc_per_node=N -m ganloc <pipeline command> ...`` the pipeline commands
+train with PyTorch DDP (:mod:`ganloc.utils.ddp`): rank 0 makes the run directory, writes
+every file and prints; the other ranks log warnings only.
 """
 
 from __future__ import annotations
@@ -95,13 +99,39 @@ def _run_dir(args: argparse.Namespace, name: str) -> Path:
 
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
+    from ganloc.utils import ddp
+
+    ddp.setup()  # under torchrun: one process group for every stage (no-op otherwise)
+    try:
+        return _pipeline(args)
+    finally:
+        ddp.cleanup()
+
+
+def _pipeline(args: argparse.Namespace) -> int:
     from ganloc.pipeline import run_pipeline, validate, write_report
+    from ganloc.utils import ddp
 
     cfg = _resolve(args)
+    if args.run_name == "demo":
+        _demo_generator(cfg, args.train)
     validate(cfg)  # the whole configuration and the dataset, before creating anything
-    run_dir = _run_dir(args, args.run_name).resolve()
-    print(f"run directory: {run_dir}", file=sys.stderr)
+    main = ddp.is_main()
+    made: tuple[Optional[Path], str] = (None, "")
+    if main:
+        try:
+            made = (_run_dir(args, args.run_name).resolve(), "")
+        except Exception as e:
+            ddp.broadcast_object((None, str(e)))
+            raise
+    run_dir, failed = ddp.broadcast_object(made)  # rank 0's new run directory
+    if run_dir is None:
+        return 2  # rank 0 reports the error
+    if main:
+        print(f"run directory: {run_dir}", file=sys.stderr)
     summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)
+    if not main:
+        return 0
     if args.stop_after is None:
         md, html = write_report(summary, run_dir)
         from ganloc.pipeline.report import f1_table
@@ -115,6 +145,32 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
         print(f"report: {html}")
     print(run_dir)
     return 0
+
+
+def _demo_generator(cfg: dict[str, Any], train: bool) -> None:
+    """``ganloc demo``: the bundled generator when it was trained with this configuration.
+
+    Sets ``gan.weights = "bundled"`` unless ``--train`` is given, ``gan.weights`` is
+    already set, or the configuration differs from the bundle's (then the demo trains,
+    and says why).
+    """
+    from ganloc.exceptions import ParameterError
+    from ganloc.pipeline import bundled
+
+    if train or cfg["gan"]["weights"]:
+        return
+    try:
+        diff = bundled.mismatch(cfg)
+    except ParameterError as e:
+        print(f"demo: training the CycleGAN ({e})", file=sys.stderr)
+        return
+    if diff is None:
+        cfg["gan"]["weights"] = "bundled"
+        print("demo: using the CycleGAN generator bundled with ganloc (trained with this "
+              "configuration; --train trains it from scratch)", file=sys.stderr)
+    else:
+        print(f"demo: training the CycleGAN (the bundled generator was trained with the "
+              f"default demo configuration; this one differs in {diff!r})", file=sys.stderr)
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -211,8 +267,12 @@ def _save_npy(path: Path, arr: Any) -> Path:
     return path
 
 
-def _load_npy(path: Path, what: str, ndims: tuple[int, ...], shape: str) -> Any:
+def _load_npy(path: Path, what: str, ndims: tuple[int, ...], shape: str,
+              mmap: bool = False) -> Any:
     """A float32/float64 array of ``ndims`` dimensions from a .npy file, in native byte order.
+
+    ``mmap=True`` memory-maps the file (read only) instead of reading it, unless it must be
+    converted to native byte order.
 
     Raises:
         FileNotFoundError: No such file.
@@ -233,7 +293,7 @@ def _load_npy(path: Path, what: str, ndims: tuple[int, ...], shape: str) -> Any:
         raise GanlocValueError(f"{what}: {path} is a .npz archive, not a .npy file; save "
                                f"{shape} with np.save")
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
     except (ValueError, EOFError, OSError) as e:
         raise GanlocValueError(f"{what}: {path} is not a readable NumPy .npy file: {e}") from e
     if not isinstance(arr, np.ndarray):
@@ -251,6 +311,10 @@ def _load_npy(path: Path, what: str, ndims: tuple[int, ...], shape: str) -> Any:
 def _cmd_match(args: argparse.Namespace) -> int:
     import ganloc
 
+    name = args.out.name.lower()
+    if (args.scheduler is not None or args.top_k is not None or name.endswith(".zarr")
+            or args.block is not None):
+        return _match_dask(args)
     q = _load_npy(args.queries, "queries", (2, 3), "(Q, H, W) maps (or one (H, W) map)")
     db = _load_npy(args.database, "database", (2, 3), "(D, H, W) maps (or one (H, W) map)")
     _check_out(args.out)
@@ -258,6 +322,114 @@ def _cmd_match(args: argparse.Namespace) -> int:
     out = _save_npy(args.out, s)
     print(f"{out}: ({s.shape[0]}, {s.shape[1]}) SSIM score matrix")
     return 0
+
+
+def _dask_client(args: argparse.Namespace) -> Any:
+    """A context manager giving the ``--scheduler`` client (a nullcontext(None) without one)."""
+    import contextlib
+    import os
+
+    try:
+        import distributed
+    except ImportError as e:
+        from ganloc.exceptions import GanlocValueError
+
+        raise GanlocValueError(f"--scheduler / --out .zarr / --top-k / --block need Dask: "
+                               f'pip install "ganloc[distributed]" ({e})') from e
+    from ganloc.exceptions import ParameterError
+
+    if args.workers is not None and args.scheduler != "local":
+        raise ParameterError("--workers: only with --scheduler local")
+    if args.scheduler is None:
+        return contextlib.nullcontext(None)
+    if args.scheduler == "local":
+        n = args.workers if args.workers is not None else (os.cpu_count() or 1)
+        if not 1 <= n <= 4 * (os.cpu_count() or 1):
+            raise ParameterError(f"--workers: must be in 1..={4 * (os.cpu_count() or 1)}, "
+                                 f"got {n}")
+        stack = contextlib.ExitStack()
+        try:
+            cluster = stack.enter_context(distributed.LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0"))
+            print(f"local Dask cluster: {n} worker processes x 1 thread", file=sys.stderr)
+            client = stack.enter_context(distributed.Client(cluster))
+        except BaseException:
+            stack.close()  # no worker processes left behind
+            raise
+
+        @contextlib.contextmanager
+        def local() -> Any:
+            with stack:
+                yield client
+
+        return local()
+    if "://" not in args.scheduler and ":" not in args.scheduler:
+        raise ParameterError(f"--scheduler: expected 'local' or an address such as "
+                             f"tcp://HOST:8786, got {args.scheduler!r}")
+    try:
+        client = distributed.Client(args.scheduler, timeout=30)
+    except OSError as e:
+        raise OSError(f"--scheduler: cannot reach {args.scheduler}: {e}") from e
+    return client
+
+
+def _match_dask(args: argparse.Namespace) -> int:
+    """``match`` through ganloc.distributed: zarr store, .npy or top-K .npz."""
+    import os
+    import secrets
+
+    import numpy as np
+
+    from ganloc.exceptions import ParameterError
+
+    name = args.out.name.lower()
+    if args.top_k is not None and not name.endswith(".npz"):
+        raise ParameterError(f"--out: with --top-k, a .npz file (indices, scores), got "
+                             f"{args.out}")
+    if args.top_k is None and not name.endswith((".zarr", ".npy")):
+        raise ParameterError(f"--out: expected a .zarr store or a .npy file, got {args.out}")
+    q = _load_npy(args.queries, "queries", (2, 3), "(Q, H, W) maps (or one (H, W) map)",
+                  mmap=True)
+    db = _load_npy(args.database, "database", (2, 3), "(D, H, W) maps (or one (H, W) map)",
+                   mmap=True)
+    if not name.endswith(".zarr"):
+        _check_out(args.out)
+    with _dask_client(args) as client:
+        import ganloc.distributed as gd
+
+        block = tuple(args.block) if args.block is not None else gd.DEFAULT_BLOCK
+        opts: dict[str, Any] = {"window": args.window,
+                                "threads": 1 if args.threads is None else args.threads}
+        if args.top_k is not None:
+            idx, val = gd.top_k(q, db, args.top_k, client=client, block=block,
+                                progress=True, **opts)
+            from ganloc.utils.files import atomic_file
+
+            with atomic_file(args.out) as f:
+                np.savez(f, indices=idx, scores=val)
+            print(f"{args.out}: top-{args.top_k} database indices (int64) and scores "
+                  f"(float32) of {idx.shape[0]} queries")
+            return 0
+        if name.endswith(".zarr"):
+            z = gd.score_matrix(q, db, client=client, block=block, out=args.out,
+                                overwrite=args.overwrite, progress=True, **opts)
+            print(f"{args.out}: {tuple(z.shape)} SSIM score matrix (zarr, chunks "
+                  f"{tuple(z.chunks)})")
+            return 0
+        nq = 1 if q.ndim == 2 else q.shape[0]
+        nd = 1 if db.ndim == 2 else db.shape[0]
+        tmp = args.out.with_name(f".{args.out.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            s = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(nq, nd))
+            gd.score_matrix(q, db, client=client, block=block, out=s, progress=True, **opts)
+            s.flush()
+            del s
+            os.replace(tmp, args.out)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        print(f"{args.out}: ({nq}, {nd}) SSIM score matrix")
+        return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -316,6 +488,11 @@ def _parser() -> argparse.ArgumentParser:
     for name, help_, preset, stop in pipe:
         sp = sub.add_parser(name, help=help_, description=help_, formatter_class=_FMT)
         _pipeline_args(sp, preset)
+        if name == "demo":
+            sp.add_argument("--train", action="store_true",
+                            help="train the CycleGAN from scratch instead of using the "
+                                 "generator bundled with ganloc (used only when the "
+                                 "configuration is the one it was trained with)")
         sp.set_defaults(func=_cmd_pipeline, stop_after=stop, run_name=name)
 
     sp = sub.add_parser("config", help="show the resolved configuration of a run",
@@ -363,15 +540,30 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--device", default=None, help="auto, cpu, cuda")
     sp.set_defaults(func=_cmd_extract)
 
-    sp = sub.add_parser("match", help="SSIM score matrix of two .npy stacks of maps",
+    sp = sub.add_parser("match", help="SSIM score matrix (or top-K) of two .npy stacks of maps",
                         formatter_class=_FMT)
     sp.add_argument("queries", type=Path, help="(Q, H, W) .npy")
     sp.add_argument("database", type=Path, help="(D, H, W) .npy")
     sp.add_argument("--out", type=Path, required=True,
-                    help="output (Q, D) float32 .npy, written under exactly this name")
+                    help="output (Q, D) float32 .npy, written under exactly this name; a "
+                         ".zarr store (computed block by block with Dask, written by the "
+                         "workers); with --top-k a .npz of indices and scores")
     sp.add_argument("--window", default="gaussian", choices=["gaussian", "uniform"],
                     help="SSIM window")
-    sp.add_argument("--threads", type=int, default=None, help="worker threads (default all)")
+    sp.add_argument("--threads", type=int, default=None,
+                    help="threads (default all); through Dask: threads per task (default 1)")
+    sp.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="compute on Dask: a scheduler address (tcp://HOST:8786) or 'local' "
+                         "(a local cluster of --workers processes); needs ganloc[distributed]")
+    sp.add_argument("--workers", type=int, default=None,
+                    help="--scheduler local: worker processes, 1 thread each (default: cores)")
+    sp.add_argument("--block", type=int, nargs=2, default=None, metavar=("BQ", "BD"),
+                    help="query and database maps per Dask task (default 1024 1024)")
+    sp.add_argument("--top-k", type=int, default=None, metavar="K",
+                    help="instead of the matrix, each query's K best database maps "
+                         "(indices int64, scores float32, best first; ties: lower index)")
+    sp.add_argument("--overwrite", action="store_true",
+                    help="replace an existing .zarr store at --out")
     sp.set_defaults(func=_cmd_match)
 
     sp = sub.add_parser("evaluate", help="PR/F1/recall@K of a score matrix of aligned "
@@ -409,9 +601,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         The process exit status.
     """
     args = _parser().parse_args(argv)
+    import os
+
     from ganloc._logging import setup_logging
 
-    setup_logging(logging.DEBUG if args.verbose else logging.INFO)
+    level = logging.DEBUG if args.verbose else logging.INFO
+    if os.environ.get("RANK", "0") != "0":  # torchrun's other ranks: rank 0 logs
+        level = logging.WARNING
+    setup_logging(level)
     try:
         return int(args.func(args))
     except KeyboardInterrupt:

@@ -305,6 +305,39 @@ class Route:
             raise DatasetError(f"route {self.name!r} has no place ids")
         return self._places[condition]
 
+    def paired_images(self, conditions: Sequence[str]) -> dict[str, list[Path]]:
+        """The images of the places every one of ``conditions`` shows, aligned by place.
+
+        The pairs of the CycleGAN trainer's place term (``lambda_place``): item ``i`` of
+        every returned list shows the same place (the ``i``-th smallest common place id;
+        the first image of a condition when it has several of one place).
+
+        Args:
+            conditions: Two or more condition names.
+
+        Returns:
+            Condition -> image paths, all of the same length.
+
+        Raises:
+            DatasetError: Unknown condition, a route without place ids, or fewer than 2
+                common places.
+        """
+        conds = list(dict.fromkeys(conditions))
+        firsts: dict[str, dict[int, int]] = {}
+        for c in conds:
+            ids = self.places(c)
+            first: dict[int, int] = {}
+            for i, pid in enumerate(ids.tolist()):
+                first.setdefault(int(pid), i)
+            firsts[c] = first
+        common = sorted(set.intersection(*(set(f) for f in firsts.values())))
+        if len(common) < 2:
+            raise DatasetError(
+                f"route {self.name!r}: conditions {conds} share {len(common)} place id(s); "
+                f"paired images need at least 2"
+            )
+        return {c: [self.images[c][firsts[c][pid]] for pid in common] for c in conds}
+
     def positions(self, condition: str) -> np.ndarray:
         """``(N, 3)`` float64 positions (metres) of ``condition``.
 

@@ -14,7 +14,7 @@ from tqdm.auto import tqdm
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 from ganloc.features.fusion import DEFAULT_TAP, _check_tap, fused_features, tap_index
-from ganloc.features.images import as_rgb_uint8, to_network_input
+from ganloc.features.images import as_rgb_uint8, resize_input, to_network_input
 from ganloc.models.cyclegan import ResnetGenerator, load_generator
 from ganloc.utils.rundir import resolve_device
 
@@ -195,10 +195,8 @@ class FeatureExtractor:
         if x.ndim != 4 or x.shape[1] != 3:
             raise ShapeError(f"x: expected shape (N, 3, H, W), got {tuple(x.shape)}")
         x = x.to(self.device, torch.float32)
-        if self.image_size is not None and tuple(x.shape[-2:]) != self.image_size:
-            x = F.interpolate(
-                x, size=self.image_size, mode="bicubic", align_corners=False, antialias=True
-            ).clamp_(-1.0, 1.0)
+        if self.image_size is not None:
+            x = resize_input(x, self.image_size)
         if self.image_size is None and (x.shape[-2] % 4 or x.shape[-1] % 4):
             raise ShapeError(
                 f"x: image height and width must be multiples of 4 when "

@@ -7,11 +7,12 @@ from typing import Any, Union
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ganloc.data.images import read_rgb
 from ganloc.exceptions import ShapeError, check_ndim
 
-__all__ = ["ImageLike", "as_rgb_uint8", "to_network_input"]
+__all__ = ["ImageLike", "as_rgb_uint8", "resize_input", "to_network_input"]
 
 ImageLike = Union[np.ndarray, str, "os.PathLike[str]"]
 
@@ -46,3 +47,16 @@ def to_network_input(batch: np.ndarray, device: torch.device) -> torch.Tensor:
     """(N, H, W, 3) uint8 -> (N, 3, H, W) float32 in [-1, 1] on ``device`` (CycleGAN's range)."""
     t = torch.from_numpy(np.ascontiguousarray(batch)).to(device, non_blocking=True)
     return t.permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
+
+
+def resize_input(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(N, 3, H, W) network input in [-1, 1] resized to ``size`` (bicubic, antialiased).
+
+    The resize of :class:`ganloc.features.FeatureExtractor`; the input is returned as it is
+    when it already has that size.
+    """
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(
+        x, size=size, mode="bicubic", align_corners=False, antialias=True
+    ).clamp_(-1.0, 1.0)

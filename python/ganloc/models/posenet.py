@@ -41,10 +41,49 @@ from torch import nn
 
 from ganloc.exceptions import ParameterError, ShapeError
 
-__all__ = ["Inception", "PoseNet", "PoseNetSpec"]
+__all__ = ["INPUT_NORMS", "Inception", "PoseNet", "PoseNetSpec", "local_normalize"]
 
 Norm = Literal["lrn", "batch", "none"]
 Layout = Literal["inception-v1", "torchvision"]
+InputNorm = Literal["dataset", "per_image", "local"]
+#: Values of ``PoseNetSpec.input_norm``.
+INPUT_NORMS = ("dataset", "per_image", "local")
+
+
+def local_normalize(x: torch.Tensor, sigma: float = 1.5, c2: float = 0.03 ** 2
+                    ) -> torch.Tensor:
+    """SSIM's view of an image: local means and contrasts divided out, per channel.
+
+    Each (image, channel) is min-max scaled to [0, 1] (as ganloc's SSIM does with
+    ``normalize=True``); then ``(x - mu) / sqrt(var + c2)`` with ``mu`` and ``var`` the
+    Gaussian-weighted (``sigma``, 11 taps at 1.5 as in SSIM, zero padding renormalised at
+    the borders) mean and variance around each pixel.
+
+    Args:
+        x: (N, C, H, W) float images.
+        sigma: Gaussian window's standard deviation in pixels.
+        c2: Added to the local variance (SSIM's C2 for a data range of 1).
+
+    Returns:
+        (N, C, H, W), the same dtype.
+    """
+    lo = x.amin(dim=(2, 3), keepdim=True)
+    hi = x.amax(dim=(2, 3), keepdim=True)
+    x = (x - lo) / (hi - lo).clamp_min(1e-12)
+    r = max(1, int(round(3.5 * sigma)))
+    t = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
+    g = torch.exp(-0.5 * (t / sigma) ** 2)
+    g = g / g.sum()
+    c = x.shape[1]
+
+    def blur(v: torch.Tensor) -> torch.Tensor:
+        v = F.conv2d(v, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, r), groups=c)
+        return F.conv2d(v, g.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(r, 0), groups=c)
+
+    w = blur(torch.ones_like(x[:1]))  # border weight: a mean over the pixels inside
+    mu = blur(x) / w
+    var = (blur(x * x) / w - mu * mu).clamp_min(0.0)
+    return (x - mu) / torch.sqrt(var + c2)
 
 # GoogLeNet inception blocks: (1x1, 3x3 reduce, 3x3, 5x5 reduce, 5x5, pool proj).
 _INCEPTION = {
@@ -80,7 +119,12 @@ class PoseNetSpec:
         input_norm: ``"dataset"`` (subtract/divide the training set's per-channel mean and
             std, stored in the model) or ``"per_image"`` (standardise every image and
             channel on its own: invariant to a global gain/offset change of the input,
-            e.g. a condition-dependent activation scale of fused maps).
+            e.g. a condition-dependent activation scale of fused maps) or ``"local"``
+            (what SSIM compares: every image and channel min-max scaled to [0, 1], then
+            each pixel centred and scaled by the mean and standard deviation of its
+            Gaussian window, sigma 1.5 as in SSIM, with SSIM's C2 = 0.03 ** 2 added to the
+            variance: invariant to a gain/offset change and blind to slow variations of
+            brightness and contrast across the image, see :func:`local_normalize`).
         layout: ``"inception-v1"`` (the original GoogLeNet / PoseNet: 5x5 convolutions in
             the third inception branch, a 3x3/2 max pool after inception 4e) or
             ``"torchvision"`` (torchvision's ``googlenet``, whose ImageNet weights users
@@ -97,7 +141,7 @@ class PoseNetSpec:
     aux_dropout: float = 0.7
     fc_dim: int = 2048
     input_size: Optional[int] = None
-    input_norm: Literal["dataset", "per_image"] = "dataset"
+    input_norm: InputNorm = "dataset"
     layout: Layout = "inception-v1"
 
     def __post_init__(self) -> None:
@@ -118,8 +162,8 @@ class PoseNetSpec:
                                             or self.input_size < 16):
             raise ParameterError(f"input_size: expected None or an int >= 16, "
                                  f"got {self.input_size!r}")
-        if self.input_norm not in ("dataset", "per_image"):
-            raise ParameterError(f"input_norm: expected 'dataset' or 'per_image', "
+        if self.input_norm not in INPUT_NORMS:
+            raise ParameterError(f"input_norm: expected one of {list(INPUT_NORMS)}, "
                                  f"got {self.input_norm!r}")
         if self.layout not in ("inception-v1", "torchvision"):
             raise ParameterError(f"layout: expected 'inception-v1' or 'torchvision', "
@@ -373,6 +417,8 @@ class PoseNet(nn.Module):
         if self.spec.input_norm == "per_image":
             mu = x.mean(dim=(2, 3), keepdim=True)
             x = (x - mu) / x.std(dim=(2, 3), keepdim=True).clamp_min(1e-6)
+        elif self.spec.input_norm == "local":
+            x = local_normalize(x)
         return (x - self.input_mean.view(1, -1, 1, 1)) / self.input_std.view(1, -1, 1, 1)
 
     def forward_all(self, x: torch.Tensor) -> list[torch.Tensor]:

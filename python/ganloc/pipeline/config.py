@@ -73,6 +73,7 @@ __all__ = [
     "config_hash",
     "dump_toml",
     "gan_config",
+    "place_input",
     "load_config",
     "parse_override",
     "pose_config",
@@ -108,6 +109,10 @@ DEFAULTS: dict[str, Any] = {
         "domain_a": ["summer", "fall", "winter"],
         "domain_b": "spring",
         "overrides": {},          # CycleGANConfig fields on top of the preset
+        # "" = train; a path = G_AB from that file (a ganloc CycleGAN checkpoint or a
+        # latest_net_G_A.pth), nothing trained; "bundled" = the generator that ships with
+        # ganloc (ganloc.pipeline.bundled), only for the configuration it was trained with
+        "weights": "",
     },
     "features": {
         "layer": "auto",          # "auto" = select by F1 on the paired set below
@@ -381,8 +386,32 @@ def gan_config(cfg: Mapping[str, Any], device: str | None = None) -> CycleGANCon
     from ganloc.training import CycleGANConfig
 
     g = cfg["gan"]
-    fields = {"seed": cfg["seed"], "device": device, **g["overrides"]}
+    fields = {"seed": cfg["seed"], "device": device, **place_input(cfg), **g["overrides"]}
     return _component(CycleGANConfig.from_preset, "gan.overrides", g["preset"], fields)  # type: ignore[no-any-return]
+
+
+def place_input(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"place_size": [H, W]}``: the place term sees what the feature extractor is fed.
+
+    Only when the CycleGAN preset or ``gan.overrides`` turns the place term on
+    (``lambda_place > 0``) and neither gives a ``place_size``; ``features.image_size`` (an
+    int, ``[H, W]`` or none) is the size. Empty otherwise, so configurations without the
+    term train exactly as before.
+    """
+    g = cfg["gan"]
+    try:
+        fields = {**_presets.get("cyclegan", g["preset"]), **g["overrides"]}
+    except ParameterError:
+        return {}  # an unknown preset is reported by gan_config
+    lam = fields.get("lambda_place", 0)
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or lam <= 0 \
+            or "place_size" in fields:
+        return {}
+    size = cfg["features"].get("image_size")
+    if size is None:
+        return {}
+    return {"place_size": [int(size), int(size)] if isinstance(size, int) else
+            [int(v) for v in size]}
 
 
 def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainConfig:

@@ -17,7 +17,7 @@ from typing import Any, Mapping, Optional
 from ganloc.pipeline.config import check_config
 from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.runner import StageRunner
-from ganloc.pipeline.stages import STAGE_NAMES, Context, netvlad, run_stages
+from ganloc.pipeline.stages import STAGE_NAMES, Context, netvlad, run_stages, train_gan
 from ganloc.pipeline.stages.match import METHOD_LABELS, check_methods
 
 __all__ = ["METHOD_LABELS", "STAGE_NAMES", "run_pipeline", "validate"]
@@ -40,6 +40,7 @@ def validate(cfg: Mapping[str, Any]) -> None:
     resolve_device(cfg["device"])
     check_data(cfg)
     netvlad.check(cfg)  # [netvlad]: weights loaded strictly (nothing written) or training config
+    train_gan.check(cfg)  # gan.weights: a loadable generator, or the bundle for this config
 
 
 def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[str] = None
@@ -57,17 +58,21 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
         run_dir: The run directory (created by the caller, never overwritten).
         stop_after: Stop after this stage (for the per-stage CLI commands).
 
+    Under DDP (``torchrun``) every rank calls this with the same ``run_dir``; rank 0
+    alone writes (see :class:`~ganloc.pipeline.runner.StageRunner`).
+
     Returns:
         A summary dict (also written to ``run_dir/summary.json``).
     """
     from ganloc.models.cyclegan import count_parameters
-    from ganloc.utils import resolve_device
+    from ganloc.utils import ddp, resolve_device
 
     t_start = time.perf_counter()
-    device = str(resolve_device(cfg["device"]))
+    device = str(ddp.local_device(resolve_device(cfg["device"])))  # DDP: cuda:LOCAL_RANK
     run_dir = Path(run_dir)
     runner = StageRunner(run_dir)
-    _write(run_dir / "config.json", cfg)
+    if ddp.is_main():
+        _write(run_dir / "config.json", cfg)
     ctx = Context(cfg, runner, device)
     summary: dict[str, Any] = {"run_dir": str(run_dir), "preset": cfg["preset"],
                                "device": device}
@@ -76,11 +81,16 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     summary.update(results)
     if "train-gan" in ctx.results:
         g, gc = ctx.generator, ctx.results["train-gan"].get("config") or {}
-        summary["networks"] = {"CycleGAN generator G_AB": {
-            "parameters": count_parameters(g), "preset": gc.get("preset"),
+        given = ctx.results["train-gan"].get("weights")  # not trained in this run
+        label = "CycleGAN generator G_AB" + (
+            "" if not given else " (bundled)" if given["source"] == "bundled"
+            else " (gan.weights)")
+        size = gc.get("image_size")
+        summary["networks"] = {label: {
+            "parameters": count_parameters(g), "preset": gc.get("preset") or "-",
             "architecture": f"ngf {g.ngf}, {g.n_blocks} residual blocks",
-            "input": f"{gc.get('image_size')} x {gc.get('image_size')} crops",
-            "iterations": gc.get("n_iters")}}
+            "input": f"{size} x {size} crops" if size else "-",
+            "iterations": gc.get("n_iters") or "-"}}
     nv = ctx.results.get("netvlad") or {}
     if nv.get("network"):  # the route-trained NetVLAD
         summary.setdefault("networks", {})[nv["label"]] = nv["network"]
@@ -90,7 +100,8 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     summary["reused_stages"] = runner.skipped
     summary["resumed_stages"] = runner.resumed
     summary["total_seconds"] = time.perf_counter() - t_start
-    _write(run_dir / "summary.json", summary)
+    if ddp.is_main():
+        _write(run_dir / "summary.json", summary)
     return summary
 
 

@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence, Union
 
 from ganloc.pipeline.stages.match import METHOD_LABELS
 
-__all__ = ["f1_table", "write_report"]
+__all__ = ["f1_table", "gan_objective", "write_report"]
 
 Block = tuple[Any, ...]
 
@@ -66,6 +66,28 @@ def _network_rows(summary: Mapping[str, Any]) -> list[list[str]]:
              dev] for name, v in nets.items()]
 
 
+def gan_objective(config: Mapping[str, Any]) -> str:
+    """One line naming the terms of a CycleGAN configuration's objective and their weights.
+
+    Terms beyond the paper (feature consistency, the place-contrastive term) say so.
+    """
+    c = config
+    gan_w = c.get("lambda_gan", 1.0)
+    parts = [f"{c.get('gan_mode', 'lsgan')} adversarial" + (f" x {gan_w:g}" if gan_w != 1 else ""),
+             f"cycle consistency omega = {c.get('lambda_cycle', 0):g}"]
+    if c.get("lambda_identity", 0) > 0:
+        parts.append(f"identity {c['lambda_identity']:g}")
+    if c.get("lambda_feature", 0) > 0:
+        parts.append(f"encoder feature consistency lambda_f = {c['lambda_feature']:g} "
+                     f"(beyond the paper)")
+    if c.get("lambda_place", 0) > 0:
+        size = c.get("place_size")
+        at = f" at {size[0]} x {size[1]}" if size else ""
+        parts.append(f"place-contrastive lambda_p = {c['lambda_place']:g}, "
+                     f"{c.get('place_batch')} paired places per iteration{at} (beyond the paper)")
+    return "Objective: " + "; ".join(parts) + "."
+
+
 def _blocks(summary: Mapping[str, Any]) -> list[Block]:
     b: list[Block] = [("h1", "ganloc run report")]
     b.append(("p", f"Run directory `{summary['run_dir']}` · preset `{summary['preset']}` · "
@@ -79,6 +101,18 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
     gan = summary.get("gan")
     if gan:
         b.append(("h2", "1. Multi-condition CycleGAN"))
+        w = gan.get("weights")
+        if isinstance(w, Mapping) and w.get("source") == "bundled":
+            b.append(("p", "Not trained in this run: G_AB is the generator that ships with "
+                           "ganloc, trained by ganloc's own `train-gan` with this run's "
+                           f"configuration (`{w.get('command', '')}`; sha256 "
+                           f"`{str(w.get('sha256', ''))[:16]}`). The figures are from that "
+                           "training. `ganloc demo --train` trains it from scratch."))
+        elif isinstance(w, Mapping):
+            b.append(("p", f"Not trained in this run: G_AB loaded from `{w.get('source')}` "
+                           f"(`gan.weights`, sha256 `{str(w.get('sha256', ''))[:16]}`)."))
+        if isinstance(gan.get("config"), Mapping) and gan["config"]:
+            b.append(("p", gan_objective(gan["config"])))
         gd = Path(gan["run_dir"])
         b.append(("img", gd / "loss_curve.png", "Training losses (cf. Fig. 4)"))
         b.append(("img", gd / "translations.png", "G_AB / G_BA translations (cf. Fig. 3)"))

@@ -11,13 +11,14 @@ from ganloc.training.posenet import (
     predict_poses,
     train_posenet,
 )
-from ganloc.training.sampling import UnpairedSampler
+from ganloc.training.sampling import DistributedUnpairedSampler, UnpairedSampler
 
 __all__ = [
     "LOSS_COLUMNS",
     "PRESETS",
     "CycleGANConfig",
     "CycleGANTrainer",
+    "DistributedUnpairedSampler",
     "FeatureCache",
     "GANLoss",
     "ImagePool",

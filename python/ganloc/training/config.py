@@ -15,6 +15,14 @@ __all__ = ["PRESETS", "CycleGANConfig"]
 _PREPROCESS = ("resize_and_crop", "resize", "crop", "none")
 
 
+def _is_encoder_layer(name: Any, n_blocks: int) -> bool:
+    """Whether ``name`` is conv1, conv2, conv3 or res1 .. res<n_blocks>."""
+    return isinstance(name, str) and (
+        name in ("conv1", "conv2", "conv3")
+        or (name.startswith("res") and name[3:].isdigit() and 1 <= int(name[3:]) <= n_blocks)
+    )
+
+
 @dataclass
 class CycleGANConfig:
     """Every setting of a CycleGAN training run (saved as JSON in the run directory).
@@ -44,6 +52,9 @@ class CycleGANConfig:
         n_layers_D: Stride-2 layers of the PatchGAN discriminator (3 = 70 x 70 PatchGAN).
         init_gain: Std of the N(0, gain) weight init.
         gan_mode: ``"lsgan"`` (least squares) or ``"vanilla"`` (the log loss of Eq. 2).
+        lambda_gan: Weight of the generators' adversarial terms in Eq. 3 (1 in the paper;
+            0 with ``lambda_cycle = 0`` leaves only the extra terms, e.g. an encoder
+            trained by the place term alone: the study's control, not a CycleGAN).
         lambda_cycle: Cycle-consistency weight omega of Eq. 3 (paper: 20; CycleGAN: 10).
         lambda_identity: Absolute weight of the L1 identity loss ``|G_AB(b) - b| +
             |G_BA(a) - a|`` (paper: 0; CycleGAN's default is 0.5 x lambda = 5).
@@ -54,6 +65,18 @@ class CycleGANConfig:
             (:meth:`ganloc.training.CycleGANTrainer.feature_consistency`).
         feature_layer: Deepest encoder layer of that loss (``"conv1"`` .. ``"conv3"`` or
             ``"res<k>"``).
+        lambda_place: Weight of the place-contrastive term (beyond the paper; 0 = off, the
+            paper): on pairs of real images of the same place under two conditions (the
+            trainer's ``places``), G_AB's encoder must tell each place from the other places
+            of the batch (:func:`ganloc.training.losses.place_contrastive_loss`, averaged
+            over ``place_layers``). The route's place labels are the supervision.
+        place_batch: Places per iteration of that term (K >= 2; the other K - 1 are each
+            place's negatives).
+        place_temperature: Softmax temperature of that term.
+        place_layers: Encoder layers of that term (``None``: conv1, conv2, conv3 and the
+            last residual block; all at the ``conv`` tap, before instance norm).
+        place_size: ``[H, W]`` network input of that term, the size the feature extractor
+            feeds (``None``: the images as given; sides must be multiples of 4).
         pool_size: Image-pool capacity (50).
         lr: Adam learning rate.
         beta1: Adam beta1.
@@ -98,10 +121,16 @@ class CycleGANConfig:
     n_layers_D: int = 3
     init_gain: float = 0.02
     gan_mode: str = "lsgan"
+    lambda_gan: float = 1.0
     lambda_cycle: float = 20.0
     lambda_identity: float = 0.0
     lambda_feature: float = 0.0
     feature_layer: str = "conv3"
+    lambda_place: float = 0.0
+    place_batch: int = 16
+    place_temperature: float = 0.1
+    place_layers: Optional[list[str]] = None
+    place_size: Optional[list[int]] = None
     pool_size: int = 50
     lr: float = 2e-4
     beta1: float = 0.9
@@ -125,6 +154,13 @@ class CycleGANConfig:
 
     def __post_init__(self) -> None:
         self.validate()
+
+    @property
+    def resolved_place_layers(self) -> list[str]:
+        """``place_layers``, or its default: conv1, conv2, conv3 and the last residual block."""
+        if self.place_layers is not None:
+            return list(self.place_layers)
+        return ["conv1", "conv2", "conv3"] + ([f"res{self.n_blocks}"] if self.n_blocks else [])
 
     @property
     def total_iters(self) -> int:
@@ -156,6 +192,7 @@ class CycleGANConfig:
             "sample_every": 0,
             "plot_every": 0,
             "n_samples": 1,
+            "place_batch": 2,
         }
         for name, lo in ints.items():
             v = getattr(self, name)
@@ -163,8 +200,9 @@ class CycleGANConfig:
                 raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
             if v < lo:
                 raise ParameterError(f"{name}: must be >= {lo}, got {v}")
-        for name in ("init_gain", "lambda_cycle", "lambda_identity", "lambda_feature", "lr",
-                     "beta1", "beta2", "eps"):
+        for name in ("init_gain", "lambda_gan", "lambda_cycle", "lambda_identity",
+                     "lambda_feature",
+                     "lambda_place", "place_temperature", "lr", "beta1", "beta2", "eps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{name}: expected a number, got {type(v).__name__}")
@@ -172,6 +210,10 @@ class CycleGANConfig:
                 raise ParameterError(f"{name}: must be finite and >= 0, got {v}")
         if self.lr <= 0 or self.eps <= 0 or self.init_gain <= 0:
             raise ParameterError("lr, eps and init_gain must be > 0")
+        if self.place_temperature <= 0:
+            raise ParameterError(
+                f"place_temperature: must be > 0, got {self.place_temperature}"
+            )
         if not (0 <= self.beta1 < 1 and 0 <= self.beta2 < 1):
             raise ParameterError(
                 f"beta1, beta2: must lie in [0, 1), got {self.beta1}, {self.beta2}"
@@ -193,12 +235,31 @@ class CycleGANConfig:
                     f"{name}: must be one of {allowed}, got {getattr(self, name)!r}"
                 )
         fl = self.feature_layer
-        if not isinstance(fl, str) or not (
-            fl in ("conv1", "conv2", "conv3")
-            or (fl.startswith("res") and fl[3:].isdigit() and 1 <= int(fl[3:]) <= self.n_blocks)
-        ):
+        if not _is_encoder_layer(fl, self.n_blocks):
             raise ParameterError(f"feature_layer: must be conv1, conv2, conv3 or res1..res"
                                  f"{self.n_blocks}, got {fl!r}")
+        if self.place_layers is not None:
+            if not isinstance(self.place_layers, (list, tuple)) or not self.place_layers:
+                raise ParameterError(
+                    f"place_layers: expected a non-empty list of layer names or None, got "
+                    f"{self.place_layers!r}"
+                )
+            for ly in self.place_layers:
+                if not _is_encoder_layer(ly, self.n_blocks):
+                    raise ParameterError(
+                        f"place_layers: {ly!r} is not an encoder layer (conv1, conv2, conv3 "
+                        f"or res1..res{self.n_blocks})"
+                    )
+            self.place_layers = list(self.place_layers)
+        if self.place_size is not None:
+            ps = self.place_size
+            if (not isinstance(ps, (list, tuple)) or len(ps) != 2
+                    or any(isinstance(v, bool) or not isinstance(v, int) or v < 4 or v % 4
+                           for v in ps)):
+                raise ParameterError(
+                    f"place_size: expected [H, W], positive multiples of 4, or None, got {ps!r}"
+                )
+            self.place_size = [int(v) for v in ps]
         if self.image_size % 4:
             raise ParameterError(f"image_size: must be a multiple of 4, got {self.image_size}")
         if self.preprocess == "resize_and_crop" and self.load_size < self.image_size:

@@ -18,9 +18,10 @@ import numpy as np
 from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 from ganloc.features.images import ImageLike, as_rgb_uint8
 
-__all__ = ["UnpairedSampler", "augment", "center_view"]
+__all__ = ["DistributedUnpairedSampler", "UnpairedSampler", "augment", "center_view"]
 
 _STREAM_COND, _STREAM_PERM_A, _STREAM_PERM_B, _STREAM_AUG, _STREAM_PERM_UNION = 11, 12, 13, 14, 16
+_STREAM_PLACE = 17
 
 
 def _resize(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -117,6 +118,32 @@ def _as_items(x: Any, name: str) -> Any:
     return items
 
 
+class _DecodedCache:
+    """Least-recently-used store of decoded images read from paths (bounded in bytes)."""
+
+    def __init__(self, cache_mb: float, reader: Optional[Callable[[Any], np.ndarray]]) -> None:
+        self._reader = reader
+        self._items: OrderedDict[tuple[Any, ...], np.ndarray] = OrderedDict()
+        self._bytes = 0
+        self._limit = int(cache_mb * 2**20)
+
+    def get(self, key: tuple[Any, ...], item: Any) -> np.ndarray:
+        """The decoded (H, W, 3) uint8 image of path ``item``, cached under ``key``."""
+        img = self._items.get(key)
+        if img is None:
+            img = as_rgb_uint8(
+                self._reader(item) if self._reader is not None else item, f"image {item}"
+            )
+            self._items[key] = img
+            self._bytes += img.nbytes
+            while self._bytes > self._limit and len(self._items) > 1:
+                _, old = self._items.popitem(last=False)
+                self._bytes -= old.nbytes
+        else:
+            self._items.move_to_end(key)
+        return img
+
+
 class UnpairedSampler:
     """Draws training batches: balanced over A's conditions, uniform over B.
 
@@ -145,7 +172,6 @@ class UnpairedSampler:
         cache_mb: float = 512.0,
         reader: Optional[Callable[[Any], np.ndarray]] = None,
     ) -> None:
-        self._reader = reader
         if not isinstance(domain_a, Mapping):
             raise TypeError(
                 f"domain_a: expected a mapping condition -> images, got {type(domain_a).__name__}"
@@ -164,9 +190,7 @@ class UnpairedSampler:
         self.balanced = bool(balanced)
         self._union = [(ci, j) for ci, items in enumerate(self.a) for j in range(len(items))]
         self._perms: OrderedDict[tuple[int, ...], np.ndarray] = OrderedDict()
-        self._cache: OrderedDict[tuple[str, int, int], np.ndarray] = OrderedDict()
-        self._cache_bytes = 0
-        self._cache_limit = int(cache_mb * 2**20)
+        self._cache = _DecodedCache(cache_mb, reader)
 
     @property
     def sizes(self) -> dict[str, int]:
@@ -218,20 +242,7 @@ class UnpairedSampler:
                 else f"domain_a[{self.conditions[cond]!r}][{idx}]"
             )
             return as_rgb_uint8(item, name)
-        key = (domain, cond, idx)
-        img = self._cache.get(key)
-        if img is None:
-            img = as_rgb_uint8(
-                self._reader(item) if self._reader is not None else item, f"image {item}"
-            )
-            self._cache[key] = img
-            self._cache_bytes += img.nbytes
-            while self._cache_bytes > self._cache_limit and len(self._cache) > 1:
-                _, old = self._cache.popitem(last=False)
-                self._cache_bytes -= old.nbytes
-        else:
-            self._cache.move_to_end(key)
-        return img
+        return self._cache.get((domain, cond, idx), item)
 
     def batch(
         self,
@@ -243,9 +254,20 @@ class UnpairedSampler:
         flip: bool,
     ) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """The augmented (N, S, S, 3) uint8 A and B batches of ``iteration``, and A's conditions."""
+        return self.batch_of_picks(range(iteration * batch_size, (iteration + 1) * batch_size),
+                                   preprocess, image_size, load_size, flip)
+
+    def batch_of_picks(
+        self,
+        picks: Sequence[int],
+        preprocess: str,
+        image_size: int,
+        load_size: int,
+        flip: bool,
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """The augmented A and B images of the global picks ``picks``, and A's conditions."""
         out_a, out_b, conds = [], [], []
-        for i in range(batch_size):
-            p = iteration * batch_size + i
+        for p in picks:
             c, ia = self.pick_a(p)
             ib = self.pick_b(p)
             rng_a = np.random.default_rng([self.seed, _STREAM_AUG, p, 0])
@@ -262,4 +284,145 @@ class UnpairedSampler:
         except ValueError as e:
             raise ShapeError(
                 f"images of one batch differ in size ({e}); use a resizing preprocess"
+            ) from e
+
+
+class DistributedUnpairedSampler:
+    """The DistributedSampler of the counter-based :class:`UnpairedSampler`: one rank's share.
+
+    With ``world_size`` W ranks of ``batch_size`` b images each, global iteration ``t``
+    consumes the global picks ``[t W b, (t + 1) W b)`` and rank ``r`` takes
+    ``[t W b + r b, t W b + (r + 1) b)``. Since the image and the augmentation of a pick
+    depend only on (seed, pick), the W ranks together see exactly the batch of W b images
+    that one process with ``batch_size = W b`` sees at iteration ``t``; a resume at any
+    iteration continues the same stream.
+
+    Args:
+        sampler: The sampler every rank builds identically (same images, same seed).
+        rank: This process's rank, ``0 <= rank < world_size``.
+        world_size: Number of ranks.
+
+    Example:
+        >>> shard = DistributedUnpairedSampler(sampler, rank=1, world_size=2)  # doctest: +SKIP
+        >>> a, b, conds = shard.batch(0, 1, "resize_and_crop", 32, 36, True)   # doctest: +SKIP
+    """
+
+    def __init__(self, sampler: UnpairedSampler, rank: int, world_size: int) -> None:
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ParameterError(f"rank {rank} / world_size {world_size}: need "
+                                 f"0 <= rank < world_size")
+        self.sampler = sampler
+        self.rank = int(rank)
+        self.world_size = int(world_size)
+
+    def picks(self, iteration: int, batch_size: int) -> range:
+        """This rank's global pick numbers at ``iteration`` for a per-rank ``batch_size``."""
+        first = (iteration * self.world_size + self.rank) * batch_size
+        return range(first, first + batch_size)
+
+    def global_conditions(self, iteration: int, batch_size: int) -> list[str]:
+        """The A conditions of the whole global batch of ``iteration`` (no image decoded)."""
+        s = self.sampler
+        n = self.world_size * batch_size
+        return [s.conditions[s.pick_a(p)[0]] for p in range(iteration * n, (iteration + 1) * n)]
+
+    def batch(
+        self,
+        iteration: int,
+        batch_size: int,
+        preprocess: str,
+        image_size: int,
+        load_size: int,
+        flip: bool,
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """This rank's (b, S, S, 3) uint8 A and B images of ``iteration``, and A's conditions."""
+        return self.sampler.batch_of_picks(self.picks(iteration, batch_size), preprocess,
+                                           image_size, load_size, flip)
+
+
+class PlaceSampler:
+    """Batches of places seen under two conditions: the pairs of the place-contrastive term.
+
+    The CycleGAN itself is unpaired; the place term (``lambda_place``, beyond the paper)
+    uses what a multi-condition route also has: the same places under every condition.
+    At iteration ``t`` the sampler draws ``k`` distinct places and, for each, two distinct
+    conditions in random order, from ``numpy.random.default_rng([seed, 17, t])`` only, so a
+    resumed run draws exactly what an uninterrupted one does.
+
+    Args:
+        places: Condition -> images aligned by place: item ``i`` of every condition shows
+            place ``i`` ((H, W, 3) uint8 arrays or paths, or an (N, H, W, 3) array).
+            At least 2 conditions of the same length, at least 2 places.
+        seed: Seed of the draws.
+        cache_mb: Bytes of decoded path images kept in memory.
+        reader: Optional function path -> (H, W, 3) uint8 RGB.
+
+    Raises:
+        ParameterError: Fewer than 2 conditions or places, or conditions of different
+            lengths (named).
+    """
+
+    def __init__(
+        self,
+        places: Mapping[str, Any],
+        seed: int = 0,
+        cache_mb: float = 256.0,
+        reader: Optional[Callable[[Any], np.ndarray]] = None,
+    ) -> None:
+        if not isinstance(places, Mapping):
+            raise TypeError(
+                f"places: expected a mapping condition -> images, got {type(places).__name__}"
+            )
+        if len(places) < 2:
+            raise ParameterError(
+                f"places: the place term needs at least 2 conditions, got {list(places)}"
+            )
+        self.conditions: tuple[str, ...] = tuple(places)
+        self.items = [_as_items(places[c], f"places[{c!r}]") for c in self.conditions]
+        sizes = {c: len(it) for c, it in zip(self.conditions, self.items)}
+        if len(set(sizes.values())) != 1:
+            raise ParameterError(
+                f"places: every condition must list the same places in the same order, got "
+                f"{sizes} images"
+            )
+        self.n_places = len(self.items[0])
+        if self.n_places < 2:
+            raise ParameterError("places: at least 2 places are needed")
+        self.seed = int(seed)
+        self._cache = _DecodedCache(cache_mb, reader)
+
+    def image(self, cond: int, idx: int) -> np.ndarray:
+        """Decoded (H, W, 3) uint8 image of place ``idx`` under condition ``cond``."""
+        item = self.items[cond][idx]
+        if isinstance(item, np.ndarray):
+            return as_rgb_uint8(item, f"places[{self.conditions[cond]!r}][{idx}]")
+        return self._cache.get((cond, idx), item)
+
+    def draw(self, iteration: int, k: int) -> list[tuple[int, int, int]]:
+        """The ``(place, condition 1, condition 2)`` triples of ``iteration``.
+
+        ``min(k, n_places)`` distinct places, each with two distinct conditions.
+        """
+        rng = np.random.default_rng([self.seed, _STREAM_PLACE, iteration])
+        idx = rng.choice(self.n_places, size=min(k, self.n_places), replace=False)
+        out = []
+        for i in idx:
+            c1, c2 = rng.choice(len(self.conditions), size=2, replace=False)
+            out.append((int(i), int(c1), int(c2)))
+        return out
+
+    def batch(self, iteration: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(K, H, W, 3) uint8 images of the places of ``iteration``: two views each.
+
+        Raises:
+            ShapeError: The images of one batch differ in size.
+        """
+        picks = self.draw(iteration, k)
+        a = [self.image(c1, i) for i, c1, _ in picks]
+        b = [self.image(c2, i) for i, _, c2 in picks]
+        try:
+            return np.stack(a), np.stack(b)
+        except ValueError as e:
+            raise ShapeError(
+                f"places: images of one batch differ in size ({e}); give images of one size"
             ) from e

@@ -54,13 +54,22 @@ def _render_parallel(tasks: list[Any], n_workers: int, bar: Any) -> list[Any]:
     """Render ``tasks`` in worker processes; returns the tasks left for in-process rendering.
 
     Workers are *spawned*, not forked: forking a process whose OpenCV/BLAS thread pools are
-    running can deadlock the children. If the pool cannot start (e.g. a script without an
-    ``if __name__ == "__main__":`` guard under spawn), the remaining tasks are returned and
-    rendered in-process, with a warning; rendering errors (DatasetError) propagate.
+    running can deadlock the children. A spawned worker imports the caller's main script
+    again; a script without an ``if __name__ == "__main__":`` guard would then call this
+    from inside the worker. There it raises (:class:`RuntimeError`, naming the guard)
+    instead of rendering - and so instead of running the rest of the script a second time
+    in every worker, writing the same run directory as its parent. The parent's pool then
+    breaks, and the remaining tasks are returned and rendered in-process, with a warning;
+    rendering errors (DatasetError) propagate.
     """
     import multiprocessing as mp
     from concurrent.futures.process import BrokenProcessPool
 
+    if getattr(mp.current_process(), "_inheriting", False):  # a spawned child's bootstrap
+        raise RuntimeError(
+            "generate_synthetic_route was called while a worker process re-imported the "
+            "main script: put the script's top-level code under "
+            "'if __name__ == \"__main__\":'")
     done_idx: set[int] = set()
     try:
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"),
@@ -73,7 +82,8 @@ def _render_parallel(tasks: list[Any], n_workers: int, bar: Any) -> list[Any]:
         if isinstance(e, OSError) and not isinstance(e, BrokenProcessPool):
             raise
         logger.warning("synthetic route: worker processes unavailable (%s); rendering in this "
-                       "process", e)
+                       "process (a script that renders a route needs an "
+                       "'if __name__ == \"__main__\":' guard to use them)", e)
         return [t for k, t in enumerate(tasks) if k not in done_idx]
     return []
 

@@ -1,15 +1,26 @@
-"""Stage ``train-gan``: the multi-condition CycleGAN (domain A = several conditions)."""
+"""Stage ``train-gan``: the multi-condition CycleGAN (domain A = several conditions).
+
+With ``gan.weights`` set nothing is trained: G_AB comes from that file, or from the
+generator bundled with ganloc (``"bundled"``, :mod:`ganloc.pipeline.bundled`), copied into
+the stage folder so the run directory stays self-contained.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Mapping
+
+from ganloc.exceptions import CheckpointError, ParameterError
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
 
 NAME = "train-gan"
 SUMMARY = "gan"
+#: Under DDP every rank trains (:class:`ganloc.training.CycleGANTrainer` uses DDP).
+COLLECTIVE = True
 
 
 def applies(ctx: Context) -> bool:
@@ -18,8 +29,71 @@ def applies(ctx: Context) -> bool:
 
 
 def key(ctx: Context) -> dict[str, Any]:
-    """The gan table, the seed and the training images (not the evaluation settings)."""
-    return {"gan": ctx.cfg["gan"], "seed": ctx.cfg["seed"], "data": ctx.data_key("train")}
+    """The gan table, the seed and the training images (not the evaluation settings).
+
+    With the place term on, also the network input size it takes from ``features``.
+    """
+    from ganloc.pipeline.config import place_input
+
+    w = ctx.cfg["gan"]["weights"]
+    if w:  # by content: a moved file is the same generator, a changed one is not
+        return {"weights": _weights_file(ctx.cfg).name, "sha256": _sha256(ctx.cfg),
+                "bundled": w == "bundled"}
+    return {"gan": ctx.cfg["gan"], "seed": ctx.cfg["seed"], "data": ctx.data_key("train"),
+            **place_input(ctx.cfg)}
+
+
+def _weights_file(cfg: Mapping[str, Any]) -> Path:
+    from ganloc.pipeline.bundled import BUNDLE_DIR, FILES
+
+    w = cfg["gan"]["weights"]
+    return BUNDLE_DIR / FILES[0] if w == "bundled" else Path(w).expanduser()
+
+
+def _sha256(cfg: Mapping[str, Any]) -> str:
+    from ganloc.utils.files import file_sha256
+
+    path = _weights_file(cfg)
+    try:
+        return file_sha256(path)
+    except OSError as e:
+        raise ParameterError(f"gan.weights: cannot read {path}: {e}") from None
+
+
+def check(cfg: Mapping[str, Any]) -> None:
+    """Validate ``gan.weights`` before anything is created (nothing is written).
+
+    A file must hold a loadable generator (strict, digest or finiteness checked by
+    :func:`ganloc.models.cyclegan.load_generator`); ``"bundled"`` needs the bundle intact
+    and a configuration whose training identity is the bundle's.
+
+    Raises:
+        ParameterError: The first problem, naming ``gan.weights``.
+    """
+    from ganloc.models.cyclegan import load_generator
+    from ganloc.pipeline import bundled
+
+    w = cfg["gan"]["weights"]
+    if not isinstance(w, str):
+        raise ParameterError(f"gan.weights: expected a path, 'bundled' or '', got {w!r}")
+    if not w:
+        return
+    if w == "bundled":
+        diff = bundled.mismatch(cfg)
+        if diff is not None:
+            raise ParameterError(
+                f"gan.weights = 'bundled': ganloc's bundled generator was trained with the "
+                f"demo's configuration; this one differs in {diff!r}. Set gan.weights = '' "
+                f"to train (ganloc demo --train), or give the path of your own generator")
+        return
+    path = _weights_file(cfg)
+    if not path.is_file():
+        raise ParameterError(f"gan.weights: no such file: {path}")
+    try:
+        load_generator(path)
+    except (CheckpointError, ValueError, KeyError, RuntimeError) as e:
+        raise ParameterError(f"gan.weights: {path} holds no loadable CycleGAN generator: "
+                             f"{e}") from None
 
 
 def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
@@ -28,11 +102,38 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     from ganloc.training import train_cyclegan
 
     g = ctx.cfg["gan"]
+    if g["weights"]:
+        return _use_weights(ctx, stage)
     conf = gan_config(ctx.cfg, ctx.device)
     route = ctx.train_route
+    places = (route.paired_images([*g["domain_a"], g["domain_b"]])
+              if conf.lambda_place > 0 else None)
     gan_dir = train_cyclegan(conf, {c: route.images[c] for c in g["domain_a"]},
                              route.images[g["domain_b"]], run_dir=stage / "cyclegan",
-                             reader=route.reader)
+                             reader=route.reader, places=places)
     return {"run_dir": ctx.runner.rel(gan_dir),
             "checkpoint": ctx.runner.rel(gan_dir / "checkpoints" / "latest.pt"),
             "config": conf.to_dict()}
+
+
+def _use_weights(ctx: Context, stage: Path) -> dict[str, Any]:
+    """Copy the given generator (and a bundle's figures) into ``stage/cyclegan``."""
+    from ganloc.pipeline import bundled
+
+    w = ctx.cfg["gan"]["weights"]
+    out = stage / "cyclegan"
+    out.mkdir(parents=True, exist_ok=True)
+    src = _weights_file(ctx.cfg)
+    names = bundled.FILES if w == "bundled" else (src.name,)
+    for name in names:
+        tmp = out / f".{name}.tmp"
+        shutil.copyfile(src.parent / name, tmp)
+        os.replace(tmp, out / name)
+    info: dict[str, Any] = {"source": "bundled" if w == "bundled" else str(src),
+                            "sha256": _sha256(ctx.cfg)}
+    config: dict[str, Any] = {}
+    if w == "bundled":
+        man = bundled.load_manifest()
+        info["command"], config = man["command"], man["config"]
+    return {"run_dir": ctx.runner.rel(out), "checkpoint": ctx.runner.rel(out / names[0]),
+            "config": config, "weights": info}

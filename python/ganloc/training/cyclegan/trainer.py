@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 import ganloc.viz as viz
 from ganloc._logging import logger
 from ganloc.exceptions import CheckpointError, ParameterError
-from ganloc.features.images import as_rgb_uint8, to_network_input
+from ganloc.features.images import as_rgb_uint8, resize_input, to_network_input
 from ganloc.models.cyclegan import (
     CHECKPOINT_FORMAT,
     NLayerDiscriminator,
@@ -47,8 +47,14 @@ from ganloc.training.cyclegan.state import (
     truncate_loss_log,
 )
 from ganloc.training.image_pool import ImagePool
-from ganloc.training.losses import GANLoss
-from ganloc.training.sampling import UnpairedSampler, center_view
+from ganloc.training.losses import GANLoss, place_contrastive_loss
+from ganloc.training.sampling import (
+    DistributedUnpairedSampler,
+    PlaceSampler,
+    UnpairedSampler,
+    center_view,
+)
+from ganloc.utils import ddp
 from ganloc.utils.budget import CYCLEGAN_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 from ganloc.utils.checkpoint import load_checkpoint, save_checkpoint, state_digest
 from ganloc.utils.rundir import new_run_dir, resolve_device
@@ -115,6 +121,9 @@ class CycleGANTrainer:
         name: Run family name.
         reader: Optional function path -> (H, W, 3) uint8 RGB for path inputs (default
             OpenCV decoding).
+        places: Paired images for the place term (needed when ``config.lambda_place > 0``,
+            ignored otherwise): condition -> images aligned by place, item ``i`` of every
+            condition showing place ``i`` (:meth:`ganloc.data.Route.paired_images`).
 
     Attributes:
         G_A, G_B: :class:`~ganloc.models.ResnetGenerator` (A->B = G_AB, B->A = G_BA).
@@ -143,12 +152,14 @@ class CycleGANTrainer:
         runs_root: PathLike = "runs",
         name: str = "cyclegan",
         reader: Optional[Callable[[Any], np.ndarray]] = None,
+        places: Optional[Mapping[str, Any]] = None,
     ) -> None:
         if not isinstance(config, CycleGANConfig):
             raise TypeError(f"config: expected a CycleGANConfig, got {type(config).__name__}")
         config.validate()
         self.config = config
-        self.device = resolve_device(config.device)
+        ddp.setup()  # under torchrun: join the process group (no-op otherwise)
+        self.device = ddp.local_device(resolve_device(config.device))
         if config.threads is not None and self.device.type == "cpu":
             torch.set_num_threads(config.threads)
         if self.device.type == "cuda":
@@ -156,6 +167,21 @@ class CycleGANTrainer:
         self.amp = resolve_amp(config.amp, self.device)
         self.sampler = UnpairedSampler(
             domain_a, domain_b, seed=config.seed, balanced=config.balanced, reader=reader
+        )
+        if config.lambda_place > 0 and places is None:
+            raise ParameterError(
+                "places: lambda_place > 0 needs paired images (condition -> images aligned "
+                "by place, e.g. Route.paired_images); pass places= or set lambda_place = 0"
+            )
+        #: The paired places of the place term (``None`` when ``lambda_place`` is 0).
+        self.place_sampler: Optional[PlaceSampler] = (
+            PlaceSampler(places, seed=config.seed, reader=reader)
+            if config.lambda_place > 0 and places is not None else None
+        )
+        self.rank, self.world_size = ddp.rank(), ddp.world_size()
+        self._shard: Optional[DistributedUnpairedSampler] = (
+            DistributedUnpairedSampler(self.sampler, self.rank, self.world_size)
+            if ddp.is_distributed() else None
         )
         c = config
         with torch.random.fork_rng(devices=[]):
@@ -167,6 +193,15 @@ class CycleGANTrainer:
         self._memory_format = torch.channels_last if c.channels_last else torch.contiguous_format
         for net in self.nets.values():
             net.to(self.device).to(memory_format=self._memory_format).train()
+        #: What the training step calls: the networks, or their DDP wrappers under DDP.
+        self._fwd: dict[str, nn.Module] = self.nets
+        if ddp.is_distributed():
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            # (instance norm keeps no running statistics: the networks have no buffers)
+            self._fwd = {k: DistributedDataParallel(net, device_ids=ids)
+                         for k, net in self.nets.items()}
         self.opt_G = torch.optim.Adam(
             itertools.chain(self.G_A.parameters(), self.G_B.parameters()),
             lr=c.lr,
@@ -201,6 +236,9 @@ class CycleGANTrainer:
     ) -> CycleGANTrainer:
         """Build from a :class:`ganloc.data.Route` (its image paths and its reader).
 
+        With ``config.lambda_place > 0`` the place term's pairs are the route's images of
+        the places that every condition of A and B shows (:meth:`Route.paired_images`).
+
         Args:
             config: The configuration.
             route: The route.
@@ -214,11 +252,14 @@ class CycleGANTrainer:
                     f"condition {c!r} is not in the route (it has {list(route.images)})"
                 )
         reader = route.reader
+        places = (route.paired_images([*domain_a, domain_b])
+                  if config.lambda_place > 0 else None)
         return cls(
             config,
             {c: list(route.images[c]) for c in domain_a},
             list(route.images[domain_b]),
             reader=reader,
+            places=places,
             **kwargs,
         )
 
@@ -263,32 +304,42 @@ class CycleGANTrainer:
         """
         c = self.config
         if rng is None:
-            rng = np.random.default_rng([c.seed, _STREAM_POOL, self.iteration])
+            key = [c.seed, _STREAM_POOL, self.iteration]
+            # under DDP each rank keeps its own pool, drawn from its own stream
+            rng = np.random.default_rng(key + [self.rank] if self.world_size > 1 else key)
         gan = self.gan_loss
         lam, lam_id, lam_f = c.lambda_cycle, c.lambda_identity, c.lambda_feature
+        # the generators (and the discriminators' own step) go through the DDP wrappers, so
+        # their gradients are averaged over the ranks; the frozen discriminators of the
+        # generator step are called unwrapped (no gradient of theirs to reduce)
+        g_a, g_b, d_a, d_b = (self._fwd[k] for k in ("G_A", "G_B", "D_A", "D_B"))
         # --- generators (discriminators frozen, as upstream)
         _set_requires_grad([self.D_A, self.D_B], False)
         self.opt_G.zero_grad(set_to_none=True)
         with self._autocast():
-            fake_b = self.G_A(real_a)
-            rec_a = self.G_B(fake_b)
-            fake_a = self.G_B(real_b)
-            rec_b = self.G_A(fake_a)
-            loss_g_a = gan(self.D_A(fake_b), True)
-            loss_g_b = gan(self.D_B(fake_a), True)
+            fake_b = g_a(real_a)
+            rec_a = g_b(fake_b)
+            fake_a = g_b(real_b)
+            rec_b = g_a(fake_a)
+            loss_g_a = gan(self.D_A(fake_b), True) * c.lambda_gan
+            loss_g_b = gan(self.D_B(fake_a), True) * c.lambda_gan
             if lam_id > 0:
-                loss_idt_a = F.l1_loss(self.G_A(real_b).float(), real_b) * lam_id
-                loss_idt_b = F.l1_loss(self.G_B(real_a).float(), real_a) * lam_id
+                loss_idt_a = F.l1_loss(g_a(real_b).float(), real_b) * lam_id
+                loss_idt_b = F.l1_loss(g_b(real_a).float(), real_a) * lam_id
             else:
                 loss_idt_a = loss_idt_b = torch.zeros((), device=real_a.device)
             if lam_f > 0:
                 loss_feat = self.feature_consistency(real_a, fake_b, real_b, fake_a) * lam_f
             else:
                 loss_feat = torch.zeros((), device=real_a.device)
+            if self.place_sampler is not None:
+                loss_place = self.place_term() * c.lambda_place
+            else:
+                loss_place = torch.zeros((), device=real_a.device)
         loss_cyc_a = F.l1_loss(rec_a.float(), real_a) * lam
         loss_cyc_b = F.l1_loss(rec_b.float(), real_b) * lam
         loss_g = (loss_g_a + loss_g_b + loss_cyc_a + loss_cyc_b + loss_idt_a + loss_idt_b
-                  + loss_feat)
+                  + loss_feat + loss_place)
         loss_g.backward()
         self.opt_G.step()
         # --- discriminators
@@ -301,32 +352,29 @@ class CycleGANTrainer:
             memory_format=self._memory_format
         )
         with self._autocast():
-            loss_d_a = 0.5 * (gan(self.D_A(real_b), True) + gan(self.D_A(pool_b), False))
+            loss_d_a = 0.5 * (gan(d_a(real_b), True) + gan(d_a(pool_b), False))
         loss_d_a.backward()
         with self._autocast():
-            loss_d_b = 0.5 * (gan(self.D_B(real_a), True) + gan(self.D_B(pool_a), False))
+            loss_d_b = 0.5 * (gan(d_b(real_a), True) + gan(d_b(pool_a), False))
         loss_d_b.backward()
         self.opt_D.step()
-        vals = (
-            torch.stack(
-                [
-                    loss_g,
-                    loss_g_a,
-                    loss_g_b,
-                    loss_cyc_a,
-                    loss_cyc_b,
-                    loss_idt_a,
-                    loss_idt_b,
-                    loss_feat,
-                    loss_d_a,
-                    loss_d_b,
-                ]
-            )
-            .detach()
-            .float()
-            .cpu()
-            .tolist()
-        )
+        stacked = torch.stack(
+            [
+                loss_g,
+                loss_g_a,
+                loss_g_b,
+                loss_cyc_a,
+                loss_cyc_b,
+                loss_idt_a,
+                loss_idt_b,
+                loss_feat,
+                loss_place,
+                loss_d_a,
+                loss_d_b,
+            ]
+        ).detach().float()
+        # under DDP: the mean over the ranks, i.e. the loss of the whole global batch
+        vals = ddp.all_reduce_mean(stacked).cpu().tolist()
         return dict(zip(LOSS_COLUMNS, vals))
 
     def feature_consistency(self, real_a: torch.Tensor, fake_b: torch.Tensor,
@@ -362,6 +410,38 @@ class CycleGANTrainer:
                 total = total + F.l1_loss(z[: len(x)], z[len(x):])
         return total / len(idx)
 
+    def place_term(self) -> torch.Tensor:
+        """The unweighted place-contrastive term of this iteration (beyond the paper).
+
+        :attr:`place_sampler` draws ``config.place_batch`` places of the route, each under
+        two different conditions (real images, not translations); G_AB's encoder, the one
+        the fused features are read from, encodes both views at ``config.place_size`` (the
+        feature extractor's input size) and
+        :func:`~ganloc.training.losses.place_contrastive_loss` asks each view to pick its
+        own place's other view among the batch, averaged over ``config.place_layers``.
+        Under DDP each rank draws its own places (stream ``iteration * W + rank``), so the
+        negatives are the rank's own: the term is not the same as one process's with a W
+        times larger batch.
+
+        Returns:
+            The scalar loss; ``log K`` when the encoder tells no place apart.
+        """
+        c = self.config
+        assert self.place_sampler is not None, "place_term needs lambda_place > 0"
+        a, b = self.place_sampler.batch(self.iteration * self.world_size + self.rank,
+                                        c.place_batch)
+        x = torch.cat([self._to_input(a), self._to_input(b)])
+        if c.place_size is not None:
+            x = resize_input(x, (c.place_size[0], c.place_size[1]))
+        layers = self.G_A.layers()
+        idx = sorted(layers[n].conv for n in c.resolved_place_layers)
+        acts = _encoder_activations(self.G_A, x, idx)
+        k = len(a)
+        total = torch.zeros((), device=x.device)
+        for f in acts:
+            total = total + place_contrastive_loss(f[:k], f[k:], c.place_temperature)
+        return total / len(acts)
+
     def _feature_indices(self) -> list[int]:
         layers = self.G_A.layers()
         names = list(layers)
@@ -369,8 +449,19 @@ class CycleGANTrainer:
         return [layers[n].conv for n in names[: last + 1]]
 
     def next_batch(self) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
-        """The augmented A and B batches of the current iteration, on the device."""
+        """The augmented A and B batches of the current iteration, on the device.
+
+        Under DDP: this rank's share of the global batch
+        (:class:`~ganloc.training.sampling.DistributedUnpairedSampler`), with the A
+        conditions of the whole global batch (what the loss log records).
+        """
         c = self.config
+        if self._shard is not None:
+            a, b, _ = self._shard.batch(
+                self.iteration, c.batch_size, c.preprocess, c.image_size, c.load_size, c.flip
+            )
+            conds = self._shard.global_conditions(self.iteration, c.batch_size)
+            return self._to_input(a), self._to_input(b), conds
         a, b, conds = self.sampler.batch(
             self.iteration, c.batch_size, c.preprocess, c.image_size, c.load_size, c.flip
         )
@@ -381,7 +472,10 @@ class CycleGANTrainer:
         """Train until ``until`` completed iterations (default ``config.total_iters``).
 
         Writes losses, plots, samples and checkpoints into :attr:`run_dir` as configured;
-        on KeyboardInterrupt the state is checkpointed before re-raising.
+        on KeyboardInterrupt the state is checkpointed before re-raising. Under DDP every
+        rank calls this; rank 0 alone writes (a new run directory is made by rank 0 and
+        shared), the logged losses are the ranks' means, and an interrupt keeps the last
+        periodic checkpoint (a collective save could wait forever for a dead rank).
 
         Args:
             until: Absolute iteration count to stop at.
@@ -394,30 +488,39 @@ class CycleGANTrainer:
         end = c.total_iters if until is None else int(until)
         if end < self.iteration:
             raise ParameterError(f"until: {end} is before the current iteration {self.iteration}")
-        self.warn_duration(end)
-        run = self.run_dir
-        self._write_config()
+        main = ddp.is_main()
+        if self._run_dir is None and self.world_size > 1:
+            self._run_dir = ddp.broadcast_object(self.run_dir if main else None)
+        run = self.run_dir if main else Path(str(self._run_dir))
         csv_path = run / "losses.csv"
-        truncate_loss_log(csv_path, self.iteration)
-        new_file = not csv_path.exists()
+        if main:
+            self.warn_duration(end)
+            self._write_config()
+            truncate_loss_log(csv_path, self.iteration)
         logger.info(
-            "CycleGAN training in %s: iterations %d -> %d on %s (%s)",
+            "CycleGAN training in %s: iterations %d -> %d on %s (%s)%s",
             run,
             self.iteration,
             end,
             self.device,
             ", ".join(f"{k}={v}" for k, v in self.sampler.sizes.items()),
+            f", DDP {self.world_size} ranks x batch {c.batch_size}" if self._shard else "",
         )
-        with open(csv_path, "a", newline="") as fh:
-            writer = csv.writer(fh)
-            if new_file:
-                writer.writerow(("iteration", *LOSS_COLUMNS, "lr", "seconds", "condition"))
+        with contextlib.ExitStack() as files:
+            writer: Any = None
+            fh: Any = None
+            if main:
+                new_file = not csv_path.exists()
+                fh = files.enter_context(open(csv_path, "a", newline=""))
+                writer = csv.writer(fh)
+                if new_file:
+                    writer.writerow(("iteration", *LOSS_COLUMNS, "lr", "seconds", "condition"))
             bar = tqdm(
                 total=end,
                 initial=self.iteration,
                 desc="cyclegan",
                 unit="it",
-                disable=not progress,
+                disable=not progress or not main,
                 dynamic_ncols=True,
             )
             consistent = True  # False while an iteration is half done
@@ -435,16 +538,17 @@ class CycleGANTrainer:
                     dt = time.perf_counter() - t0
                     row = {"iteration": float(self.iteration), **losses, "lr": lr, "seconds": dt}
                     self.history.append(row)
-                    writer.writerow(
-                        (
-                            self.iteration,
-                            *(repr(losses[k]) for k in LOSS_COLUMNS),
-                            repr(lr),
-                            f"{dt:.4f}",
-                            "|".join(conds),
+                    if writer is not None:
+                        writer.writerow(
+                            (
+                                self.iteration,
+                                *(repr(losses[k]) for k in LOSS_COLUMNS),
+                                repr(lr),
+                                f"{dt:.4f}",
+                                "|".join(conds),
+                            )
                         )
-                    )
-                    fh.flush()
+                        fh.flush()
                     bar.update(1)
                     if self.iteration % 10 == 0 or self.iteration == end:
                         bar.set_postfix(
@@ -454,7 +558,10 @@ class CycleGANTrainer:
                         )
                     self._periodic(end)
             except KeyboardInterrupt:
-                if consistent:
+                if self.world_size > 1:
+                    logger.warning("interrupted at iteration %d under DDP; keeping the last "
+                                   "periodic checkpoint", self.iteration)
+                elif consistent:
                     logger.warning(
                         "interrupted at iteration %d; saving a checkpoint", self.iteration
                     )
@@ -468,10 +575,12 @@ class CycleGANTrainer:
             finally:
                 bar.close()
         self.save()
-        self.export_official(run)
-        self.plot_losses()
-        self.save_translations()
-        logger.info("CycleGAN training done: %s", run)
+        if main:
+            self.export_official(run)
+            self.plot_losses()
+            self.save_translations()
+            logger.info("CycleGAN training done: %s", run)
+        ddp.barrier()  # rank 0's files exist when any rank returns
         return run
 
     def warn_duration(self, end: int) -> bool:
@@ -499,15 +608,26 @@ class CycleGANTrainer:
         if c.checkpoint_every and it % c.checkpoint_every == 0:
             self.save()
         if c.keep_every and it % c.keep_every == 0:
-            self.save(self.run_dir / "checkpoints" / f"iter_{it:07d}.pt")
+            self.save(self._dir() / "checkpoints" / f"iter_{it:07d}.pt")
+        if not ddp.is_main():
+            return
         if c.plot_every and it % c.plot_every == 0:
             self.plot_losses()
         if c.sample_every and it % c.sample_every == 0:
             self.save_translations()
 
+    def _dir(self) -> Path:
+        """The run directory; created by rank 0 only (under DDP the others just name it)."""
+        if ddp.is_main() or self._run_dir is None:
+            return self.run_dir
+        return self._run_dir
+
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        """The full training state (weights-only loadable; :func:`.state.training_state`)."""
+        """The full training state (weights-only loadable; :func:`.state.training_state`).
+
+        Under DDP a collective (every rank's image pools are gathered): call it on all ranks.
+        """
         return training_state(self)
 
     def load_state_dict(self, state: Mapping[str, Any], where: str = "checkpoint") -> None:
@@ -520,9 +640,16 @@ class CycleGANTrainer:
         load_training_state(self, state, where)
 
     def save(self, path: Optional[PathLike] = None) -> Path:
-        """Write the full state atomically (default ``run_dir/checkpoints/latest.pt``)."""
-        dest = Path(path) if path is not None else self.run_dir / "checkpoints" / "latest.pt"
+        """Write the full state atomically (default ``run_dir/checkpoints/latest.pt``).
+
+        Under DDP every rank calls it (the state gathers the ranks' image pools) and rank 0
+        alone writes; the networks are the unwrapped modules, so the file loads into a
+        single-process trainer or :func:`ganloc.models.load_generator`.
+        """
+        dest = Path(path) if path is not None else self._dir() / "checkpoints" / "latest.pt"
         state = self.state_dict()
+        if not ddp.is_main():
+            return dest
         state["digest"] = state_digest(state)
         save_checkpoint(dest, state)
         logger.debug("checkpoint %s (iteration %d)", dest, self.iteration)
@@ -546,6 +673,7 @@ class CycleGANTrainer:
         *,
         run_dir: Optional[PathLike] = None,
         reader: Optional[Callable[[Any], np.ndarray]] = None,
+        places: Optional[Mapping[str, Any]] = None,
         **overrides: Any,
     ) -> CycleGANTrainer:
         """Rebuild a trainer from a checkpoint and continue where it stopped.
@@ -557,6 +685,7 @@ class CycleGANTrainer:
             run_dir: Where to continue; default: the run directory the checkpoint lies in
                 (``<run>/checkpoints/x.pt``), whose ``losses.csv`` is continued.
             reader: Optional path -> image function, as for the constructor.
+            places: The same paired images as the original run (its ``lambda_place > 0``).
             **overrides: Config fields to change, e.g. ``n_iters`` to train longer or
                 ``device``; architecture changes are rejected.
 
@@ -578,7 +707,8 @@ class CycleGANTrainer:
         config = CycleGANConfig.from_dict({**state["config"], **overrides})
         if run_dir is None and path.parent.name == "checkpoints":
             run_dir = path.parent.parent
-        trainer = cls(config, domain_a, domain_b, run_dir=run_dir, reader=reader)
+        trainer = cls(config, domain_a, domain_b, run_dir=run_dir, reader=reader,
+                      places=places)
         trainer.load_state_dict(state, where=str(path))
         trainer.history = read_loss_log(trainer.run_dir / "losses.csv", trainer.iteration)
         logger.info("resumed %s at iteration %d", path, trainer.iteration)
@@ -594,6 +724,9 @@ class CycleGANTrainer:
             "amp": self.amp,
             "torch": torch.__version__,
         }
+        if self.world_size > 1:
+            info["ddp"] = {"world_size": self.world_size,
+                           "global_batch": self.world_size * self.config.batch_size}
         tmp = self.run_dir / ".config.json.tmp"
         tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
         os.replace(tmp, self.run_dir / "config.json")
@@ -695,6 +828,7 @@ def train_cyclegan(
     progress: bool = True,
     reader: Optional[Callable[[Any], np.ndarray]] = None,
     run_dir: Optional[PathLike] = None,
+    places: Optional[Mapping[str, Any]] = None,
 ) -> Path:
     """Train (or resume) a multi-condition CycleGAN and return its run directory.
 
@@ -711,6 +845,8 @@ def train_cyclegan(
         run_dir: Train in this directory instead of a new one under ``runs_root``; when it
             already holds ``checkpoints/latest.pt`` (an interrupted run), training
             continues from that checkpoint.
+        places: Paired images of the place term (``config.lambda_place > 0``):
+            condition -> images aligned by place.
 
     Returns:
         The run directory.
@@ -726,6 +862,7 @@ def train_cyclegan(
             domain_b,
             run_dir=run_dir,
             reader=reader,
+            places=places,
             n_iters=config.n_iters,
             n_iters_decay=config.n_iters_decay,
             device=config.device,
@@ -733,6 +870,6 @@ def train_cyclegan(
     else:
         trainer = CycleGANTrainer(
             config, domain_a, domain_b, run_dir=run_dir, runs_root=runs_root, name=name,
-            reader=reader,
+            reader=reader, places=places,
         )
     return trainer.train(progress=progress)

@@ -35,8 +35,8 @@ class PoseTrainConfig:
         norm: ``"lrn"``, ``"batch"`` or ``"none"`` (see :class:`PoseNetSpec`).
         dropout: Dropout before the final regressors.
         input_size: Model input size (inputs resized inside the model; paper: 256).
-        input_norm: ``"dataset"`` (training-set channel statistics, the default) or
-            ``"per_image"`` (see :class:`PoseNetSpec`).
+        input_norm: ``"dataset"`` (training-set channel statistics, the default),
+            ``"per_image"`` or ``"local"`` (see :class:`PoseNetSpec`).
         checkpoint_every: Write ``last.pt`` every this many steps (and at the end).
         log_every: Loss-log row every this many steps.
         val_every: Validation every this many steps when validation data is given
@@ -65,7 +65,7 @@ class PoseTrainConfig:
     norm: Literal["lrn", "batch", "none"] = "lrn"
     dropout: float = 0.5
     input_size: Optional[int] = 256
-    input_norm: Literal["dataset", "per_image"] = "dataset"
+    input_norm: Literal["dataset", "per_image", "local"] = "dataset"
     checkpoint_every: int = 1000
     log_every: int = 10
     val_every: int = 500

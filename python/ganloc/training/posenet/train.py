@@ -21,6 +21,7 @@ from ganloc.exceptions import CheckpointError, NonFiniteError, ParameterError, S
 from ganloc.models.posenet import PoseNet, PoseNetSpec
 from ganloc.training.posenet.config import PoseTrainConfig
 from ganloc.training.posenet.data import align_quaternions, as_network_input, pose_statistics
+from ganloc.utils import ddp
 from ganloc.utils.budget import POSENET_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 from ganloc.utils.checkpoint import (
     check_finite_tensors,
@@ -170,6 +171,17 @@ def predict_poses(model: PoseNet, inputs: Any, *, batch_size: int = 64,
 
 
 # ---------------------------------------------------------------------------- training
+class _AllHeads(nn.Module):
+    """``model.forward_all`` as ``forward``, so DistributedDataParallel can wrap it."""
+
+    def __init__(self, model: PoseNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:  # noqa: D102
+        return self.model.forward_all(x)
+
+
 def _targets(poses: np.ndarray, stats: Mapping[str, Any]) -> torch.Tensor:
     pos = (poses[:, :3] - stats["pos_mean"]) / stats["pos_scale"]
     q, _ = align_quaternions(poses[:, 3:], stats["q_ref"])
@@ -218,6 +230,14 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
         batch sampling uses a private generator. Both states are checkpointed, so a
         resumed run continues exactly as an uninterrupted one would (on the same device).
 
+        Under ``torchrun`` (a process group, :mod:`ganloc.utils.ddp`) every rank calls this
+        with the same data: the model is wrapped in DistributedDataParallel, each step
+        draws one global batch of ``world_size * batch_size`` indices from the shared
+        permutation stream and rank ``r`` trains on its ``r``-th slice (so the ranks
+        together see what one process with ``batch_size * world_size`` sees), the logged
+        losses are the ranks' means, dropout draws from a per-rank seed, and rank 0 alone
+        writes ``last.pt``, ``loss_log.csv`` and ``model.pt``.
+
     Returns:
         The trained model and its log.
 
@@ -246,7 +266,9 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
         if val_x.shape[1] != x.shape[1]:
             raise ShapeError(f"val: {val_x.shape[1]} channels, training has {x.shape[1]}")
 
-    device = resolve_device(cfg.device)
+    ddp.setup()  # under torchrun: join the process group (no-op otherwise)
+    world, rank, main = ddp.world_size(), ddp.rank(), ddp.is_main()
+    device = ddp.local_device(resolve_device(cfg.device))
     side = cfg.input_size or int(max(x.shape[2], x.shape[3]))
     scale = cfg.width ** 2 * (side / 256) ** 2 * min(cfg.batch_size, x.shape[0]) / 75
     warn_cpu_duration(f"PoseNet (width {cfg.width}, {side} x {side}, batch {cfg.batch_size})",
@@ -255,7 +277,10 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
     stats = pose_statistics(p)
     targets = _targets(p, stats)
     n = x.shape[0]
-    bs = min(cfg.batch_size, n)
+    if n < world:
+        raise ParameterError(f"inputs: {n} training images cannot be shared by {world} ranks")
+    bs = min(cfg.batch_size, n // world)  # per rank; one step uses world * bs images
+    gbs = world * bs
     if cfg.norm == "batch" and bs < 2:
         raise ParameterError(f"batch_size: norm='batch' needs at least 2 images per batch "
                              f"(training set has {n})")
@@ -268,7 +293,7 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
         from ganloc.models.posenet_weights import load_googlenet_weights
 
         load_googlenet_weights(model, cfg.pretrained)
-    if cfg.input_norm == "per_image":  # the model standardises each image itself
+    if cfg.input_norm != "dataset":  # the model normalises each image itself
         ch_mean, ch_std = np.zeros(x.shape[1]), np.ones(x.shape[1])
     else:
         ch_mean = x.mean(dim=(0, 2, 3)).double().numpy()
@@ -281,7 +306,17 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
                 head.wpqr.bias.copy_(torch.from_numpy(stats["q_ref"]).float())
     model.to(device)
     crit = PoseLoss(cfg.loss, cfg.beta / stats["pos_scale"], cfg.s_x, cfg.s_q).to(device)
-    params = list(model.parameters()) + [q for q in crit.parameters() if q.requires_grad]
+    crit_params = [q for q in crit.parameters() if q.requires_grad]
+    params = list(model.parameters()) + crit_params
+    net: Optional[nn.Module] = None
+    if ddp.is_distributed():
+        from torch.nn.parallel import DistributedDataParallel
+
+        if world > 1:
+            torch.manual_seed(cfg.seed + 7919 * rank)  # each rank its own dropout masks
+        # buffers (statistics; batch norm's running statistics) follow rank 0's
+        net = DistributedDataParallel(
+            _AllHeads(model), device_ids=[device.index] if device.type == "cuda" else None)
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     start_it = 0
@@ -318,13 +353,22 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
         for g in opt.param_groups:
             g["lr"] = cfg.lr
         gen.set_state(ck["sampler_rng"])
-        torch.set_rng_state(ck["torch_rng"])
+        by_rank = ck.get("torch_rng_by_rank")
+        torch.set_rng_state(by_rank[rank] if by_rank is not None and len(by_rank) == world
+                            else ck["torch_rng"])
+        if int(ck.get("world_size", 1)) != world:
+            logger.warning("posenet: %s was written by %d process(es), resumed by %d: the "
+                           "global batch changes", ckpt_path, int(ck.get("world_size", 1)),
+                           world)
         perm, cursor, start_it = ck["perm"], int(ck["cursor"]), int(ck["iteration"])
         log = _read_log(log_path, start_it) if log_path is not None else []
         logger.info("posenet: resumed %s at iteration %d", ckpt_path, start_it)
 
     def checkpoint(it: int) -> None:
         if ckpt_path is None or log_path is None:
+            return
+        rngs = ddp.gather_objects(torch.get_rng_state())  # a collective under DDP
+        if not main:
             return
         state = {
             "kind": _CKPT_KIND, "version": _CKPT_VERSION, "spec": model.spec.to_dict(),
@@ -335,40 +379,49 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
             "perm": perm, "cursor": cursor, "sampler_rng": gen.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
+        if world > 1:
+            state.update(world_size=world, torch_rng_by_rank=rngs)
         state["digest"] = state_digest(state)
         save_checkpoint(ckpt_path, state)
         _write_log(log_path, log)
 
-    if rd is not None:
+    if rd is not None and main:
         rd.mkdir(parents=True, exist_ok=True)
     weights = cfg.aux_weights if cfg.aux_heads else (1.0,)
     model.train()
     t0 = time.perf_counter()
     bar = tqdm(range(start_it, cfg.iterations), initial=start_it, total=cfg.iterations,
-               desc="posenet", disable=not cfg.progress, leave=False)
+               desc="posenet", disable=not cfg.progress or not main, leave=False)
     acc = {"loss": 0.0, "loss_x": 0.0, "loss_q": 0.0, "k": 0}
     for it in bar:
-        if cursor + bs > n:
+        if cursor + gbs > n:
             perm = torch.randperm(n, generator=gen)
             cursor = 0
-        idx = perm[cursor:cursor + bs]
-        cursor += bs
+        idx = perm[cursor + rank * bs:cursor + (rank + 1) * bs]  # this rank's slice
+        cursor += gbs
         xb = x[idx].to(device, non_blocking=True)
         yb = targets[idx].to(device, non_blocking=True)
-        outs = model.forward_all(xb)
+        outs = net(xb) if net is not None else model.forward_all(xb)
         total = torch.zeros((), device=device)
         for w, o in zip(weights, outs):
             loss_k, lx, lq = crit(o, yb)
             total = total + w * loss_k
-        if not torch.isfinite(total):
+        # the ranks' means (the global batch's losses); every rank sees the same values
+        v_total, v_x, v_q = ddp.all_reduce_mean(
+            torch.stack([total.detach(), lx.detach(), lq.detach()])).tolist()
+        if not math.isfinite(v_total):
             raise NonFiniteError(f"posenet: loss became non-finite at iteration {it + 1} "
                                  f"(lr {cfg.lr} too high?)")
         opt.zero_grad(set_to_none=True)
         total.backward()  # type: ignore[no-untyped-call]
+        if world > 1:  # DDP averages the network's gradients; the learned s_x, s_q here
+            for q in crit_params:
+                if q.grad is not None:
+                    q.grad.copy_(ddp.all_reduce_mean(q.grad))
         opt.step()
-        acc["loss"] += total.detach().item()
-        acc["loss_x"] += lx.detach().item() * float(stats["pos_scale"])  # main head, metres
-        acc["loss_q"] += lq.detach().item()
+        acc["loss"] += v_total
+        acc["loss_x"] += v_x * float(stats["pos_scale"])  # main head, metres
+        acc["loss_q"] += v_q
         acc["k"] += 1
         done = it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
@@ -379,7 +432,7 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
                    "elapsed_s": time.perf_counter() - t0,
                    "val_mean_t": math.nan, "val_median_t": math.nan,
                    "val_mean_r": math.nan, "val_median_r": math.nan}
-            if val_x is not None and val_p is not None and (
+            if val_x is not None and val_p is not None and main and (
                     done % cfg.val_every == 0 or done == cfg.iterations):
                 e = evaluate_poses(predict_poses(model, val_x, batch_size=bs), val_p)
                 model.train()
@@ -394,8 +447,9 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
     bar.close()
     seconds = time.perf_counter() - t0
     model.eval()
-    if rd is not None:
+    if rd is not None and main:
         save_posenet(rd / "model.pt", model, {"config": cfg.to_dict()})
+    ddp.barrier()  # rank 0's files exist when any rank returns
     new_its = max(0, cfg.iterations - start_it)
     logger.info("posenet: %d iterations (%d new) in %.1f s", max(cfg.iterations, start_it),
                 new_its, seconds)

@@ -1,0 +1,169 @@
+"""The CycleGAN generator that ships with ganloc, so ``ganloc demo`` need not train one.
+
+``ganloc demo`` uses it when its configuration is the one the generator was trained for
+(``gan.weights = "bundled"``); ``ganloc demo --train`` trains from scratch instead. The
+bundle is the output of ganloc's own ``train-gan`` stage, exported by::
+
+    python -m ganloc.pipeline.bundled "$(ganloc train-gan --preset cpu-demo | tail -n 1)"
+
+(``ganloc train-gan`` prints its new run directory last.)
+
+Files of a bundle folder (:data:`FILES`, ``ganloc/weights/demo/`` in the package):
+``latest_net_G_A.pth`` (G_AB, a bare state_dict), the training run's ``loss_curve.png`` and
+``translations.png``, and ``manifest.json``: the *identity* of the training
+(:func:`gan_identity`: the gan table, seed, data and place-term input, everything the
+train-gan stage's result depends on), the resolved CycleGAN config, the command, and each
+file's sha256. A configuration matches a bundle when its identity equals the manifest's,
+so a bundle is never used for a training it did not come from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+from ganloc.exceptions import ParameterError
+from ganloc.utils.files import file_sha256
+
+__all__ = ["BUNDLE_DIR", "FILES", "export_bundle", "gan_identity", "load_manifest",
+           "mismatch"]
+
+#: The bundle inside the installed package.
+BUNDLE_DIR = Path(__file__).resolve().parent.parent / "weights" / "demo"
+#: Files of a bundle besides ``manifest.json`` (the generator first).
+FILES = ("latest_net_G_A.pth", "loss_curve.png", "translations.png")
+_COMMAND = ('python -m ganloc.pipeline.bundled '
+            '"$(ganloc train-gan --preset cpu-demo | tail -n 1)"')
+
+
+def gan_identity(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """What a trained generator depends on: the train-gan stage's key, by content.
+
+    The stage's own key names the synthetic route by its stage token (random per
+    rendering); here the synth table stands for it, so the identity is the same on every
+    machine and in every run directory. ``gan.weights`` itself is left out.
+    """
+    from ganloc.pipeline.config import place_input
+    from ganloc.pipeline.dataset import data_identity
+
+    d = cfg["data"]
+    ident: dict[str, Any] = json.loads(json.dumps({
+        "gan": {k: v for k, v in cfg["gan"].items() if k != "weights"},
+        "seed": cfg["seed"], "data": data_identity(cfg), "range": list(d["train_range"]),
+        "synth": cfg["synth"] if d["kind"] == "synthetic" else None,
+        **place_input(cfg)}))  # as stored in a manifest: lists, not tuples
+    return ident
+
+
+def load_manifest(bundle: Optional[Path] = None) -> dict[str, Any]:
+    """The manifest of ``bundle`` (default :data:`BUNDLE_DIR`), its files checked by sha256.
+
+    Raises:
+        ParameterError: No bundle there, an unreadable manifest, a missing or changed file.
+    """
+    d = Path(bundle) if bundle is not None else BUNDLE_DIR
+    path = d / "manifest.json"
+    try:
+        man = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ParameterError(f"gan.weights = 'bundled': cannot read {path}: {e}") from None
+    if not isinstance(man, dict) or not isinstance(man.get("files"), dict) \
+            or "identity" not in man:
+        raise ParameterError(f"gan.weights = 'bundled': {path} is not a ganloc bundle manifest")
+    for name, digest in man["files"].items():
+        try:
+            ok = file_sha256(d / name) == digest
+        except OSError:
+            ok = False
+        if not ok:
+            raise ParameterError(f"gan.weights = 'bundled': {d / name} is missing or differs "
+                                 f"from its sha256 in {path}")
+    return man
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> Optional[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b:
+                return f"{where}{k}"
+            diff = _first_difference(a[k], b[k], f"{where}{k}.")
+            if diff is not None:
+                return diff
+        return None
+    return None if a == b else where.rstrip(".") or "(all)"
+
+
+def mismatch(cfg: Mapping[str, Any], bundle: Optional[Path] = None) -> Optional[str]:
+    """None when ``cfg`` trains what the bundle holds, else the first differing setting."""
+    man = load_manifest(bundle)
+    return _first_difference(gan_identity(cfg), man["identity"])
+
+
+def _copy(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def export_bundle(run_dir: Path, out: Optional[Path] = None) -> Path:
+    """Write a bundle from a finished run directory whose train-gan stage trained.
+
+    Args:
+        run_dir: A ``ganloc train-gan`` / ``experiment`` / ``demo`` run directory.
+        out: Bundle folder (default :data:`BUNDLE_DIR`); created, files replaced
+            atomically, the manifest last.
+
+    Returns:
+        The bundle folder.
+
+    Raises:
+        ParameterError: No finished, trained train-gan stage in ``run_dir``.
+    """
+    run_dir = Path(run_dir)
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())
+        stage = json.loads((run_dir / "train-gan" / "stage.json").read_text())
+    except (OSError, ValueError) as e:
+        raise ParameterError(f"run_dir: {run_dir} is not a ganloc run directory ({e})") from None
+    res = stage.get("result") or {}
+    if stage.get("status") != "done" or res.get("weights"):
+        raise ParameterError(f"run_dir: {run_dir}/train-gan did not finish a training")
+    gan = run_dir / res["run_dir"]
+    dest = Path(out) if out is not None else BUNDLE_DIR
+    dest.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for name in FILES:
+        _copy(gan / name, dest / name)
+        files[name] = file_sha256(dest / name)
+    man = {"identity": gan_identity(cfg), "config": res.get("config") or {},
+           "command": _COMMAND, "files": files}
+    tmp = dest / ".manifest.json.tmp"
+    tmp.write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, dest / "manifest.json")
+    return dest
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m ganloc.pipeline.bundled RUN_DIR [--out DIR]``."""
+    ap = argparse.ArgumentParser(prog="python -m ganloc.pipeline.bundled",
+                                 description="export a train-gan run's generator as the "
+                                             "bundle ganloc demo uses")
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"bundle folder (default: {BUNDLE_DIR})")
+    args = ap.parse_args(argv)
+    try:
+        print(export_bundle(args.run_dir, args.out))
+    except ParameterError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
