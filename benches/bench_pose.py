@@ -75,6 +75,17 @@ VARIANTS.update({
     "place_ours_all_local": ("place-trained encoder, Ours on all conditions + local "
                              "normalisation (all regressors)",
                              {"ours_conditions": _ALL, "overrides": {"input_norm": "local"}}),
+    "place_ours_all_local_long": ("place-trained encoder, Ours on all conditions + local "
+                                  "normalisation, 1,200 iterations (all regressors)",
+                                  {"ours_conditions": _ALL,
+                                   "overrides": {"input_norm": "local", "iterations": 1200}}),
+    "place_ours_all_local_augment3": ("place-trained encoder, Ours on all conditions + local "
+                                      "normalisation + 3 copies (all regressors)",
+                                      {"ours_conditions": _ALL, "augment": 3,
+                                       "overrides": {"input_norm": "local"}}),
+    "place_ours_all_nodrop": ("place-trained encoder, Ours on all conditions, no dropout "
+                              "(all regressors)",
+                              {"ours_conditions": _ALL, "overrides": {"dropout": 0.0}}),
     "place_ours_all_long": ("place-trained encoder, Ours on all conditions, 1,200 iterations",
                             {"ours_conditions": _ALL, "overrides": {"iterations": 1200}}),
 })
@@ -115,8 +126,9 @@ def run_variant(base: Path, work: Path, variant: str, seed: int) -> dict[str, An
     cfg = json.loads((base / "config.json").read_text())
     from ganloc.pipeline.config import DEFAULTS
 
-    for k, v in DEFAULTS["pose"].items():  # runs made before a setting existed
-        cfg["pose"].setdefault(k, v)
+    for table in ("gan", "pose"):  # runs made before a setting existed
+        for k, v in DEFAULTS[table].items():
+            cfg[table].setdefault(k, v)
     cfg["pose"] = _apply(cfg["pose"], VARIANTS[variant][1], seed)
     cfg["pose"]["enabled"] = True
     validate(cfg)

@@ -139,3 +139,9 @@ def test_demo_uses_the_bundle_only_for_its_own_configuration() -> None:
     cfg = load_config(preset="cpu-demo", overrides=({"seed": 3},))
     _demo_generator(cfg, train=False)  # another training: trained, not the bundle
     assert cfg["gan"]["weights"] == ""
+
+
+def test_a_trained_stage_key_has_no_weights_entry(trained: Path) -> None:
+    """Run directories from before ``gan.weights`` existed keep their training on resume."""
+    params = json.loads((trained / "train-gan" / "stage.json").read_text())["params"]
+    assert "weights" not in params["gan"] and params["gan"]["preset"] == "tiny"

@@ -39,7 +39,9 @@ def key(ctx: Context) -> dict[str, Any]:
     if w:  # by content: a moved file is the same generator, a changed one is not
         return {"weights": _weights_file(ctx.cfg).name, "sha256": _sha256(ctx.cfg),
                 "bundled": w == "bundled"}
-    return {"gan": ctx.cfg["gan"], "seed": ctx.cfg["seed"], "data": ctx.data_key("train"),
+    # without "weights", so a run directory from before that key existed keeps its training
+    gan = {k: v for k, v in ctx.cfg["gan"].items() if k != "weights"}
+    return {"gan": gan, "seed": ctx.cfg["seed"], "data": ctx.data_key("train"),
             **place_input(ctx.cfg)}
 
 
