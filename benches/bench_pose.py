@@ -156,7 +156,11 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     tests = list(rows[0]["errors"])
     methods = list(rows[0]["errors"][tests[0]])
     lines = ["Synthetic demo route (200 places, ~400 m), one trained CycleGAN + fitted read-out "
-             "(the demo's), pose stage rerun per variant. Mean translation error in metres "
+             "per encoder, pose stage rerun per variant: rows without \"place-trained\" use "
+             "the paper CycleGAN's encoder (the demo's until 2026-12-20, Xeon with AMX), "
+             "\"place-trained encoder\" rows the demo's CycleGAN with the place term (the "
+             "bundled generator; float32 on a Xeon without native bf16, 2026-12-20). "
+             "Mean translation error in metres "
              "(mean ± standard deviation over the seeds of `pose.overrides.seed`, n = seeds); "
              "PoseNet / PoseNet++ / Ours are trained, the others need no training.", ""]
     for t in tests:
