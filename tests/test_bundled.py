@@ -145,3 +145,25 @@ def test_a_trained_stage_key_has_no_weights_entry(trained: Path) -> None:
     """Run directories from before ``gan.weights`` existed keep their training on resume."""
     params = json.loads((trained / "train-gan" / "stage.json").read_text())["params"]
     assert "weights" not in params["gan"] and params["gan"]["preset"] == "tiny"
+
+
+def test_a_resumed_demo_keeps_the_generator_it_started_with(tmp_path: Path) -> None:
+    from ganloc.cli import _demo_generator
+
+    for started in ("", "bundled"):
+        run = tmp_path / f"run-{started or 'trained'}"
+        run.mkdir()
+        cfg = load_config(preset="cpu-demo")
+        cfg["gan"]["weights"] = started
+        (run / "config.json").write_text(json.dumps(cfg))
+        resumed = load_config(preset="cpu-demo")
+        _demo_generator(resumed, train=False, resume=run)
+        assert resumed["gan"]["weights"] == started
+    old = tmp_path / "before-weights"  # a run from before gan.weights existed: it trained
+    old.mkdir()
+    cfg = load_config(preset="cpu-demo")
+    del cfg["gan"]["weights"]
+    (old / "config.json").write_text(json.dumps(cfg))
+    resumed = load_config(preset="cpu-demo")
+    _demo_generator(resumed, train=False, resume=old)
+    assert resumed["gan"]["weights"] == ""

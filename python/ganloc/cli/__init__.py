@@ -114,7 +114,7 @@ def _pipeline(args: argparse.Namespace) -> int:
 
     cfg = _resolve(args)
     if args.run_name == "demo":
-        _demo_generator(cfg, args.train)
+        _demo_generator(cfg, args.train, args.resume)
     validate(cfg)  # the whole configuration and the dataset, before creating anything
     main = ddp.is_main()
     made: tuple[Optional[Path], str] = (None, "")
@@ -147,18 +147,30 @@ def _pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
-def _demo_generator(cfg: dict[str, Any], train: bool) -> None:
+def _demo_generator(cfg: dict[str, Any], train: bool, resume: Optional[Path] = None) -> None:
     """``ganloc demo``: the bundled generator when it was trained with this configuration.
 
     Sets ``gan.weights = "bundled"`` unless ``--train`` is given, ``gan.weights`` is
     already set, or the configuration differs from the bundle's (then the demo trains,
-    and says why).
+    and says why). A resumed demo (``--resume RUN_DIR`` without ``--train``) keeps the
+    choice its run directory was started with, so it never swaps a generator it trained
+    for the bundled one.
     """
+    import json
+
     from ganloc.exceptions import ParameterError
     from ganloc.pipeline import bundled
 
     if train or cfg["gan"]["weights"]:
         return
+    if resume is not None:
+        try:
+            started = json.loads((Path(resume) / "config.json").read_text())["gan"]
+        except (OSError, ValueError, KeyError, TypeError):
+            started = None
+        if isinstance(started, dict):
+            cfg["gan"]["weights"] = str(started.get("weights", ""))
+            return
     try:
         diff = bundled.mismatch(cfg)
     except ParameterError as e:
