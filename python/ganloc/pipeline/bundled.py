@@ -21,14 +21,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import sys
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
 from ganloc.exceptions import ParameterError
-from ganloc.utils.files import file_sha256
+from ganloc.utils.files import atomic_file, copy_atomic, file_sha256
 
 __all__ = ["BUNDLE_DIR", "FILES", "export_bundle", "gan_identity", "load_manifest",
            "mismatch"]
@@ -104,12 +102,6 @@ def mismatch(cfg: Mapping[str, Any], bundle: Optional[Path] = None) -> Optional[
     return _first_difference(gan_identity(cfg), man["identity"])
 
 
-def _copy(src: Path, dst: Path) -> None:
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
-
-
 def export_bundle(run_dir: Path, out: Optional[Path] = None) -> Path:
     """Write a bundle from a finished run directory whose train-gan stage trained.
 
@@ -138,13 +130,12 @@ def export_bundle(run_dir: Path, out: Optional[Path] = None) -> Path:
     dest.mkdir(parents=True, exist_ok=True)
     files = {}
     for name in FILES:
-        _copy(gan / name, dest / name)
+        copy_atomic(gan / name, dest / name)
         files[name] = file_sha256(dest / name)
     man = {"identity": gan_identity(cfg), "config": res.get("config") or {},
            "command": _COMMAND, "files": files}
-    tmp = dest / ".manifest.json.tmp"
-    tmp.write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, dest / "manifest.json")
+    with atomic_file(dest / "manifest.json") as f:
+        f.write((json.dumps(man, indent=2, sort_keys=True) + "\n").encode())
     return dest
 
 

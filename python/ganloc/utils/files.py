@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO, Union
 
-__all__ = ["atomic_file", "file_sha256"]
+__all__ = ["atomic_file", "copy_atomic", "file_sha256"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -52,6 +52,14 @@ def atomic_file(path: PathLike) -> Iterator[BinaryIO]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def copy_atomic(src: PathLike, dst: PathLike) -> None:
+    """Copy ``src`` to ``dst`` through :func:`atomic_file` (``dst`` complete or untouched)."""
+    import shutil
+
+    with open(src, "rb") as fin, atomic_file(dst) as fout:
+        shutil.copyfileobj(fin, fout, 1 << 20)
 
 
 def file_sha256(path: PathLike) -> str:

@@ -7,12 +7,11 @@ the stage folder so the run directory stays self-contained.
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from ganloc.exceptions import CheckpointError, ParameterError
+from ganloc.utils.files import copy_atomic
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
@@ -128,9 +127,7 @@ def _use_weights(ctx: Context, stage: Path) -> dict[str, Any]:
     src = _weights_file(ctx.cfg)
     names = bundled.FILES if w == "bundled" else (src.name,)
     for name in names:
-        tmp = out / f".{name}.tmp"
-        shutil.copyfile(src.parent / name, tmp)
-        os.replace(tmp, out / name)
+        copy_atomic(src.parent / name, out / name)
     info: dict[str, Any] = {"source": "bundled" if w == "bundled" else str(src),
                             "sha256": _sha256(ctx.cfg)}
     config: dict[str, Any] = {}
