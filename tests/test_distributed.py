@@ -273,6 +273,27 @@ def _chunk_files(store: Path) -> list[Path]:
     return [p for p in store.rglob("*") if p.is_file() and p.name not in meta]
 
 
+# Run on the workers (``exec`` is a builtin, so the call pickles without this module): each
+# block's scoring sleeps first, so the computation lasts seconds whatever the machine's speed
+# or load and the kill below always lands mid-computation.
+_SLOW_BLOCKS = """
+import time
+import ganloc.distributed.scoring as s
+if not hasattr(s, "_unslowed"):
+    s._unslowed = s._score_matrix
+    def _slow(*a, **k):
+        time.sleep(0.05)
+        return s._unslowed(*a, **k)
+    s._score_matrix = _slow
+"""
+_UNSLOW_BLOCKS = """
+import ganloc.distributed.scoring as s
+if hasattr(s, "_unslowed"):
+    s._score_matrix = s._unslowed
+    del s._unslowed
+"""
+
+
 def test_killed_worker_mid_computation_loses_and_duplicates_nothing(client, tmp_path):
     rng = np.random.default_rng(11)
     q = rng.random((600, 32, 32), dtype=np.float32)
@@ -289,26 +310,32 @@ def test_killed_worker_mid_computation_loses_and_duplicates_nothing(client, tmp_
         except BaseException as e:  # pragma: no cover - reported by the assertion below
             result["error"] = e
 
+    def chunks_written() -> int:
+        return len([c for t in tmp_path.glob(".S.zarr.*.tmp") for c in _chunk_files(t)])
+
     n_blocks = 10 * 10
-    th = threading.Thread(target=compute)
-    th.start()
-    deadline = time.monotonic() + 120
-    written = []
-    while time.monotonic() < deadline and not written:
-        written = [c for t in tmp_path.glob(".S.zarr.*.tmp") for c in _chunk_files(t)]
-        time.sleep(0.002)
-    assert written, "no block was written"
-    busy = [w for w, tasks in client.processing().items() if tasks]
-    assert busy, "no worker was computing a block"
-    victim = busy[0]  # a worker with blocks assigned: they must be recomputed elsewhere
-    pid = client.run(os.getpid, workers=[victim])[victim]
-    os.kill(pid, signal.SIGKILL)  # the worker process dies; its nanny starts a new one
-    at_kill = len([c for t in tmp_path.glob(".S.zarr.*.tmp") for c in _chunk_files(t)])
-    th.join(timeout=240)
-    assert not th.is_alive() and "error" not in result, result.get("error")
-    assert at_kill < n_blocks, "the computation was over before the kill"
-    client.wait_for_workers(2, timeout=60)  # (leaves the cluster whole for later tests)
-    assert pid not in client.run(os.getpid).values()  # the victim really died
+    client.run(exec, _SLOW_BLOCKS, {})  # fresh globals; 100 blocks x 50 ms on 2 workers
+    try:
+        th = threading.Thread(target=compute)
+        th.start()
+        deadline = time.monotonic() + 120
+        busy: list[str] = []
+        while time.monotonic() < deadline and not busy:
+            if chunks_written():  # the computation is under way: find a worker mid-block
+                busy = [w for w, tasks in client.processing().items() if tasks]
+            time.sleep(0.005)
+        assert busy, "no worker was computing a block"
+        victim = busy[0]  # a worker with blocks assigned: they must be recomputed elsewhere
+        pid = client.run(os.getpid, workers=[victim])[victim]
+        os.kill(pid, signal.SIGKILL)  # the worker process dies; its nanny starts a new one
+        at_kill = chunks_written()
+        th.join(timeout=240)
+        assert not th.is_alive() and "error" not in result, result.get("error")
+        assert at_kill < n_blocks, "the computation was over before the kill"
+        client.wait_for_workers(2, timeout=60)  # (leaves the cluster whole for later tests)
+        assert pid not in client.run(os.getpid).values()  # the victim really died
+    finally:
+        client.run(exec, _UNSLOW_BLOCKS, {})
     z = zarr.open_array(store=str(out), mode="r")
     assert np.array_equal(z[:], ref)  # every block complete, none missing (NaN fill)
     assert len(_chunk_files(out)) == n_blocks  # one chunk per block, nothing else
