@@ -88,6 +88,10 @@ VARIANTS.update({
                               {"ours_conditions": _ALL, "overrides": {"dropout": 0.0}}),
     "place_ours_all_long": ("place-trained encoder, Ours on all conditions, 1,200 iterations",
                             {"ours_conditions": _ALL, "overrides": {"iterations": 1200}}),
+    "place_ours_all_long_augment3": ("place-trained encoder, Ours on all conditions, 1,200 "
+                                     "iterations + 3 copies (all regressors)",
+                                     {"ours_conditions": _ALL, "augment": 3,
+                                      "overrides": {"iterations": 1200}}),
 })
 
 

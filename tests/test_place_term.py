@@ -94,6 +94,33 @@ def test_place_sampler_draws(rng: np.random.Generator) -> None:
         assert np.array_equal(xb, views[s.conditions[c2]][i])
 
 
+def test_place_sampler_jitter(rng: np.random.Generator) -> None:
+    from ganloc.data.augment import photometric_copies
+
+    views = places_and_views(rng, 6)
+    s = PlaceSampler(views, seed=3)
+    plain = s.batch(5, 6)
+    a0, b0 = s.batch(5, 6, jitter=0.0)
+    assert np.array_equal(a0, plain[0]) and np.array_equal(b0, plain[1])
+    a1, b1 = s.batch(5, 6, jitter=1.0)  # every view a photometric copy of itself
+    both = np.concatenate([a1, b1])
+    orig = np.concatenate(plain)
+    assert all(not np.array_equal(x, y) for x, y in zip(both, orig))
+    # one copy per view, a function of (seed, iteration): the same call gives the same views
+    again = s.batch(5, 6, jitter=1.0)
+    assert np.array_equal(again[0], a1) and np.array_equal(again[1], b1)
+    assert not np.array_equal(s.batch(6, 6, jitter=1.0)[0], s.batch(6, 6)[0])
+    # the copies are photometric: each view is correlated with its original
+    for x, y in zip(both, orig):
+        assert np.corrcoef(x.ravel().astype(float), y.ravel().astype(float))[0, 1] > 0.5
+    # p = 0.5: some views changed, the rest bit-identical (over several iterations)
+    changed = [not np.array_equal(x, y) for it in range(8)
+               for x, y in zip(np.concatenate(s.batch(it, 6, jitter=0.5)),
+                               np.concatenate(s.batch(it, 6)))]
+    assert 0.2 < np.mean(changed) < 0.8
+    assert photometric_copies(orig[:1], 1).shape == orig[:1].shape
+
+
 def test_place_sampler_validation(rng: np.random.Generator) -> None:
     views = places_and_views(rng, 3)
     with pytest.raises(ParameterError, match="at least 2 conditions"):
@@ -191,6 +218,23 @@ def test_resume_with_place_term_reproduces_run(rng: np.random.Generator, tmp_pat
             assert torch.equal(v, w), k
 
 
+def test_resume_with_place_jitter_reproduces_run(rng: np.random.Generator, tmp_path) -> None:
+    views = places_and_views(rng, 5)
+    dom = ({"summer": views["summer"]}, views["winter"])
+    cfg = tiny(n_iters=4, checkpoint_every=2, place_jitter=0.5)
+    full = CycleGANTrainer(cfg, *dom, run_dir=tmp_path / "full", places=views)
+    full.train(progress=False)
+    plain = CycleGANTrainer(tiny(n_iters=4), *dom, run_dir=tmp_path / "plain", places=views)
+    plain.train(progress=False)
+    assert [h["place"] for h in full.history] != [h["place"] for h in plain.history]
+    part = CycleGANTrainer(cfg, *dom, run_dir=tmp_path / "part", places=views)
+    part.train(until=2, progress=False)
+    resumed = CycleGANTrainer.resume(tmp_path / "part" / "checkpoints" / "latest.pt", *dom,
+                                     places=views)
+    resumed.train(progress=False)
+    assert [h["place"] for h in resumed.history] == [h["place"] for h in full.history]
+
+
 def test_from_route_pairs_the_route(rng: np.random.Generator, tmp_path) -> None:
     views = places_and_views(rng, 4)
     paths = {}
@@ -236,6 +280,8 @@ def test_pipeline_place_size_follows_the_feature_input() -> None:
     ({"place_size": [30, 64]}, "place_size"),
     ({"lambda_place": -1.0}, "lambda_place"),
     ({"lambda_gan": float("nan")}, "lambda_gan"),
+    ({"place_jitter": 1.5}, "place_jitter"),
+    ({"place_jitter": -0.1}, "place_jitter"),
 ])
 def test_place_config_validation(bad, match) -> None:
     with pytest.raises(ParameterError, match=match):

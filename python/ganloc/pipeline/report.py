@@ -85,6 +85,9 @@ def gan_objective(config: Mapping[str, Any]) -> str:
         at = f" at {size[0]} x {size[1]}" if size else ""
         parts.append(f"place-contrastive lambda_p = {c['lambda_place']:g}, "
                      f"{c.get('place_batch')} paired places per iteration{at} (beyond the paper)")
+        if c.get("place_jitter", 0) > 0:
+            parts.append(f"photometric jitter of the place term's views, p = "
+                         f"{c['place_jitter']:g} (beyond the paper)")
     return "Objective: " + "; ".join(parts) + "."
 
 

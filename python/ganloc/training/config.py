@@ -77,6 +77,11 @@ class CycleGANConfig:
             last residual block; all at the ``conv`` tap, before instance norm).
         place_size: ``[H, W]`` network input of that term, the size the feature extractor
             feeds (``None``: the images as given; sides must be multiples of 4).
+        place_jitter: Probability that a view of that term is replaced by a photometric
+            copy of itself (beyond the paper; 0 = off): the term then also asks for
+            invariance to gamma, brightness, contrast, colour balance, blur and sensor
+            noise, appearance changes the training conditions may not show
+            (:meth:`ganloc.training.sampling.PlaceSampler.batch`).
         pool_size: Image-pool capacity (50).
         lr: Adam learning rate.
         beta1: Adam beta1.
@@ -131,6 +136,7 @@ class CycleGANConfig:
     place_temperature: float = 0.1
     place_layers: Optional[list[str]] = None
     place_size: Optional[list[int]] = None
+    place_jitter: float = 0.0
     pool_size: int = 50
     lr: float = 2e-4
     beta1: float = 0.9
@@ -210,6 +216,12 @@ class CycleGANConfig:
                 raise ParameterError(f"{name}: must be finite and >= 0, got {v}")
         if self.lr <= 0 or self.eps <= 0 or self.init_gain <= 0:
             raise ParameterError("lr, eps and init_gain must be > 0")
+        if isinstance(self.place_jitter, bool) or not isinstance(self.place_jitter,
+                                                                   (int, float)):
+            raise TypeError(f"place_jitter: expected a number, got "
+                            f"{type(self.place_jitter).__name__}")
+        if not 0 <= self.place_jitter <= 1:
+            raise ParameterError(f"place_jitter: must lie in [0, 1], got {self.place_jitter}")
         if self.place_temperature <= 0:
             raise ParameterError(
                 f"place_temperature: must be > 0, got {self.place_temperature}"

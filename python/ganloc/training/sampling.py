@@ -22,6 +22,7 @@ __all__ = ["DistributedUnpairedSampler", "UnpairedSampler", "augment", "center_v
 
 _STREAM_COND, _STREAM_PERM_A, _STREAM_PERM_B, _STREAM_AUG, _STREAM_PERM_UNION = 11, 12, 13, 14, 16
 _STREAM_PLACE = 17
+_STREAM_PLACE_JITTER = 18
 
 
 def _resize(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -411,8 +412,17 @@ class PlaceSampler:
             out.append((int(i), int(c1), int(c2)))
         return out
 
-    def batch(self, iteration: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def batch(self, iteration: int, k: int, jitter: float = 0.0
+              ) -> tuple[np.ndarray, np.ndarray]:
         """(K, H, W, 3) uint8 images of the places of ``iteration``: two views each.
+
+        Args:
+            iteration: The stream of the draw (the same iteration gives the same batch).
+            k: Places (capped at the places there are).
+            jitter: Probability in [0, 1] that a view is replaced by a photometric copy of
+                itself (:func:`ganloc.data.augment.photometric_copies`: gamma, brightness,
+                contrast, colour balance, blur, noise), drawn independently per view from
+                the iteration's stream.
 
         Raises:
             ShapeError: The images of one batch differ in size.
@@ -421,8 +431,19 @@ class PlaceSampler:
         a = [self.image(c1, i) for i, c1, _ in picks]
         b = [self.image(c2, i) for i, _, c2 in picks]
         try:
-            return np.stack(a), np.stack(b)
+            va, vb = np.stack(a), np.stack(b)
         except ValueError as e:
             raise ShapeError(
                 f"places: images of one batch differ in size ({e}); give images of one size"
             ) from e
+        if jitter > 0:
+            from ganloc.data.augment import photometric_copies
+
+            views = np.concatenate([va, vb])
+            rng = np.random.default_rng([self.seed, _STREAM_PLACE_JITTER, iteration])
+            pick = np.flatnonzero(rng.random(len(views)) < jitter)
+            if len(pick):
+                views[pick] = photometric_copies(views[pick], 1,
+                                                 seed=int(rng.integers(2 ** 31)))
+            va, vb = views[:len(va)], views[len(va):]
+        return va, vb

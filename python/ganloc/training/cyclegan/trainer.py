@@ -429,7 +429,7 @@ class CycleGANTrainer:
         c = self.config
         assert self.place_sampler is not None, "place_term needs lambda_place > 0"
         a, b = self.place_sampler.batch(self.iteration * self.world_size + self.rank,
-                                        c.place_batch)
+                                        c.place_batch, c.place_jitter)
         x = torch.cat([self._to_input(a), self._to_input(b)])
         if c.place_size is not None:
             x = resize_input(x, (c.place_size[0], c.place_size[1]))
