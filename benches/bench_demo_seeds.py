@@ -65,6 +65,10 @@ def _place128(cfg: dict[str, Any]) -> None:
     _gan(cfg, place_size=[128, 128])
 
 
+def _jitter(cfg: dict[str, Any]) -> None:
+    _gan(cfg, place_jitter=0.5)
+
+
 #: name -> (description, change to the resolved demo configuration; None = the shipped one).
 #: The demo trains with the place term since 2026-12-20; rows up to 2026-12-15 (Xeon VM)
 #: are of the CycleGAN without it and carry the ``noplace`` names.
@@ -82,6 +86,10 @@ VARIANTS: dict[str, tuple[str, Callable[[dict[str, Any]], None] | None]] = {
                         _noplace_fitted1),
     "noplace_paper": ("without the place term, the paper's read-out: channel sum of the best "
                       "layer", _noplace_paper),
+    "bundled_xeon": ("the shipped configuration, seed 0, float32 on a Xeon without native "
+                     "bf16 (the bundled generator, 2026-12-20)", None),
+    "jitter05_xeon": ("+ photometric jitter of the place term's views (place_jitter 0.5), "
+                      "seed 0, float32 on the same Xeon, 2026-12-20 session 7", _jitter),
     "untrained": ("control: the shipped read-out of a CycleGAN trained for 1 iteration "
                   "(random generator)", _untrained),
 }
@@ -115,7 +123,8 @@ def run_seed(work: Path, seed: int, variants: list[str]) -> list[dict[str, Any]]
             run = work / f"seed{seed}-{v}"
             if not run.exists():
                 run.mkdir()
-                retrains = ("untrained", "place128", "noplace", "noplace_epyc")
+                retrains = ("untrained", "place128", "noplace", "noplace_epyc",
+                            "jitter05_xeon")
                 reused = ("synth",) if v in retrains else _REUSED
                 for stage in reused:  # hard links: the cached stages are only read
                     subprocess.run(["cp", "-al", str(base / stage), str(run / stage)],

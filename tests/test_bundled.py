@@ -51,6 +51,17 @@ def test_the_shipped_bundle_is_the_demo_configuration() -> None:
     assert sum(f.stat().st_size for f in bundled.BUNDLE_DIR.iterdir()) < 20 * 2**20
 
 
+def test_the_longer_pose_config_uses_the_bundle() -> None:
+    """configs/demo-pose.toml: the demo's generator, only the pose stage changed."""
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "demo-pose.toml")
+    assert cfg["gan"]["weights"] == "bundled" and bundled.mismatch(cfg) is None
+    validate(cfg)
+    demo = load_config(preset="cpu-demo")
+    assert {k: v for k, v in cfg.items() if k != "pose"} == {
+        **{k: v for k, v in demo.items() if k != "pose"}, "gan": cfg["gan"]}
+    assert cfg["pose"]["overrides"]["iterations"] == 1200 and cfg["pose"]["augment"] == 3
+
+
 def test_a_changed_configuration_does_not_match_the_bundle() -> None:
     for over in ({"seed": 1}, {"gan": {"overrides": {"n_iters": 10}}},
                  {"synth": {"n_frames": 50}}, {"gan": {"domain_b": "winter"}}):
