@@ -97,6 +97,10 @@ VARIANTS.update({
                                         "compute; all regressors)",
                                         {"ours_conditions": _ALL, "augment": 3,
                                          "overrides": {"iterations": 800, "batch_size": 16}}),
+    "place_ours_all_b16_800": ("place-trained encoder, Ours on all conditions, batch 16 x 800 "
+                               "iterations (the demo's compute; all regressors)",
+                               {"ours_conditions": _ALL,
+                                "overrides": {"iterations": 800, "batch_size": 16}}),
     "place_ours_all_augment3_b16_1200": ("place-trained encoder, Ours on all conditions, "
                                          "3 copies, batch 16 x 1,200 iterations (all "
                                          "regressors)",
