@@ -118,6 +118,9 @@ def test_place_sampler_jitter(rng: np.random.Generator) -> None:
                for x, y in zip(np.concatenate(s.batch(it, 6, jitter=0.5)),
                                np.concatenate(s.batch(it, 6)))]
     assert 0.2 < np.mean(changed) < 0.8
+    for bad in (1.5, -0.1, float("nan"), True):
+        with pytest.raises(ParameterError, match="jitter"):
+            s.batch(0, 2, jitter=bad)
     assert photometric_copies(orig[:1], 1).shape == orig[:1].shape
 
 

@@ -207,8 +207,8 @@ class CycleGANConfig:
             if v < lo:
                 raise ParameterError(f"{name}: must be >= {lo}, got {v}")
         for name in ("init_gain", "lambda_gan", "lambda_cycle", "lambda_identity",
-                     "lambda_feature",
-                     "lambda_place", "place_temperature", "lr", "beta1", "beta2", "eps"):
+                     "lambda_feature", "lambda_place", "place_temperature", "place_jitter",
+                     "lr", "beta1", "beta2", "eps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{name}: expected a number, got {type(v).__name__}")
@@ -216,11 +216,7 @@ class CycleGANConfig:
                 raise ParameterError(f"{name}: must be finite and >= 0, got {v}")
         if self.lr <= 0 or self.eps <= 0 or self.init_gain <= 0:
             raise ParameterError("lr, eps and init_gain must be > 0")
-        if isinstance(self.place_jitter, bool) or not isinstance(self.place_jitter,
-                                                                   (int, float)):
-            raise TypeError(f"place_jitter: expected a number, got "
-                            f"{type(self.place_jitter).__name__}")
-        if not 0 <= self.place_jitter <= 1:
+        if self.place_jitter > 1:
             raise ParameterError(f"place_jitter: must lie in [0, 1], got {self.place_jitter}")
         if self.place_temperature <= 0:
             raise ParameterError(

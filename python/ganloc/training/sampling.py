@@ -426,7 +426,11 @@ class PlaceSampler:
 
         Raises:
             ShapeError: The images of one batch differ in size.
+            ParameterError: ``jitter`` is not a number in [0, 1].
         """
+        if isinstance(jitter, bool) or not isinstance(jitter, (int, float)) \
+                or not 0 <= jitter <= 1:
+            raise ParameterError(f"jitter: expected a probability in [0, 1], got {jitter!r}")
         picks = self.draw(iteration, k)
         a = [self.image(c1, i) for i, c1, _ in picks]
         b = [self.image(c2, i) for i, _, c2 in picks]
