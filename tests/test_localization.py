@@ -329,6 +329,17 @@ def test_stream_matches_batch_causal_seqslam(tmp_path, tiny_route, tiny_features
     assert [r.place for r in res] == batch.best_index.tolist()
 
 
+def _opencv_matches(q: np.ndarray, db: np.ndarray, norm: int, ratio: float) -> set:
+    """Mutual nearest neighbours passing the ratio test, by OpenCV's brute-force matcher."""
+    if len(q) < 2 or len(db) < 2:
+        return set()
+    conv = (lambda x: x.astype(np.float32)) if norm == cv2.NORM_L2 else (lambda x: x)
+    bf = cv2.BFMatcher(norm)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(conv(db), conv(q))}
+    return {(m[0].queryIdx, m[0].trainIdx) for m in bf.knnMatch(conv(q), conv(db), k=2)
+            if m[0].distance < ratio * m[1].distance and back[m[0].trainIdx] == m[0].queryIdx}
+
+
 def test_match_features_equals_opencv_mutual_ratio_matching():
     rng = np.random.default_rng(5)
     base = rng.integers(0, 120, (60, 128))
@@ -337,14 +348,28 @@ def test_match_features_equals_opencv_mutual_ratio_matching():
     from ganloc.localization import match_features
 
     got = {tuple(p) for p in match_features(q, db, "sift", 0.8).tolist()}
-    bf = cv2.BFMatcher(cv2.NORM_L2)
-    back = {m.queryIdx: m.trainIdx for m in bf.match(db.astype(np.float32),
-                                                     q.astype(np.float32))}
-    want = {(m[0].queryIdx, m[0].trainIdx)
-            for m in bf.knnMatch(q.astype(np.float32), db.astype(np.float32), k=2)
-            if m[0].distance < 0.8 * m[1].distance and back[m[0].trainIdx] == m[0].queryIdx}
+    want = _opencv_matches(q, db, cv2.NORM_L2, 0.8)
     assert got == want and len(got) >= 30
     assert {(i, i) for i in range(40)} >= got
+
+
+@pytest.mark.parametrize("kind", ["sift", "orb"])
+def test_match_features_many_equals_one_call_per_image(kind):
+    from ganloc.localization.pnp import LOCAL_FEATURES, match_features_many
+
+    rng = np.random.default_rng(6)
+    dim = LOCAL_FEATURES[kind][0]
+    base = rng.integers(0, 255, (50, dim))
+    q = np.clip(base + rng.integers(-4, 5, base.shape), 0, 255).astype(np.uint8)
+    dbs = [np.concatenate([base[i::3], rng.integers(0, 255, (20, dim))]).astype(np.uint8)
+           for i in range(3)]
+    dbs += [np.zeros((0, dim), np.uint8), base[:1].astype(np.uint8), dbs[0][::-1]]
+    many = match_features_many(q, dbs, kind, 0.85)
+    assert len(many) == len(dbs)
+    norm = cv2.NORM_L2 if kind == "sift" else cv2.NORM_HAMMING
+    for d, m in zip(dbs, many):
+        assert {tuple(p) for p in m.tolist()} == _opencv_matches(q, d, norm, 0.85)
+    assert all(m.shape[0] >= 8 for m in many[:3]) and many[3].shape == many[4].shape == (0, 2)
 
 
 def test_top_k_larger_than_shortlist_and_lcn_sequence_preset(tmp_path, tiny_route,
@@ -371,3 +396,28 @@ def test_failed_build_leaves_no_temporary_folder(tmp_path, tiny_route, tiny_feat
     with pytest.raises(DatasetError):
         Map.build(bad, "a", tiny_features, progress=False, chunk=4)
     assert not list(tmp_path.glob("ganloc-map-*"))
+
+
+@pytest.mark.parametrize("fitted", [False, True])
+def test_prepared_map_scores_equal_the_fused_maps(tmp_path, tiny_route, tiny_features, fitted):
+    feats = tiny_features
+    if fitted:  # K = 2 + 1 maps per image over two layers: the layer-grouped mean
+        rng = np.random.default_rng(0)
+        ro = Readout(layers=("conv2", "conv1"), image_size=32, out_size=16,
+                     weights={"conv2": rng.normal(size=(8, 2)).astype(np.float32),
+                              "conv1": rng.normal(size=(4, 1)).astype(np.float32)})
+        feats = FusedFeatures(feats.generator, ro, generator_sha256="a" * 64, source="test",
+                              device="cpu")
+    fast = Map.build(tiny_route, "a", feats, out=tmp_path / "p", progress=False)
+    plain = Map.build(tiny_route, "a", feats, out=tmp_path / "f", progress=False,
+                      prepare=False)
+    assert plain.prepared is None and "prepared.npy" not in plain.manifest["files"]
+    assert fast.prepared.dtype == np.uint32 and fast.prepared.shape[0] == len(fast)
+    assert Map.load(tmp_path / "p").prepared.shape == fast.prepared.shape
+    fused = feats.extract(tiny_route.load_images("b"))
+    lf, lp = Localizer(fast, feats, shortlist=4), Localizer(plain, feats, shortlist=4)
+    rows = np.array([11, 0, 5, 5, 3, 7, 1, 2, 4, 6, 8, 9, 10, 11, 0, 3, 2])  # >= Q: no swap
+    np.testing.assert_array_equal(lf.score(fused, rows),
+                                  feats.score(fused, np.asarray(plain.fused)[rows]))
+    for a, b in zip(lf.retrieve(fused), lp.retrieve(fused)):
+        np.testing.assert_array_equal(a, b)

@@ -10,7 +10,8 @@ __all__ = [
     "Curve", "FlowMatch", "GanlocValueError", "NonFiniteError", "ParameterError", "RowScan",
     "SeqSearch", "SeqStep", "ShapeError", "SsimOptions", "__version__",
     "default_threads", "enhance_contrast_inplace", "flow_match", "pr_binary_curve", "pr_counts",
-    "pr_matches_curve", "pr_multi_curve", "pr_scan_rows", "sad_matrix", "score_matrix",
+    "pr_matches_curve", "pr_multi_curve", "pr_scan_rows", "prepare_database", "sad_matrix",
+    "score_matrix", "score_prepared",
     "seqslam_search", "seqslam_search_last", "seqslam_velocities", "simd_kernel", "ssim",
 ]
 
@@ -50,6 +51,22 @@ def ssim(
     b: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     options: SsimOptions,
 ) -> float: ...
+def prepare_database(
+    db: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    options: SsimOptions,
+    *,
+    out: Optional[npt.NDArray[np.uint32]] = None,
+    threads: Optional[int] = None,
+) -> Optional[npt.NDArray[np.uint32]]: ...
+def score_prepared(
+    q: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    db: npt.NDArray[np.uint32],
+    options: SsimOptions,
+    *,
+    rows: Optional[npt.NDArray[np.int64]] = None,
+    out: Optional[npt.NDArray[np.float32]] = None,
+    threads: Optional[int] = None,
+) -> Optional[npt.NDArray[np.float32]]: ...
 def simd_kernel() -> str: ...
 
 # --- pr (rust/src/pr.rs) --- public API: ganloc.evaluation.metrics

@@ -67,6 +67,7 @@ pub use crate::simd::LANES;
 
 mod kernel;
 mod pack;
+pub mod prepared;
 #[cfg(test)]
 mod tests;
 
@@ -468,10 +469,36 @@ where
     }
 }
 
+/// The score matrix of `q` against the maps `db`, packed group by group ([`compute_groups`]).
 #[allow(clippy::too_many_arguments)]
 fn compute<TQ, TD>(
     q: ArrayView3<'_, TQ>,
     db: ArrayView3<'_, TD>,
+    k: &SsimKernel,
+    g: Geom,
+    out: ArrayViewMut2<'_, f32>,
+    keep_going: &mut dyn FnMut() -> bool,
+    isa: Isa,
+    pool: &Threads,
+    risk_max: f64,
+) -> Result<()>
+where
+    TQ: Copy + Into<f64> + Send + Sync,
+    TD: Copy + Into<f64> + Send + Sync,
+{
+    let group = |s: usize, e: usize| pack_group_isa(isa, db.slice(ndarray::s![s..e, .., ..]), g, k);
+    compute_groups(q, db.dim().0, group, k, g, out, keep_going, isa, pool, risk_max)
+}
+
+/// The score matrix of the queries `q` against `nd` database maps, whose packed groups
+/// `group(s, e)` returns (maps `s..e`, at most [`LANES`] of them): packed from the maps
+/// themselves ([`score_matrix_into`]) or gathered from a prepared database
+/// ([`prepared::score_prepared_into`]).
+#[allow(clippy::too_many_arguments)]
+fn compute_groups<TQ, G>(
+    q: ArrayView3<'_, TQ>,
+    nd: usize,
+    group: G,
     k: &SsimKernel,
     g: Geom,
     mut out: ArrayViewMut2<'_, f32>,
@@ -482,9 +509,9 @@ fn compute<TQ, TD>(
 ) -> Result<()>
 where
     TQ: Copy + Into<f64> + Send + Sync,
-    TD: Copy + Into<f64> + Send + Sync,
+    G: Fn(usize, usize) -> PackedGroup + Sync,
 {
-    let (nq, nd) = (q.dim().0, db.dim().0);
+    let nq = q.dim().0;
     let block = block_len(g);
     let kc = KernelConsts {
         coef: &k.coef32,
@@ -518,10 +545,7 @@ where
             .install_polled(keep_going, |stop| {
                 starts
                     .into_par_iter()
-                    .map(|s| {
-                        (!stop.load(Ordering::Relaxed))
-                            .then(|| pack_group_isa(isa, db.slice(ndarray::s![s..(s + LANES).min(d1), .., ..]), g, k))
-                    })
+                    .map(|s| (!stop.load(Ordering::Relaxed)).then(|| group(s, (s + LANES).min(d1))))
                     .collect::<Option<Vec<_>>>()
             })?
             .ok_or_else(interrupted)?;

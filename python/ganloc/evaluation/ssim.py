@@ -19,7 +19,7 @@ from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["score_matrix", "ssim"]
+__all__ = ["prepare_database", "score_matrix", "score_prepared", "ssim"]
 
 WindowName = Literal["gaussian", "uniform"]
 
@@ -243,3 +243,126 @@ def ssim(
     opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
                              data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
     return float(_core.ssim(aa, ba, opts))
+
+
+def prepare_database(
+    db: npt.ArrayLike,
+    *,
+    window: WindowName = "gaussian",
+    win_size: Optional[int] = None,
+    sigma: float = 1.5,
+    data_range: float = 1.0,
+    normalize: bool = True,
+    k1: float = 0.01,
+    k2: float = 0.03,
+    out: Optional[npt.NDArray[np.uint32]] = None,
+    threads: Optional[int] = None,
+) -> npt.NDArray[np.uint32]:
+    """Database maps prepared once for many :func:`score_prepared` calls.
+
+    :func:`score_matrix` computes each database map's statistics (local means, variances,
+    the packed float32 data of its kernel) on every call, which costs about as much as
+    scoring that map against a dozen queries: a single query against a few maps (a
+    localizer's shortlist) or a live stream's frame against a whole map is dominated by it.
+    This function stores those statistics, one opaque row per map, so that scoring only
+    does the per-pair work. Scores from the prepared rows are those of
+    :func:`score_matrix` on the maps themselves (bit for bit; see :func:`score_prepared`).
+
+    Each row holds about ``H * W + 3 * (H - win + 1) * (W - win + 1)`` 32-bit words (51 kB
+    for a 64 x 64 map and the 11 x 11 window, 3.5 x the float32 map), plus a fingerprint of
+    the options and the map size: rows are refused by :func:`score_prepared` with other
+    options. Store them with ``np.save`` and open them memory-mapped.
+
+    Args:
+        db: Database maps, shape (D, H, W) (or one (H, W) map), float32 or float64.
+        window, win_size, sigma, data_range, normalize, k1, k2: The SSIM options of
+            :func:`score_matrix` (the same ones must be passed to :func:`score_prepared`).
+        out: Optional writable uint32 array of shape (D, P) (e.g. an ``np.memmap`` from
+            ``np.lib.format.open_memmap``), filled in place and returned; P is the row
+            length of a new call's result.
+        threads: Worker threads, as in :func:`score_matrix`.
+
+    Returns:
+        (D, P) uint32 prepared rows (``out`` itself when given).
+
+    Raises:
+        TypeError, ShapeError, ParameterError, NonFiniteError: As :func:`score_matrix`.
+    """
+    da = _as_maps(db, "db", (2, 3))
+    if da.ndim == 2:
+        da = da[None]
+    opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
+                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+    res = _core.prepare_database(da, opts, out=out, threads=threads)
+    if out is not None:
+        return out
+    assert res is not None
+    return res
+
+
+def score_prepared(
+    q: npt.ArrayLike,
+    db: npt.NDArray[np.uint32],
+    *,
+    rows: Optional[npt.ArrayLike] = None,
+    window: WindowName = "gaussian",
+    win_size: Optional[int] = None,
+    sigma: float = 1.5,
+    data_range: float = 1.0,
+    normalize: bool = True,
+    k1: float = 0.01,
+    k2: float = 0.03,
+    out: Optional[npt.NDArray[np.float32]] = None,
+    threads: Optional[int] = None,
+) -> npt.NDArray[np.float32]:
+    """:func:`score_matrix` of queries against a :func:`prepare_database` database.
+
+    Args:
+        q: Query maps, shape (Q, H, W) (or one (H, W) map), float32 or float64, the map
+            size the database was prepared for.
+        db: (D, P) uint32 rows from :func:`prepare_database` (memory-mapped is fine: only
+            the rows scored are read).
+        rows: Optional 1-D integer indices into ``db`` (any order, repeats allowed): score
+            only those maps, in that order. ``None``: all D.
+        window, win_size, sigma, data_range, normalize, k1, k2: The options the database
+            was prepared with.
+        out: Optional writable float32 array of shape (Q, len(rows)).
+        threads: Worker threads, as in :func:`score_matrix`.
+
+    Returns:
+        (Q, R) float32 scores, R = ``len(rows)`` (or D): bit for bit
+        ``score_matrix(q, maps[rows], ...)`` when R >= Q (with fewer maps than queries
+        :func:`score_matrix` swaps the two sides, and they agree within float32
+        rounding, ~1e-7).
+
+    Raises:
+        TypeError: ``q`` or ``db`` of the wrong dtype, ``rows`` not integers.
+        ShapeError: ``db`` not 2-D, rows of another map size, an index out of range,
+            ``out`` of the wrong shape.
+        ParameterError: Rows prepared with other options; as :func:`score_matrix`.
+        NonFiniteError: NaN or Inf in ``q``.
+    """
+    qa = _as_maps(q, "q", (2, 3))
+    if qa.ndim == 2:
+        qa = qa[None]
+    if not isinstance(db, np.ndarray) or db.dtype != np.uint32:
+        raise TypeError(f"db: expected the uint32 array of prepare_database, got "
+                        f"{getattr(db, 'dtype', type(db).__name__)}")
+    check_ndim(db, "db", (2,))
+    idx = None
+    if rows is not None:
+        r = np.asarray(rows)
+        if r.dtype.kind not in "iu" and not (r.size == 0 and r.dtype.kind == "f"):
+            raise TypeError(f"rows: expected integer indices, got dtype {r.dtype}")
+        check_ndim(r, "rows", (1,))
+        if r.dtype.kind == "u" and r.size and int(r.max()) > np.iinfo(np.int64).max:
+            raise ShapeError(f"rows: index {int(r.max())} is out of range for a database of "
+                             f"{db.shape[0]} maps")
+        idx = np.ascontiguousarray(r, dtype=np.int64)
+    opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
+                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+    res = _core.score_prepared(qa, db, opts, rows=idx, out=out, threads=threads)
+    if out is not None:
+        return out
+    assert res is not None
+    return res

@@ -19,7 +19,7 @@ the fit needs O(C^2 + C P) memory whatever N.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from ganloc.features.extractor import FeatureExtractor, SizeLike
 from ganloc.features.fusion import DEFAULT_TAP
 from ganloc.models.cyclegan import ResnetGenerator
 
-__all__ = ["fit_fusion_weights", "fused_score_matrix", "solve_fusion_weights"]
+__all__ = ["combine_map_scores", "fit_fusion_weights", "fused_score_matrix", "solve_fusion_weights"]
 
 
 def solve_fusion_weights(s: np.ndarray, m: np.ndarray, t: np.ndarray, n_maps: int,
@@ -143,17 +143,39 @@ def fused_score_matrix(q: np.ndarray, db: np.ndarray, groups: Optional[Sequence[
     if q.ndim != 4 or db.ndim != 4 or q.shape[1] != db.shape[1]:
         raise ShapeError(f"q, db: expected (N, K, h, w) maps with the same K, got {q.shape} "
                          f"and {db.shape}")
-    sizes = list(groups) if groups is not None else [q.shape[1]]
-    if sum(sizes) != q.shape[1] or min(sizes) < 1:
-        raise ShapeError(f"groups: {sizes} must be positive and sum to K = {q.shape[1]}")
-    total = np.zeros((q.shape[0], db.shape[0]), np.float32)
+    return combine_map_scores(lambda k: score_matrix(q[:, k], db[:, k], **options),
+                              q.shape[1], groups)
+
+
+def combine_map_scores(score: Callable[[int], np.ndarray], n_maps: int,
+                       groups: Optional[Sequence[int]] = None) -> np.ndarray:
+    """The score of K maps per image from the score matrices of each map.
+
+    Args:
+        score: ``score(k)`` is the (Q, D) float32 score matrix of map k (0 <= k < K).
+        n_maps: K.
+        groups: Map counts per layer (summing to K): the mean over layers of each layer's
+            mean; None = the mean of the K matrices.
+
+    Returns:
+        (Q, D) float32 scores.
+
+    Raises:
+        ShapeError: ``groups`` does not sum to K.
+    """
+    sizes = list(groups) if groups is not None else [n_maps]
+    if sum(sizes) != n_maps or min(sizes) < 1:
+        raise ShapeError(f"groups: {sizes} must be positive and sum to K = {n_maps}")
+    total: Optional[np.ndarray] = None
     start = 0
     for g in sizes:
-        part = score_matrix(q[:, start], db[:, start], **options)
+        part = score(start).astype(np.float32, copy=True)
         for k in range(start + 1, start + g):
-            part += score_matrix(q[:, k], db[:, k], **options)
-        total += part / np.float32(g)
+            part += score(k)
+        part /= np.float32(g)
+        total = part if total is None else total + part
         start += g
+    assert total is not None
     return total / np.float32(len(sizes))
 
 

@@ -191,6 +191,48 @@ class FusedFeatures:
 
         return fused_score_matrix(q, db, groups=self.readout.groups, **options)
 
+    @staticmethod
+    def prepare(fused: np.ndarray, **options: Any) -> np.ndarray:
+        """Database fused maps prepared for :meth:`score_prepared` (:func:`ganloc.prepare_database`).
+
+        Args:
+            fused: (N, h, w) or (N, K, h, w) fused maps.
+            options: ``threads`` (the SSIM options are :meth:`score`'s defaults).
+
+        Returns:
+            (N, P) or (N, K, P) uint32 prepared rows.
+        """
+        from ganloc.evaluation.ssim import prepare_database
+
+        f = np.asarray(fused)
+        if f.ndim == 3:
+            return prepare_database(f, **options)
+        return np.stack([prepare_database(f[:, k], **options) for k in range(f.shape[1])],
+                        axis=1)
+
+    def score_prepared(self, q: np.ndarray, prepared: np.ndarray,
+                       rows: Optional[np.ndarray] = None, **options: Any) -> np.ndarray:
+        """:meth:`score` of query maps against prepared database rows (the same scores).
+
+        Args:
+            q: (Q, h, w) or (Q, K, h, w) query fused maps.
+            prepared: (D, P) or (D, K, P) rows from :meth:`prepare` (memory-mapped is fine).
+            rows: Optional database indices to score (in that order); None = all.
+            options: ``threads``.
+
+        Returns:
+            (Q, R) float32 scores.
+        """
+        from ganloc.evaluation.ssim import score_prepared
+        from ganloc.features.weights import combine_map_scores
+
+        qa = np.asarray(q)
+        if qa.ndim == 3:
+            return score_prepared(qa, prepared, rows=rows, **options)
+        return combine_map_scores(
+            lambda k: score_prepared(qa[:, k], prepared[:, k], rows=rows, **options),
+            qa.shape[1], self.readout.groups)
+
     # ------------------------------------------------------------------ sources
     @classmethod
     def from_files(cls, generator: PathLike, readout: Union[PathLike, Readout], *,

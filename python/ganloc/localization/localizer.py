@@ -34,7 +34,7 @@ import numpy as np
 from ganloc.exceptions import ParameterError, ShapeError, check_int
 from ganloc.localization.features import FusedFeatures
 from ganloc.localization.map import Map, coarse_vectors, sequence_images
-from ganloc.localization.pnp import PnPResult, match_features, solve_pnp
+from ganloc.localization.pnp import PnPResult, match_features_many, solve_pnp
 
 __all__ = ["METHODS", "Localization", "LocalizationStream", "Localizer", "average_poses"]
 
@@ -208,7 +208,6 @@ class Localizer:
             ``(indices (Q, k) int64, scores (Q, k) float32)``, best first.
         """
         k = self.top_k if k is None else min(k, len(self.map))
-        db = self.map.fused
         nq = fused.shape[0]
         n_short = max(self.shortlist, k)
         if self.shortlist and len(self.map) > n_short:
@@ -220,14 +219,32 @@ class Localizer:
                 c = coarse @ cq[qi]
                 short = np.argpartition(-c, n_short - 1)[:n_short]
                 short.sort()
-                s = self.features.score(fused[qi:qi + 1], np.asarray(db[short]),
-                                        threads=self.threads)[0]
+                s = self.score(fused[qi:qi + 1], short)[0]
                 order = np.argsort(-s, kind="stable")[:k]
                 out_i[qi], out_s[qi] = short[order], s[order]
             return out_i, out_s
-        s = self.features.score(fused, db, threads=self.threads)
+        s = self.score(fused, None)
         order = np.argsort(-s, axis=1, kind="stable")[:, :k]
         return order.astype(np.int64), np.take_along_axis(s, order, 1).astype(np.float32)
+
+    def score(self, fused: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
+        """Fused-map SSIM of queries against the map's images.
+
+        Uses the map's prepared rows when it has them (the same scores, without recomputing
+        each database map's statistics).
+
+        Args:
+            fused: (Q, h, w) or (Q, K, h, w) query maps (:meth:`FusedFeatures.extract`).
+            rows: Database indices to score, in that order; None = all.
+
+        Returns:
+            (Q, R) float32 scores.
+        """
+        m = self.map
+        if m.prepared is not None:
+            return self.features.score_prepared(fused, m.prepared, rows, threads=self.threads)
+        db = m.fused if rows is None else np.asarray(m.fused[rows])
+        return self.features.score(fused, db, threads=self.threads)
 
     # ------------------------------------------------------------------ verification
     def _pnp(self, uv: np.ndarray, desc: np.ndarray, k_q: np.ndarray,
@@ -237,9 +254,9 @@ class Localizer:
         best: Optional[PnPResult] = None
         best_c = -1
         corr: list[Any] = []
-        for c in candidates:
-            _, ddesc, dxyz = self.map.keypoints(int(c))
-            m = match_features(desc, ddesc, self._lf.kind, self.ratio)
+        kps = [self.map.keypoints(int(c)) for c in candidates]
+        matches = match_features_many(desc, [d for _, d, _ in kps], self._lf.kind, self.ratio)
+        for c, (_, _, dxyz), m in zip(candidates, kps, matches):
             if m.shape[0] < self.min_inliers:  # cannot verify: no RANSAC needed
                 corr.append((int(c), m, dxyz, None))
                 continue
@@ -271,10 +288,10 @@ class Localizer:
         seen = {c for c, *_ in corr}
         extra = [int(c) for c in near if int(c) not in seen][:4]
         items = list(corr)
-        for c in extra:
-            _, ddesc, dxyz = self.map.keypoints(c)
-            items.append((c, match_features(desc, ddesc, self._lf.kind, self.ratio), dxyz,
-                          None))
+        kps = [self.map.keypoints(c) for c in extra]
+        for c, (_, _, dxyz), m in zip(extra, kps, match_features_many(
+                desc, [d for _, d, _ in kps], self._lf.kind, self.ratio)):
+            items.append((c, m, dxyz, None))
         pts, pix = [], []
         for c, m, dxyz, r in items:
             if m.shape[0] == 0:
@@ -421,7 +438,7 @@ class LocalizationStream:
         from ganloc.evaluation.seqslam import enhance_contrast, sad_matrix
 
         m = self.localizer.map
-        s = self.localizer.features.score(fused, m.fused, threads=self.localizer.threads)[0]
+        s = self.localizer.score(fused, None)[0]
         row = np.zeros(len(m), np.float32)
         if self.pixel_weight < 1.0:
             row += (1.0 - self.pixel_weight) * enhance_contrast(

@@ -9,6 +9,9 @@ complete or not at all)::
     MAP/poses.npy         (N, 7) float64 camera-to-world poses [x, y, z, qw, qx, qy, qz]
     MAP/fused.npy         (N, h, w) or (N, K, h, w) float32 fused maps (retrieval)
     MAP/coarse.npy        (N, P) float32 unit vectors of the pooled fused maps (shortlist)
+    MAP/prepared.npy      (N, W) or (N, K, W) uint32 fused maps prepared for SSIM
+                          (:func:`ganloc.prepare_database`: scoring skips their statistics;
+                          3.5 x the size of fused.npy; optional)
     MAP/sequence.npy      (N, h, w) uint8 SeqSLAM-preprocessed images (the stream's pixel term)
     MAP/kp_offsets.npy    (N + 1,) int64: image i's keypoints are rows offsets[i]:offsets[i+1]
     MAP/kp_uv.npy         (M, 2) float32 keypoint pixels        } only keypoints with depth,
@@ -135,6 +138,7 @@ class Map:
         poses: (N, 7) float64 camera-to-world poses.
         fused: (N, h, w) or (N, K, h, w) float32 fused maps (memory-mapped).
         coarse: (N, P) float32 shortlist vectors (memory-mapped).
+        prepared: (N, W) or (N, K, W) uint32 prepared fused maps (memory-mapped), or None.
         sequence: (N, h, w) uint8 SeqSLAM-preprocessed images (memory-mapped).
         intrinsics: 3 x 3 camera matrix of the database images, or None.
         image_size: (H, W) of the database images.
@@ -149,6 +153,8 @@ class Map:
         self.poses = np.asarray(arr("poses"), np.float64)
         self.fused = arr("fused")
         self.coarse = arr("coarse")
+        self.prepared: Optional[np.ndarray] = (
+            arr("prepared") if "prepared.npy" in manifest.get("files", {}) else None)
         self.sequence = arr("sequence")
         k = manifest.get("intrinsics")
         self.intrinsics = None if k is None else np.asarray(k, np.float64)
@@ -234,7 +240,7 @@ class Map:
               local_features: Optional[LocalFeatures] = DEFAULT_LOCAL_FEATURES,
               indices: Any = None, sequence_preset: str = "openseqslam",
               chunk: int = 64, overwrite: bool = False, progress: bool = True,
-              source: Optional[Mapping[str, Any]] = None) -> Map:
+              source: Optional[Mapping[str, Any]] = None, prepare: bool = True) -> Map:
         """Build a map of one condition of a route.
 
         Args:
@@ -251,6 +257,9 @@ class Map:
             overwrite: Replace an existing ``out``.
             progress: Show a progress bar.
             source: Free-form provenance recorded in the manifest (dataset root, loader).
+            prepare: Also store the fused maps prepared for SSIM (``prepared.npy``, 3.5 x
+                ``fused.npy``): retrieval then skips each candidate's per-map statistics
+                (same scores, ~7 x faster for a shortlist of 16). False = smaller map.
 
         Returns:
             The map, opened from its folder.
@@ -286,7 +295,7 @@ class Map:
         try:
             m = cls._build_into(target, route, condition, features, idx, poses, has_depth, k,
                                 use_kp, local_features, names, sequence_preset, chunk,
-                                overwrite, progress, source)
+                                overwrite, progress, source, prepare)
         except BaseException:
             if owned:  # a failed build without ``out`` leaves no temporary folder behind
                 shutil.rmtree(target.parent, ignore_errors=True)
@@ -303,7 +312,7 @@ class Map:
                     k: Optional[np.ndarray], use_kp: bool,
                     local_features: Optional[LocalFeatures], names: list[str],
                     sequence_preset: str, chunk: int, overwrite: bool, progress: bool,
-                    source: Optional[Mapping[str, Any]]) -> Map:
+                    source: Optional[Mapping[str, Any]], prepare: bool) -> Map:
         """The body of :meth:`build`: write the map folder ``target`` and open it."""
         from ganloc._core import __version__
         from ganloc.data.base import atomic_directory
@@ -321,6 +330,7 @@ class Map:
             seq_shape: tuple[int, ...] = ()
             seq_dtype: Any = np.uint8
             coarse_dim = 0
+            prep_shape: tuple[int, ...] = ()
             for a in range(0, idx.size, chunk):
                 sel = idx[a:a + chunk]
                 imgs = route.load_images(condition, sel)
@@ -337,6 +347,10 @@ class Map:
                 cv = coarse_vectors(fused)
                 coarse_dim = cv.shape[1]
                 w.add("coarse", cv)
+                if prepare:
+                    prep = features.prepare(fused)
+                    prep_shape = prep.shape[1:]
+                    w.add("prepared", prep)
                 seq = sequence_images(imgs, sequence_preset)
                 seq_shape, seq_dtype = seq.shape[1:], seq.dtype
                 w.add("sequence", seq)
@@ -368,6 +382,8 @@ class Map:
             assert image_size is not None
             w.finish("fused", fused_shape, np.float32)
             w.finish("coarse", (coarse_dim,), np.float32)
+            if prepare:
+                w.finish("prepared", prep_shape, np.uint32)
             w.finish("sequence", seq_shape, seq_dtype)
             np.save(d / "poses.npy", poses, allow_pickle=False)
             if use_kp:
@@ -462,8 +478,8 @@ class Map:
         except (ValueError, OSError, KeyError, TypeError) as e:
             raise MapError(f"map: {p} cannot be opened ({man_path} or its files are not "
                            f"what a ganloc map holds: {e})") from None
-        for name in ("poses", "fused", "coarse", "sequence"):
-            if getattr(m, name).shape[0] != n:
+        for name in ("poses", "fused", "coarse", "sequence", "prepared"):
+            if getattr(m, name) is not None and getattr(m, name).shape[0] != n:
                 raise MapError(f"map: {p / (name + '.npy')} has "
                                f"{getattr(m, name).shape[0]} rows, the map {n} images")
         if len(m.names) != n:

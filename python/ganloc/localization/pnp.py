@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -18,7 +18,7 @@ from ganloc.exceptions import ParameterError
 from ganloc.geometry import matrix_to_quat, quat_to_matrix
 
 __all__ = ["LOCAL_FEATURES", "LocalFeatures", "PnPResult", "lift_keypoints", "match_features",
-           "solve_pnp"]
+           "match_features_many", "solve_pnp"]
 
 #: Local feature types: name -> descriptor length (bytes) and matcher norm.
 LOCAL_FEATURES = {"sift": (128, cv2.NORM_L2), "orb": (32, cv2.NORM_HAMMING)}
@@ -160,23 +160,61 @@ def match_features(desc_q: np.ndarray, desc_db: np.ndarray, kind: str,
     Returns:
         (k, 2) int64 pairs ``(query index, database index)``.
     """
-    if desc_q.shape[0] < 2 or desc_db.shape[0] < 2:
-        return np.zeros((0, 2), np.int64)
-    if kind == "sift":
-        a = desc_q.astype(np.float32)
-        b = desc_db.astype(np.float32)
-        d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
-        np.maximum(d2, 0.0, out=d2)
-        two = np.argpartition(d2, 1, axis=1)[:, :2]
-        rows = np.arange(a.shape[0])
-        d_two = d2[rows[:, None], two]
-        first = np.argmin(d_two, axis=1)
-        nn = two[rows, first]
-        d1 = d_two[rows, first]
-        dsecond = d_two[rows, 1 - first]
-        back = np.argmin(d2, axis=0)
+    return match_features_many(desc_q, [desc_db], kind, ratio)[0]
+
+
+def match_features_many(desc_q: np.ndarray, descs_db: Sequence[np.ndarray], kind: str,
+                        ratio: float = 0.85) -> list[np.ndarray]:
+    """:func:`match_features` of one query against several database images at once.
+
+    For SIFT, one matrix product against all database images' descriptors (distances of
+    uint8 descriptors are exact integers in float32, so the result is that of separate
+    calls).
+
+    Args:
+        desc_q: (m, dim) uint8 query descriptors.
+        descs_db: Each database image's (n_i, dim) uint8 descriptors.
+        kind: ``"sift"`` or ``"orb"``.
+        ratio: Lowe's ratio.
+
+    Returns:
+        One (k_i, 2) int64 array of ``(query index, database index)`` pairs per image.
+    """
+    empty = np.zeros((0, 2), np.int64)
+    if kind != "sift":
+        return [_match_orb(desc_q, d, kind, ratio) if desc_q.shape[0] >= 2 and d.shape[0] >= 2
+                else empty for d in descs_db]
+    sizes = [int(d.shape[0]) for d in descs_db]
+    if desc_q.shape[0] < 2 or not any(n >= 2 for n in sizes):
+        return [empty for _ in descs_db]
+    a = desc_q.astype(np.float32)
+    b = np.concatenate([np.asarray(d) for d in descs_db]).astype(np.float32)
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    np.maximum(d2, 0.0, out=d2)
+    rows = np.arange(a.shape[0])
+    out = []
+    start = 0
+    for n in sizes:
+        seg = d2[:, start:start + n]
+        start += n
+        if n < 2:
+            out.append(empty)
+            continue
+        back = np.argmin(seg, axis=0)
+        nn = np.argmin(seg, axis=1)
+        d1 = seg[rows, nn]
+        seg = seg.copy()
+        seg[rows, nn] = np.inf
+        dsecond = seg.min(axis=1)
+        # a tie for the nearest fails the ratio test (d1 < r^2 d1 is false), so which of
+        # equal neighbours argmin picks does not matter
         ok = (d1 < (ratio * ratio) * dsecond) & (back[nn] == rows)
-        return np.stack([rows[ok], nn[ok]], 1).astype(np.int64)
+        out.append(np.stack([rows[ok], nn[ok]], 1).astype(np.int64))
+    return out
+
+
+def _match_orb(desc_q: np.ndarray, desc_db: np.ndarray, kind: str, ratio: float) -> np.ndarray:
+    """:func:`match_features` for binary descriptors (OpenCV's brute-force Hamming matcher)."""
     bf = cv2.BFMatcher(LOCAL_FEATURES[kind][1])
     knn = bf.knnMatch(desc_q, desc_db, k=2)
     back_idx = np.full(desc_db.shape[0], -1, np.int64)

@@ -105,20 +105,29 @@ pub(crate) fn threads_arg(obj: &Bound<'_, PyAny>) -> PyResult<Option<usize>> {
 /// one that is not a float32 ndarray, is read-only or shares memory with an input is a
 /// `ShapeError` naming it.
 pub(crate) fn writable_f32<'py>(obj: &Bound<'py, PyAny>, name: &'static str) -> PyResult<PyReadwriteArray2<'py, f32>> {
+    writable(obj, name, "float32")
+}
+
+/// A writable 2-D numpy array of `T` (named `tname` in messages), e.g. an `np.memmap`.
+pub(crate) fn writable<'py, T: numpy::Element>(
+    obj: &Bound<'py, PyAny>,
+    name: &'static str,
+    tname: &str,
+) -> PyResult<PyReadwriteArray2<'py, T>> {
     let Ok(arr) = obj.cast::<PyUntypedArray>() else {
         return Err(ShapeError::new_err(format!("{name}: expected a numpy array, got {}", type_name(obj))));
     };
     let dtype = arr.dtype();
-    if !dtype.is_equiv_to(&numpy::dtype::<f32>(obj.py())) {
+    if !dtype.is_equiv_to(&numpy::dtype::<T>(obj.py())) {
         let shown = dtype.str().map_or_else(|_| "?".to_owned(), |s| s.to_string());
         let native = if dtype.is_native_byteorder() == Some(false) { " (native byte order)" } else { "" };
-        return Err(ShapeError::new_err(format!("{name}: expected dtype float32{native}, got {shown}")));
+        return Err(ShapeError::new_err(format!("{name}: expected dtype {tname}{native}, got {shown}")));
     }
     if arr.ndim() != 2 {
         return Err(ShapeError::new_err(format!("{name}: expected a 2-D array, got shape {:?}", arr.shape())));
     }
-    let Ok(arr) = obj.cast::<PyArray2<f32>>() else {
-        return Err(ShapeError::new_err(format!("{name}: expected a 2-D float32 array")));
+    let Ok(arr) = obj.cast::<PyArray2<T>>() else {
+        return Err(ShapeError::new_err(format!("{name}: expected a 2-D {tname} array")));
     };
     arr.try_readwrite().map_err(|e| match e {
         numpy::BorrowError::NotWriteable => ShapeError::new_err(format!("{name}: array is read-only")),

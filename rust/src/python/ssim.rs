@@ -1,9 +1,10 @@
 //! Glue for the SSIM functions of `rust/src/ssim.rs`.
 
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::prelude::*;
 
 use super::{args, run_detached, to_py};
+use crate::ssim::prepared as core_prepared;
 use crate::ssim::{self as core_ssim, Isa, SsimParams, Window};
 
 /// A stack of maps in either float dtype.
@@ -119,6 +120,93 @@ fn ssim(py: Python<'_>, a: Map2<'_>, b: Map2<'_>, options: PyRef<'_, SsimOptions
     with_view!(Map2, &a, |av| with_view!(Map2, &b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, p)))).map_err(to_py)
 }
 
+/// See `ganloc.prepare_database`.
+#[pyfunction]
+#[pyo3(
+    signature = (db, options, *, out=None, threads=None),
+    text_signature = "(db, options, *, out=None, threads=None)"
+)]
+fn prepare_database<'py>(
+    py: Python<'py>,
+    db: Maps3<'py>,
+    options: PyRef<'py, SsimOptions>,
+    out: Option<Bound<'py, PyAny>>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
+) -> PyResult<Option<Bound<'py, PyArray2<u32>>>> {
+    let p = &options.0;
+    let (nd, h, w) = with_view!(Maps3, &db, |v| v.dim());
+    let fill = |out: ndarray::ArrayViewMut2<'_, u32>| {
+        with_view!(Maps3, &db, |dv| run_detached(py, |kg| core_prepared::prepare_database_into(
+            dv, p, threads, out, kg
+        )))
+    };
+    match out.filter(|o| !o.is_none()) {
+        Some(out) => {
+            let mut out = args::writable::<u32>(&out, "out", "uint32")?;
+            fill(out.as_array_mut())?;
+            Ok(None)
+        }
+        None => {
+            let len = core_prepared::prepared_len(h, w, p).map_err(to_py)?;
+            let mut res = ndarray::Array2::<u32>::zeros((nd, len));
+            fill(res.view_mut())?;
+            Ok(Some(res.into_pyarray(py)))
+        }
+    }
+}
+
+/// `rows` as database indices (each checked non-negative; the core checks the upper bound).
+fn row_indices(rows: Option<PyReadonlyArray1<'_, i64>>) -> PyResult<Option<Vec<usize>>> {
+    let Some(rows) = rows else { return Ok(None) };
+    rows.as_array()
+        .iter()
+        .map(|&r| {
+            usize::try_from(r).map_err(|_| to_py(crate::GanlocError::shape("rows", format!("index {r} is negative"))))
+        })
+        .collect::<PyResult<Vec<usize>>>()
+        .map(Some)
+}
+
+/// See `ganloc.score_prepared`.
+#[pyfunction]
+#[pyo3(
+    signature = (q, db, options, *, rows=None, out=None, threads=None),
+    text_signature = "(q, db, options, *, rows=None, out=None, threads=None)"
+)]
+#[allow(clippy::too_many_arguments)]
+fn score_prepared<'py>(
+    py: Python<'py>,
+    q: Maps3<'py>,
+    db: PyReadonlyArray2<'py, u32>,
+    options: PyRef<'py, SsimOptions>,
+    rows: Option<PyReadonlyArray1<'py, i64>>,
+    out: Option<Bound<'py, PyAny>>,
+    #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
+) -> PyResult<Option<Bound<'py, PyArray2<f32>>>> {
+    let p = &options.0;
+    let rows = row_indices(rows)?;
+    let dv = db.as_array();
+    let fill = |out: ndarray::ArrayViewMut2<'_, f32>| {
+        with_view!(Maps3, &q, |qv| run_detached(py, |kg| {
+            core_prepared::score_prepared_into(qv, dv, rows.as_deref(), p, threads, out, kg)
+        }))
+    };
+    match out.filter(|o| !o.is_none()) {
+        Some(out) => {
+            let mut out = args::writable_f32(&out, "out")?;
+            fill(out.as_array_mut())?;
+            Ok(None)
+        }
+        None => {
+            let nq = with_view!(Maps3, &q, |v| v.dim().0);
+            let nd = rows.as_ref().map_or(dv.dim().0, Vec::len);
+            let mut res = ndarray::Array2::<f32>::zeros((nq, nd));
+            fill(res.view_mut())?;
+            Ok(Some(res.into_pyarray(py)))
+        }
+    }
+}
+
 /// The SIMD kernel the score matrix uses on this CPU ("avx512", "avx2" or "portable").
 #[pyfunction]
 fn simd_kernel() -> &'static str {
@@ -129,6 +217,8 @@ pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<SsimOptions>()?;
     m.add_function(wrap_pyfunction!(score_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(ssim, m)?)?;
+    m.add_function(wrap_pyfunction!(prepare_database, m)?)?;
+    m.add_function(wrap_pyfunction!(score_prepared, m)?)?;
     m.add_function(wrap_pyfunction!(simd_kernel, m)?)?;
     Ok(())
 }
