@@ -146,7 +146,9 @@ def train(variant: str, seed: int, data: dict[str, Any], work: Path
     desc, dom_a, dom_b, changes = VARIANTS[variant]
     fields = {**BASE, **changes, "seed": seed, "device": "cpu"}
     n_iters = fields["n_iters"]
-    key = hashlib.sha256(json.dumps([dom_a, dom_b, fields], sort_keys=True).encode()
+    # the key names the training frames too: a model trained on other frames is another model
+    frames = {c: [p.name for p in data["route"].images[c]] for c in (*dom_a, dom_b)}
+    key = hashlib.sha256(json.dumps([dom_a, dom_b, fields, frames], sort_keys=True).encode()
                          ).hexdigest()[:12]
     if n_iters == 0:
         torch.manual_seed(seed)

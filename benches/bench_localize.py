@@ -81,6 +81,15 @@ def tiled_map(src, out: Path, copies: int, seed: int = 0):
         fused[c * n:(c + 1) * n] = f + noise
     fused.flush()
     np.save(out / "coarse.npy", coarse_vectors(np.asarray(fused)))
+    if src.prepared is not None:  # prepared rows of the jittered maps, chunk by chunk
+        from ganloc.localization import FusedFeatures
+
+        prep = np.lib.format.open_memmap(out / "prepared.npy", "w+", np.uint32,
+                                         (n * copies, *src.prepared.shape[1:]))
+        for a in range(0, n * copies, 500):
+            prep[a:a + 500] = FusedFeatures.prepare(np.asarray(fused[a:a + 500]))
+        prep.flush()
+        del prep
     del fused
     poses = np.concatenate([np.asarray(src.poses) + [[1000.0 * c, 0, 0, 0, 0, 0, 0]]
                             for c in range(copies)])
@@ -249,10 +258,22 @@ def speed(m, feats, route, work: Path) -> dict:
         t_ret.append(t2 - t1)
         t_sift.append(t4 - t3)
         t_ver.append(t3 - t2 - (t4 - t3))
+    # the peer in the same run: the same map scored from its fused maps (no prepared rows)
+    plain = Map.load(big_dir, verify=False)
+    plain.prepared = None
+    loc_plain = Localizer(plain, feats, top_k=5)
+    t_plain = []
+    for im in imgs:
+        f = feats.extract(im[None])
+        t0 = time.perf_counter()
+        idx_p, _ = loc_plain.retrieve(f)
+        t_plain.append(time.perf_counter() - t0)
+        assert np.array_equal(idx_p, loc.retrieve(f)[0])  # the same candidates
     tot = np.add(t_ret, t_ver)   # retrieval + matching + PnP (no feature extraction)
     out["query_vs_10000"] = {"n_map": len(big), "median_ms_retrieval_plus_verification":
                              1e3 * float(np.median(tot)),
                              "median_ms_retrieval": 1e3 * float(np.median(t_ret)),
+                             "median_ms_retrieval_unprepared": 1e3 * float(np.median(t_plain)),
                              "median_ms_verification_top5": 1e3 * float(np.median(t_ver)),
                              "median_ms_cnn": 1e3 * float(np.median(t_cnn)),
                              "median_ms_query_sift": 1e3 * float(np.median(t_sift))}

@@ -25,12 +25,15 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
 
 def _cmd_map_build(args: argparse.Namespace) -> int:
     from ganloc.data import load_route
-    from ganloc.exceptions import DatasetError
+    from ganloc.exceptions import DatasetError, ParameterError
     from ganloc.localization import FusedFeatures, LocalFeatures, Map
 
     s = _settings(args)
     loc = s["localize"]
     lf = LocalFeatures.from_settings(loc)   # every setting checked before any work
+    if args.run is not None and args.weights is not None:
+        raise ParameterError("--run, --weights: give one (a run's generator and read-out, or "
+                         "pretrained weights that ship with ganloc)")
     if args.out.exists():
         raise FileExistsError(f"--out: {args.out} exists (choose a new map folder)")
     if not args.data.is_dir():
@@ -41,7 +44,7 @@ def _cmd_map_build(args: argparse.Namespace) -> int:
                            f"(conditions: {list(route.conditions)})")
     device = args.device or None
     feats = (FusedFeatures.from_run(args.run, device) if args.run is not None
-             else FusedFeatures.bundled(device))
+             else FusedFeatures.named(args.weights or "bundled", device))
     m = Map.build(route, args.condition, feats, out=args.out, local_features=lf,
                   progress=True, source={"root": str(args.data.resolve()), "kind": args.kind})
     print(f"{m}", file=sys.stderr)
@@ -143,6 +146,9 @@ def add_commands(sub: Any, formatter: Any, config_args: Any, resolve: Any) -> No
     b.add_argument("--run", type=Path, default=None, metavar="RUN_DIR",
                    help="the generator and read-out of this finished run (default: the "
                         "generator that ships with ganloc and its read-out)")
+    b.add_argument("--weights", default=None, metavar="NAME",
+                   help="pretrained weights that ship with ganloc: demo (the default), "
+                        "nordland-64x32")
     b.add_argument("--device", default=None, help="auto, cpu, cuda")
     config_args(b, None)
     b.set_defaults(func=_cmd_map_build, resolve=resolve)

@@ -26,8 +26,8 @@ from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from ganloc.exceptions import CheckpointError, MapError, ParameterError
-from ganloc.models.bundle import BUNDLE_DIR, FILES, READOUT, verify_bundle
+from ganloc.exceptions import CheckpointError, MapError, ParameterError, ShapeError
+from ganloc.models.bundle import BUNDLE_DIR, FILES, READOUT, verify_bundle, weights_dir
 
 __all__ = ["BUNDLED_READOUT", "FusedFeatures", "MapError", "Readout"]
 
@@ -254,30 +254,47 @@ class FusedFeatures:
         except (CheckpointError, OSError, KeyError, RuntimeError) as e:
             raise MapError(f"generator: {gpath} holds no loadable CycleGAN generator: "
                            f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        rname = "the read-out"
         if not isinstance(readout, Readout):
             rpath = Path(readout)
+            rname = str(rpath)
             try:
                 readout = Readout.from_dict(json.loads(rpath.read_text()), str(rpath))
             except (OSError, ValueError) as e:
                 raise MapError(f"readout: cannot read {rpath}: {e}") from None
-        return cls(gen, readout, generator_sha256=digest, source=source or str(gpath),
-                   device=device)
+        try:
+            return cls(gen, readout, generator_sha256=digest, source=source or str(gpath),
+                       device=device)
+        except (ParameterError, ShapeError) as e:
+            raise MapError(f"readout: {rname} does not fit the generator {gpath}: "
+                           f"{e}") from None
 
     @classmethod
     def bundled(cls, device: Optional[str] = None) -> FusedFeatures:
-        """The generator that ships with ganloc and the read-out fitted with it.
+        """The demo generator that ships with ganloc and the read-out fitted with it."""
+        return cls.named("bundled", device)
+
+    @classmethod
+    def named(cls, name: str, device: Optional[str] = None) -> FusedFeatures:
+        """Pretrained weights that ship with ganloc (:func:`ganloc.models.bundle.weight_names`).
+
+        Args:
+            name: ``"demo"`` (= ``"bundled"``), ``"nordland-64x32"``, ...
+            device: Torch device.
 
         Raises:
-            MapError: The bundle is missing or was changed (sha256 of its manifest).
+            MapError: An unknown name (listing the known ones), or a missing or changed
+                file of the set (its sha256 differs from the set's manifest).
         """
         try:
-            verify_bundle()
+            d = weights_dir(name)
+            man = verify_bundle(d)
         except CheckpointError as e:
-            raise MapError(f"bundled generator: {e}") from None
-        if not BUNDLED_READOUT.is_file():
-            raise MapError(f"bundled read-out: no such file: {BUNDLED_READOUT}")
-        return cls.from_files(BUNDLE_DIR / FILES[0], BUNDLED_READOUT, source="bundled",
-                              device=device)
+            raise MapError(f"weights {name!r}: {e}") from None
+        readout = d / READOUT
+        if READOUT not in man["files"] or not readout.is_file():
+            raise MapError(f"weights {name!r}: {d} has no verified read-out ({READOUT})")
+        return cls.from_files(d / FILES[0], readout, source=name, device=device)
 
     @classmethod
     def from_run(cls, run_dir: PathLike, device: Optional[str] = None) -> FusedFeatures:
@@ -304,27 +321,41 @@ class FusedFeatures:
 
     @classmethod
     def resolve(cls, source: str, device: Optional[str] = None) -> FusedFeatures:
-        """:meth:`bundled` for ``"bundled"``, else :meth:`from_run` of that directory."""
-        if source == "bundled":
-            return cls.bundled(device)
+        """:meth:`named` for a shipped weights name (or ``"bundled"``), else :meth:`from_run`."""
+        from ganloc.models.bundle import ALIASES, weight_names
+
+        if source in ALIASES or source in weight_names():
+            return cls.named(source, device)
         return cls.from_run(source, device)
 
 
-def export_readout(run_dir: PathLike, out: PathLike = BUNDLED_READOUT) -> Path:
-    """Write the read-out of a run directory (its select-layer result) as JSON, atomically."""
+#: How the demo bundle's read-out was made.
+DEMO_READOUT_COMMAND = ("ganloc select-layer --preset cpu-demo --set "
+                        "'gan.weights=\"bundled\"' && python -m "
+                        "ganloc.localization.features RUN_DIR")
+
+
+def export_readout(run_dir: PathLike, out: PathLike = BUNDLED_READOUT,
+                   command: str = DEMO_READOUT_COMMAND) -> Path:
+    """Write the read-out of a run directory (its select-layer result) as JSON, atomically.
+
+    When ``out`` lies in a weights folder (one with a ``manifest.json``), its sha256 is
+    recorded there.
+    """
+    from ganloc.models.bundle import record_file
     from ganloc.utils.files import atomic_file
 
     run = Path(run_dir)
     cfg = json.loads((run / "config.json").read_text())
     sel = json.loads((run / "select-layer" / "stage.json").read_text())["result"]
     readout = Readout.from_selection(sel, cfg["features"])
+    out = Path(out)
     with atomic_file(out) as f:
-        f.write((json.dumps({**readout.to_dict(), "command":
-                             "ganloc select-layer --preset cpu-demo --set "
-                             "'gan.weights=\"bundled\"' && python -m "
-                             "ganloc.localization.features RUN_DIR"},
+        f.write((json.dumps({**readout.to_dict(), "command": command},
                             indent=1, sort_keys=True) + "\n").encode())
-    return Path(out)
+    if (out.parent / "manifest.json").is_file():
+        record_file(out.parent, out.name)
+    return out
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -85,13 +85,21 @@ def mismatch(cfg: Mapping[str, Any], bundle: Optional[Path] = None) -> Optional[
     return _first_difference(gan_identity(cfg), man["identity"])
 
 
-def export_bundle(run_dir: Path, out: Optional[Path] = None) -> Path:
+def export_bundle(run_dir: Path, out: Optional[Path] = None, command: str = _COMMAND,
+                  description: str = "") -> Path:
     """Write a bundle from a finished run directory whose train-gan stage trained.
 
+    When the run's select-layer stage finished too, its read-out is exported beside the
+    generator (``readout.json``, :func:`ganloc.localization.features.export_readout`):
+    the pair is then a complete pretrained weights set (``gan.weights = NAME``).
+
     Args:
-        run_dir: A ``ganloc train-gan`` / ``experiment`` / ``demo`` run directory.
+        run_dir: A ``ganloc train-gan`` / ``select-layer`` / ``experiment`` / ``demo`` run
+            directory.
         out: Bundle folder (default :data:`BUNDLE_DIR`); created, files replaced
             atomically, the manifest last.
+        command: The command that reproduces the bundle (recorded in the manifest).
+        description: What the weights are for (recorded in the manifest).
 
     Returns:
         The bundle folder.
@@ -116,9 +124,20 @@ def export_bundle(run_dir: Path, out: Optional[Path] = None) -> Path:
         copy_atomic(gan / name, dest / name)
         files[name] = file_sha256(dest / name)
     man = {"identity": gan_identity(cfg), "config": res.get("config") or {},
-           "command": _COMMAND, "files": files}
+           "command": command, "files": files}
+    if description:
+        man["description"] = description
     with atomic_file(dest / "manifest.json") as f:
         f.write((json.dumps(man, indent=2, sort_keys=True) + "\n").encode())
+    try:
+        sel = json.loads((run_dir / "select-layer" / "stage.json").read_text())
+    except (OSError, ValueError):
+        sel = {}
+    if sel.get("status") == "done":
+        from ganloc.localization.features import export_readout
+        from ganloc.models.bundle import READOUT
+
+        export_readout(run_dir, dest / READOUT, command)
     return dest
 
 
@@ -130,9 +149,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--out", type=Path, default=None,
                     help=f"bundle folder (default: {BUNDLE_DIR})")
+    ap.add_argument("--command", default=_COMMAND,
+                    help="the command that reproduces the bundle (for its manifest)")
+    ap.add_argument("--description", default="", help="what the weights are for")
     args = ap.parse_args(argv)
     try:
-        print(export_bundle(args.run_dir, args.out))
+        print(export_bundle(args.run_dir, args.out, args.command, args.description))
     except ParameterError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,83 @@
+"""Pretrained weights that ship with ganloc: names, digests, read-outs that fit."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from ganloc.exceptions import CheckpointError
+from ganloc.localization import FusedFeatures, MapError, Readout
+from ganloc.models import bundle
+from ganloc.models.cyclegan import load_generator
+
+
+def test_every_shipped_set_is_complete_and_fits():
+    names = bundle.weight_names()
+    assert "demo" in names
+    for name in names:
+        d = bundle.weights_dir(name)
+        man = bundle.verify_bundle(name)   # every file's sha256
+        assert {bundle.FILES[0], bundle.READOUT} <= set(man["files"]), name
+        assert man.get("command"), f"{name}: the manifest says how to reproduce it"
+        ro = Readout.from_dict(json.loads((d / bundle.READOUT).read_text()), name)
+        gen = load_generator(d / bundle.FILES[0])
+        feats = FusedFeatures.named(name, device="cpu")
+        h, w = (ro.image_size, ro.image_size) if isinstance(ro.image_size, int) \
+            else ro.image_size
+        maps = feats.extract(np.zeros((2, h, w, 3), np.uint8))
+        assert maps.shape[0] == 2 and np.isfinite(maps).all()
+        assert feats.generator_sha256 == man["files"][bundle.FILES[0]]
+        from ganloc.features.fusion import layer_names
+
+        assert set(ro.layers) <= set(layer_names(gen)), name
+        assert sum(f.stat().st_size for f in d.iterdir()) < 20 * 2**20, name
+
+
+def test_unknown_name_lists_the_known_ones():
+    with pytest.raises(CheckpointError, match=r"unknown name 'nope'; ganloc ships .*'demo'"):
+        bundle.weights_dir("nope")
+    with pytest.raises(MapError, match=r"weights 'nope': .*unknown name"):
+        FusedFeatures.named("nope")
+    with pytest.raises(CheckpointError, match="unknown name"):
+        bundle.weights_dir("../demo")
+    assert bundle.weights_dir("bundled") == bundle.weights_dir("demo")
+
+
+@pytest.fixture()
+def fake_root(tmp_path, monkeypatch):
+    root = tmp_path / "weights"
+    shutil.copytree(bundle.BUNDLE_DIR, root / "mine")
+    monkeypatch.setattr(bundle, "WEIGHTS_ROOT", root)
+    return root
+
+
+def test_changed_file_is_refused_naming_it(fake_root):
+    assert bundle.weight_names() == ["mine"]
+    FusedFeatures.named("mine", device="cpu")
+    ro = fake_root / "mine" / bundle.READOUT
+    ro.write_text(ro.read_text().replace('"tap": "conv"', '"tap": "norm"'))
+    with pytest.raises(MapError, match=r"readout\.json is missing or differs from its sha256"):
+        FusedFeatures.named("mine")
+    (fake_root / "mine" / bundle.FILES[0]).unlink()
+    with pytest.raises(CheckpointError, match=r"latest_net_G_A\.pth is missing"):
+        bundle.verify_bundle("mine")
+
+
+def test_readout_for_other_layers_than_the_generator_is_refused(fake_root):
+    d = fake_root / "mine"
+    ro = json.loads((d / bundle.READOUT).read_text())
+    ro["layers"] = ["res9"]
+    ro["weights"] = {"res9": ro["weights"][next(iter(ro["weights"]))]}
+    (d / bundle.READOUT).write_text(json.dumps(ro))
+    bundle.record_file(d, bundle.READOUT)   # a consistent manifest: the digest is not the issue
+    with pytest.raises(MapError, match=r"readout: .*readout\.json does not fit the generator "
+                                       r".*unknown layer 'res9'"):
+        FusedFeatures.named("mine")
+    ro["layers"], ro["weights"] = ["conv1"], {"conv1": np.ones((3, 1)).tolist()}
+    (d / bundle.READOUT).write_text(json.dumps(ro))
+    bundle.record_file(d, bundle.READOUT)
+    with pytest.raises(MapError, match=r"does not fit the generator .*weights\['conv1'\]"):
+        FusedFeatures.named("mine")
