@@ -335,3 +335,24 @@ def test_pytorch_bad_checkpoints(tmp_path):
         load_netvlad(tmp_path / "x.bin")
     with pytest.raises(FileNotFoundError):
         load_netvlad(tmp_path / "missing.pth")
+
+
+# ---------------------------------------------------------------------------- issue 26.9
+def test_matlab_k_zero_and_string_average_image(tmp_path: Path, rng: np.random.Generator
+                                                ) -> None:
+    a = _matlab_arrays(rng, whiten=False)
+    p = _write_mat(tmp_path / "avg_struct.mat", a, avg=np.array("123 117 104"))
+    with pytest.raises(CheckpointError, match=r"avg_struct\.mat.*averageImage"):
+        load_netvlad(p)
+    a["assign"] = np.zeros((D, 0))
+    a["neg_centres"] = np.zeros((D, 0))
+    p = _write_mat(tmp_path / "k0_struct.mat", a)
+    with pytest.raises(CheckpointError, match=r"k0_struct\.mat"):
+        load_netvlad(p)
+
+
+def test_matlab_int_weights_refused(tmp_path: Path, rng: np.random.Generator) -> None:
+    a = _matlab_arrays(rng, whiten=False)
+    a["assign"] = np.round(a["assign"]).astype(np.int32)
+    with pytest.raises(CheckpointError, match=r"int_struct\.mat.*assignment.*int32"):
+        load_netvlad(_write_mat(tmp_path / "int_struct.mat", a))

@@ -18,8 +18,8 @@ The rule (README "Errors"): a wrong type, dtype or number of dimensions raises t
                            another format version, or built with other features
 =========================  ===========================================================
 
-:func:`check_ndim` and :func:`check_int` are the one place that decides which of these a
-bad array rank or integer option raises; every module uses them.
+:func:`check_ndim`, :func:`check_int` and :func:`check_bool` are the one place that decides
+which of these a bad array rank, integer or boolean option raises; every module uses them.
 
 This module is a leaf (it imports only NumPy and the Rust core's base classes).
 """
@@ -50,6 +50,7 @@ __all__ = [
     "NonFiniteError",
     "ParameterError",
     "ShapeError",
+    "check_bool",
     "check_int",
     "check_ndim",
 ]
@@ -103,3 +104,18 @@ def check_int(value: Any, name: str, minimum: int) -> int:
     if value < minimum:
         raise ParameterError(f"{name}: must be >= {minimum}, got {value}")
     return int(value)
+
+
+def check_bool(value: Any, name: str) -> bool:
+    """``value`` as a bool: ``True`` / ``False`` (or a NumPy bool), nothing read by truthiness.
+
+    A string such as ``"no"`` or ``"False"`` is truthy, so ``bool(value)`` would turn it
+    into ``True``; numbers and None are refused too.
+
+    Raises:
+        TypeError: Not a bool.
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name}: expected a bool (True or False), got "
+                        f"{type(value).__name__} {value!r}")
+    return bool(value)

@@ -37,6 +37,7 @@ from ganloc.exceptions import check_int
 from ganloc.utils.checkpoint import (
     CheckpointError,
     check_finite_tensors,
+    check_tensor_storage,
     load_checkpoint,
     verify_digest,
 )
@@ -45,6 +46,9 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "GeneratorLayer",
+    "MAX_BLOCKS",
+    "MAX_IMAGE_CHANNELS",
+    "MAX_NGF",
     "NLayerDiscriminator",
     "ResnetBlock",
     "ResnetGenerator",
@@ -63,6 +67,15 @@ PathLike = Union[str, "os.PathLike[str]"]
 CHECKPOINT_FORMAT = "ganloc.cyclegan"
 #: Their newest ``version``.
 CHECKPOINT_VERSION = 1
+
+# The largest generator a weights file may declare (:func:`load_generator`).
+#: ``ngf``, the filters of the first convolution: 16 times CycleGAN's 64 (4 ngf = 4096
+#: channels in the residual blocks, 151 million parameters each).
+MAX_NGF = 1024
+#: Residual blocks: 7 times CycleGAN's 9.
+MAX_BLOCKS = 64
+#: Input / output image channels (3 for RGB).
+MAX_IMAGE_CHANNELS = 16
 
 
 class ResnetBlock(nn.Module):
@@ -339,7 +352,12 @@ def _clean_state_dict(sd: Mapping[str, Any]) -> OrderedDict[str, torch.Tensor]:
 
 
 def _infer_generator_shape(sd: Mapping[str, torch.Tensor], where: str) -> tuple[int, int, int, int]:
-    """(input_nc, output_nc, ngf, n_blocks) of a generator state_dict."""
+    """(input_nc, output_nc, ngf, n_blocks) of a generator state_dict, within the limits.
+
+    Raises:
+        CheckpointError: No first / output convolution, or a size above :data:`MAX_NGF`,
+            :data:`MAX_BLOCKS`, :data:`MAX_IMAGE_CHANNELS` (naming the tensor).
+    """
     w1 = sd.get("model.1.weight")
     if w1 is None or w1.ndim != 4:
         raise CheckpointError(
@@ -347,15 +365,65 @@ def _infer_generator_shape(sd: Mapping[str, torch.Tensor], where: str) -> tuple[
             f"keys start {list(sd)[:4]})"
         )
     ngf, input_nc = int(w1.shape[0]), int(w1.shape[1])
+    if not 1 <= ngf <= MAX_NGF:
+        raise CheckpointError(
+            f"{where}: 'model.1.weight' of shape {tuple(w1.shape)}: ngf = {ngf} filters; "
+            f"expected 1..={MAX_NGF} (64 in CycleGAN)"
+        )
     blocks = {int(m.group(1)) for k in sd if (m := _RES_KEY.match(k))}
     n_blocks = len(blocks)
+    if n_blocks > MAX_BLOCKS:
+        raise CheckpointError(
+            f"{where}: {n_blocks} residual blocks ('model.N.conv_block.*' tensors); expected "
+            f"at most {MAX_BLOCKS} (9 in CycleGAN)"
+        )
     last = sd.get(f"model.{17 + n_blocks}.weight")
     if last is None or last.ndim != 4:
         raise CheckpointError(
             f"{where}: cannot find the output conv 'model.{17 + n_blocks}.weight' "
             f"for a {n_blocks}-block generator"
         )
-    return input_nc, int(last.shape[0]), ngf, n_blocks
+    output_nc = int(last.shape[0])
+    for name, t, nc in (("model.1.weight", w1, input_nc),
+                        (f"model.{17 + n_blocks}.weight", last, output_nc)):
+        if not 1 <= nc <= MAX_IMAGE_CHANNELS:
+            raise CheckpointError(
+                f"{where}: {name!r} of shape {tuple(t.shape)}: {nc} image channels; expected "
+                f"1..={MAX_IMAGE_CHANNELS} (3 for RGB)"
+            )
+    return input_nc, output_nc, ngf, n_blocks
+
+
+def _check_generator_tensors(sd: Mapping[str, torch.Tensor], where: str, input_nc: int,
+                             output_nc: int, ngf: int, n_blocks: int, dropout: bool) -> None:
+    """Every tensor of ``sd`` has the name, shape and a floating dtype of the generator.
+
+    The reference shapes come from a generator built on the ``meta`` device (no memory),
+    so nothing is allocated before the file's tensors are known to fit.
+    """
+    with torch.device("meta"):
+        want = ResnetGenerator(input_nc, output_nc, ngf, n_blocks, use_dropout=dropout)
+    desc = f"ResnetGenerator(ngf={ngf}, n_blocks={n_blocks})"
+    shapes = {k: tuple(v.shape) for k, v in want.state_dict().items()}
+    missing = [k for k in shapes if k not in sd]
+    extra = [k for k in sd if k not in shapes]
+    if missing or extra:
+        raise CheckpointError(
+            f"{where}: weights do not match a {desc}: missing tensors {missing[:4]}"
+            f"{' ...' if len(missing) > 4 else ''}, unexpected {extra[:4]}"
+            f"{' ...' if len(extra) > 4 else ''}"
+        )
+    for k, shape in shapes.items():
+        t = sd[k]
+        if tuple(t.shape) != shape:
+            raise CheckpointError(
+                f"{where}: weights do not match a {desc}: tensor {k!r} has shape "
+                f"{tuple(t.shape)}, expected {shape}"
+            )
+        if not t.is_floating_point():
+            raise CheckpointError(
+                f"{where}: tensor {k!r} has dtype {t.dtype}; expected floating-point weights"
+            )
 
 
 def load_generator(
@@ -370,6 +438,13 @@ def load_generator(
     removed first), a ganloc CycleGAN training checkpoint (the generator under ``key``), or
     an in-memory state_dict. Width, block count and channel numbers are read from the
     weights. Files are read with ``torch.load(weights_only=True)``.
+
+    Memory is bounded before anything is built: no tensor may claim more bytes than the
+    file holds for it (stride-0 or overlapping views,
+    :func:`~ganloc.utils.checkpoint.check_tensor_storage`), the width, block count and
+    channels stay within :data:`MAX_NGF`, :data:`MAX_BLOCKS`, :data:`MAX_IMAGE_CHANNELS`,
+    and every tensor's name, shape and (floating) dtype is checked against the generator
+    they describe before it is allocated.
 
     Integrity: a ganloc training checkpoint must carry its digest and match it (flipped
     bytes anywhere in its tensors are a :class:`CheckpointError`); files without one
@@ -389,12 +464,16 @@ def load_generator(
     Raises:
         FileNotFoundError: The file does not exist.
         CheckpointError: Unreadable file, a ganloc checkpoint whose digest is missing or
-            does not match, non-finite weights, or weights that do not form a generator.
+            does not match, tensors that claim more memory than the file holds, a generator
+            above the size limits, non-finite or non-float weights, or weights that do not
+            form a generator.
     """
     where = str(source) if not isinstance(source, Mapping) else "state_dict"
-    obj: Mapping[str, Any] = (
-        load_checkpoint(source, map_location) if not isinstance(source, Mapping) else source
-    )
+    if isinstance(source, Mapping):
+        check_tensor_storage(source, where)  # (a file: load_checkpoint checks it)
+        obj: Mapping[str, Any] = source
+    else:
+        obj = load_checkpoint(source, map_location)
     if obj.get("format") == CHECKPOINT_FORMAT or "digest" in obj:
         # a file the trainer wrote always has its digest; an in-memory trainer.state_dict()
         # has none yet
@@ -402,9 +481,10 @@ def load_generator(
     if key in obj and isinstance(obj[key], Mapping):
         obj = obj[key]
     sd = _clean_state_dict(obj)
-    check_finite_tensors(sd, where)
     input_nc, output_nc, ngf, n_blocks = _infer_generator_shape(sd, where)
     dropout = any(k.endswith("conv_block.6.weight") for k in sd)
+    _check_generator_tensors(sd, where, input_nc, output_nc, ngf, n_blocks, dropout)
+    check_finite_tensors(sd, where)
     g = ResnetGenerator(input_nc, output_nc, ngf, n_blocks, use_dropout=dropout)
     try:
         g.load_state_dict(sd, strict=True)

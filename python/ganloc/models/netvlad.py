@@ -46,6 +46,10 @@ from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
+    "MAX_CLUSTERS",
+    "MAX_PARAMETERS",
+    "MAX_WHITEN_DIM",
+    "MAX_WIDTH",
     "SMALL_CFG",
     "VGG16_CFG",
     "as_image_tensor",
@@ -67,6 +71,17 @@ VGG16_CFG: tuple[Union[int, str], ...] = (64, 64, "M", 128, 128, "M", 256, 256, 
 SMALL_CFG: tuple[Union[int, str], ...] = (32, "M", 64, "M", 128, "M", 128)
 
 Backbone = Literal["vgg16", "small"]
+
+# The largest sizes a spec - and so a weights file - may declare. The paper's network is
+# K = 64, width 1 (D = 512), 4096-D whitening: 149 million parameters.
+#: K: 64 times the paper's.
+MAX_CLUSTERS = 4096
+#: Backbone channel multiplier: D = 2048 for VGG16.
+MAX_WIDTH = 4.0
+#: Output dimension of the whitening: 16 times the paper's.
+MAX_WHITEN_DIM = 65536
+#: Parameters of the whole network (4 GiB of float32), 7 times the paper's.
+MAX_PARAMETERS = 1 << 30
 
 
 def _scaled_cfg(backbone: str, width: float) -> list[Union[int, str]]:
@@ -131,11 +146,16 @@ class NetVLADSpec:
         if isinstance(self.width, bool) or not (isinstance(self.width, (int, float))
                                                 and math.isfinite(self.width) and self.width > 0):
             raise ParameterError(f"width: expected a positive finite number, got {self.width!r}")
-        for name in ("clusters", "whiten_dim"):
+        if self.width > MAX_WIDTH:
+            raise ParameterError(f"width: at most {MAX_WIDTH} (D = {int(512 * MAX_WIDTH)} for "
+                                 f"VGG16), got {self.width!r}")
+        for name, low, high in (("clusters", 1, MAX_CLUSTERS), ("whiten_dim", 0, MAX_WHITEN_DIM)):
             v = getattr(self, name)
-            low = 1 if name == "clusters" else 0
-            if not isinstance(v, int) or isinstance(v, bool) or v < low:
-                raise ParameterError(f"{name}: expected an int >= {low}, got {v!r}")
+            if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high:
+                raise ParameterError(f"{name}: expected an int in {low}..={high}, got {v!r}")
+        if not isinstance(self.vlad_bias, bool):
+            raise TypeError(f"vlad_bias: expected a bool, got {type(self.vlad_bias).__name__} "
+                            f"{self.vlad_bias!r}")
         if not (isinstance(self.input_scale, (int, float)) and math.isfinite(self.input_scale)
                 and self.input_scale > 0):
             raise ParameterError(f"input_scale: expected a positive number, "
@@ -147,6 +167,40 @@ class NetVLADSpec:
             if name == "std" and min(v) <= 0:
                 raise ParameterError(f"std: expected positive values, got {v}")
             object.__setattr__(self, name, v)
+        if self.n_parameters > MAX_PARAMETERS:
+            raise ParameterError(f"clusters, width, whiten_dim: a network of {self.n_parameters:,} "
+                                 f"parameters (K = {self.clusters}, D = {self.feature_dim}, "
+                                 f"whitening to {self.whiten_dim}); at most {MAX_PARAMETERS:,}")
+
+    def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Name -> shape of every tensor of :class:`NetVLADModel`'s ``state_dict``.
+
+        Computed from the spec alone, so that a loader can check a file's tensors before
+        it builds (allocates) anything.
+        """
+        out: dict[str, tuple[int, ...]] = {}
+        i, cin = 0, 3
+        for v in _scaled_cfg(self.backbone, self.width):
+            if isinstance(v, str):
+                i += 1  # max-pool
+                continue
+            out[f"encoder.{i}.weight"] = (v, cin, 3, 3)
+            out[f"encoder.{i}.bias"] = (v,)
+            cin, i = v, i + 2  # conv + ReLU
+        k, d = self.clusters, self.feature_dim
+        out["pool.centroids"] = (k, d)
+        out["pool.conv.weight"] = (k, d, 1, 1)
+        if self.vlad_bias:
+            out["pool.conv.bias"] = (k,)
+        if self.whiten_dim:
+            out["whiten.weight"] = (self.whiten_dim, k * d)
+            out["whiten.bias"] = (self.whiten_dim,)
+        return out
+
+    @property
+    def n_parameters(self) -> int:
+        """Number of parameters of the network this spec defines."""
+        return sum(math.prod(s) for s in self.parameter_shapes().values())
 
     @property
     def feature_dim(self) -> int:

@@ -34,17 +34,28 @@ its layout, e.g. Patch-NetVLAD): a ``state_dict`` - on its own or as ``{"state_d
 convolutions (``i`` in 0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28), ``pool.centroids``
 (K x D), ``pool.conv.weight`` (K x D x 1 x 1), optional ``pool.conv.bias`` (K,,
 ``vladv2``) and an optional PCA layer ``WPCA.0.weight`` (OUT x K*D x 1 x 1, or OUT x K*D)
-with ``WPCA.0.bias`` (OUT,). ``nn.DataParallel``'s ``module.`` prefixes are removed. Loaded
+with ``WPCA.0.bias`` (OUT,). ``nn.DataParallel``'s ``module.`` is removed where it wraps the
+model (``module.encoder.0.weight``) or one of its parts (``encoder.module.0.weight``,
+``pool.module.centroids``), and nowhere else. Loaded
 with ``torch.load(..., weights_only=True)`` (NumPy scalars, as in pytorch-NetVlad's
 ``recalls``, are allowed; nothing that can run code). Inputs are normalised with the
 ImageNet statistics, as pytorch-NetVlad trains them.
 
 ``"ganloc"`` - a model written by :func:`save_netvlad` (the route-trained variant).
 
-Loading is strict: a missing, unexpected or mis-shaped tensor, a non-finite value, a
-network that is not VGG16 up to conv5_3, or a K / dimension other than one the caller
-states raises one :class:`~ganloc.utils.checkpoint.CheckpointError` naming the file, the
-layer and the expected shape. Nothing is written.
+Loading is strict: a missing, unexpected or mis-shaped tensor, weights that are not
+floating-point (complex, bool, int), a non-finite value, a network that is not VGG16 up to
+conv5_3, or a K / dimension other than one the caller states raises one
+:class:`~ganloc.utils.checkpoint.CheckpointError` naming the file, the layer and the expected
+shape. Nothing is written.
+
+Memory is bounded before anything is built: a file's tensors may claim no more bytes than
+the file holds for them (:func:`~ganloc.utils.checkpoint.check_tensor_storage`: no stride-0
+or overlapping views), and the sizes it declares - K, the backbone width, the whitening
+dimension, the parameter count - stay within :data:`~ganloc.models.netvlad.MAX_CLUSTERS`,
+:data:`~ganloc.models.netvlad.MAX_WIDTH`, :data:`~ganloc.models.netvlad.MAX_WHITEN_DIM` and
+:data:`~ganloc.models.netvlad.MAX_PARAMETERS`; every tensor's shape is checked against the
+spec before the model is allocated.
 """
 
 from __future__ import annotations
@@ -58,11 +69,19 @@ import numpy as np
 import torch
 
 from ganloc._logging import logger
-from ganloc.exceptions import ParameterError
-from ganloc.models.netvlad import VGG16_CFG, NetVLADModel, NetVLADSpec
+from ganloc.exceptions import ParameterError, check_bool
+from ganloc.models.netvlad import (
+    MAX_CLUSTERS,
+    MAX_WHITEN_DIM,
+    MAX_WIDTH,
+    VGG16_CFG,
+    NetVLADModel,
+    NetVLADSpec,
+)
 from ganloc.utils.checkpoint import (
     CheckpointError,
     check_finite_tensors,
+    check_tensor_storage,
     load_checkpoint,
     save_checkpoint,
     state_digest,
@@ -100,8 +119,16 @@ def vgg16_conv_indices() -> list[int]:
     return out
 
 
-def _vgg16_shapes(out0: int) -> list[tuple[int, int]]:
-    """(in, out) channels of VGG16's 13 convolutions scaled to ``out0`` channels in conv1_1."""
+def _vgg16_shapes(out0: int, where: str, tensor: str) -> list[tuple[int, int]]:
+    """(in, out) channels of VGG16's 13 convolutions scaled to ``out0`` channels in conv1_1.
+
+    Raises:
+        CheckpointError: ``out0`` (read from ``tensor`` of the file ``where``) is 0 or above
+            64 * :data:`~ganloc.models.netvlad.MAX_WIDTH`.
+    """
+    if not 1 <= out0 <= 64 * MAX_WIDTH:
+        raise CheckpointError(f"{where}: {tensor}: {out0} output channels in conv1_1; expected "
+                              f"1..={int(64 * MAX_WIDTH)} (64 for VGG16)")
     spec = NetVLADSpec(backbone="vgg16", width=out0 / 64.0)
     chans = [max(1, int(round(v * spec.width))) for v in VGG16_CFG if not isinstance(v, str)]
     return list(zip([3, *chans[:-1]], chans))
@@ -150,29 +177,59 @@ def detect_format(path: PathLike) -> str:
 
 # ---------------------------------------------------------------------------- shared checks
 def _expect(arr: Any, shape: Sequence[int], where: str, what: str) -> np.ndarray:
-    """``arr`` as a float32 array of exactly ``shape``, else a CheckpointError naming it."""
+    """``arr`` as a float32 array of exactly ``shape``, else a CheckpointError naming it.
+
+    The dtype and shape are checked before anything is copied; weights must be real
+    floating-point numbers (not complex, bool or integer).
+    """
     if isinstance(arr, torch.Tensor):
-        a = arr.detach().cpu().float().numpy()
+        dtype: Any = arr.dtype
+        ok = arr.is_floating_point()
     else:
         try:
-            a = np.asarray(arr)
+            arr = np.asarray(arr)
         except Exception as e:  # pragma: no cover - objects numpy cannot convert
             raise CheckpointError(f"{where}: {what}: not an array ({e})") from e
-        if a.dtype.kind not in "fiu":
-            raise CheckpointError(f"{where}: {what}: expected a numeric array of shape "
-                                  f"{tuple(shape)}, got dtype {a.dtype}")
-    if tuple(a.shape) != tuple(shape):
+        dtype, ok = arr.dtype, arr.dtype.kind == "f"
+    if not ok:
+        raise CheckpointError(f"{where}: {what}: expected floating-point weights of shape "
+                              f"{tuple(shape)}, got dtype {dtype}")
+    if tuple(arr.shape) != tuple(shape):
         raise CheckpointError(f"{where}: {what}: expected shape {tuple(shape)}, got "
-                              f"{tuple(a.shape)}")
-    a = a.astype(np.float32)
+                              f"{tuple(arr.shape)}")
+    a = (arr.detach().cpu().float().numpy() if isinstance(arr, torch.Tensor)
+         else arr.astype(np.float32))
     if not np.isfinite(a).all():
         raise CheckpointError(f"{where}: {what}: holds NaN/Inf values: corrupted weights")
     return a
 
 
+def _spec(where: str, **kw: Any) -> NetVLADSpec:
+    """``NetVLADSpec(**kw)`` of the network in the file ``where``; a CheckpointError naming it."""
+    try:
+        return NetVLADSpec(**kw)
+    except (ParameterError, TypeError) as e:
+        raise CheckpointError(f"{where}: the network it holds is not a valid NetVLAD: "
+                              f"{e}") from e
+
+
+def _check_clusters(k: int, where: str, tensor: str) -> None:
+    if not 1 <= k <= MAX_CLUSTERS:
+        raise CheckpointError(f"{where}: {tensor}: K = {k} clusters; expected 1..={MAX_CLUSTERS}")
+
+
+def _check_whiten(dim: int, where: str, tensor: str) -> None:
+    if not 1 <= dim <= MAX_WHITEN_DIM:
+        raise CheckpointError(f"{where}: {tensor}: a whitening to {dim} dimensions; expected "
+                              f"1..={MAX_WHITEN_DIM}")
+
+
 def _finish(spec: NetVLADSpec, state: dict[str, torch.Tensor], where: str,
             clusters: Optional[int], whiten_dim: Optional[int]) -> NetVLADModel:
-    """Check the stated K / output dimension, then load ``state`` strictly into a model."""
+    """Check the stated K / output dimension and every tensor's shape, then build and load.
+
+    The model is allocated only after every check, and ``state`` is loaded strictly.
+    """
     if clusters is not None and clusters != spec.clusters:
         raise CheckpointError(f"{where}: the NetVLAD layer has K = {spec.clusters} clusters, "
                               f"expected {clusters}")
@@ -181,16 +238,16 @@ def _finish(spec: NetVLADSpec, state: dict[str, torch.Tensor], where: str,
                               f"{' (whitened)' if spec.whiten_dim else ' (no whitening layer)'}"
                               f", expected {whiten_dim}")
     check_finite_tensors(state, where)
-    model = NetVLADModel(spec)
-    want = model.state_dict()
+    want = spec.parameter_shapes()
     missing = sorted(set(want) - set(state))
     extra = sorted(set(state) - set(want))
     if missing or extra:  # pragma: no cover - the format readers fill every tensor
         raise CheckpointError(f"{where}: tensors missing {missing} / unexpected {extra}")
-    for k, v in want.items():
-        if tuple(state[k].shape) != tuple(v.shape):  # pragma: no cover - checked by readers
-            raise CheckpointError(f"{where}: {k}: expected shape {tuple(v.shape)}, got "
+    for k, shape in want.items():
+        if tuple(state[k].shape) != shape:  # pragma: no cover - checked by readers
+            raise CheckpointError(f"{where}: {k}: expected shape {shape}, got "
                                   f"{tuple(state[k].shape)}")
+    model = NetVLADModel(spec)  # only now: every size is bounded and every shape checked
     model.load_state_dict(state, strict=True)
     return model.eval()
 
@@ -242,6 +299,7 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
         CheckpointError: Unreadable, truncated, another network, or a mis-shaped tensor.
         ImportError: scipy is not installed (``pip install ganloc[netvlad]``).
     """
+    check_bool(whiten, "whiten")
     p = Path(path)
     where = str(p)
     if not p.is_file():
@@ -298,10 +356,10 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
 
     w0 = _weights(convs[0][1])
     out0 = int(w0[0].shape[-1]) if w0 and w0[0].ndim == 4 else -1
-    if out0 < 1:
+    if out0 < 0:
         raise CheckpointError(f"{where}: {names[0]}: expected weights S x S x 3 x OUT, got "
                               f"{[tuple(x.shape) for x in w0]}")
-    io_ch = _vgg16_shapes(out0)
+    io_ch = _vgg16_shapes(out0, where, f"{names[0]} filters")
     state: dict[str, torch.Tensor] = {}
     for (_, ly), name, idx, (cin, cout) in zip(convs, names, vgg16_conv_indices(), io_ch):
         w = _weights(ly)
@@ -322,6 +380,7 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
     vw = _weights(layers[vlad_i])
     vname = _str(layers[vlad_i], "name") or f"layers[{vlad_i}]"
     k = int(vw[0].shape[1])
+    _check_clusters(k, where, f"{vname} assignment filters (D x K)")
     assign = _expect(vw[0], (d, k), where, f"{vname} assignment filters (D x K)")
     neg_c = _expect(vw[1], (d, k), where, f"{vname} negated centres (D x K)")
     state["pool.conv.weight"] = torch.from_numpy(np.ascontiguousarray(assign.T)[:, :, None, None])
@@ -340,12 +399,13 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
                                       f"(1 x 1 x {k * d} x OUT, OUT), got "
                                       f"{[tuple(x.shape) for x in ww]}")
             full = tuple(int(n) for n in ww[0].shape)
-            w2: np.ndarray = ww[0].reshape(full[-2], full[-1])  # drop the 1 x 1 of a conv
-            if full[-2] != k * d or w2.size != ww[0].size:
+            if full[-2] != k * d or full[-2] * full[-1] != ww[0].size:
                 raise CheckpointError(f"{where}: {wname} whitening matrix (K*D x OUT): "
                                       f"expected shape ({k * d}, OUT) for K = {k}, D = {d}, "
                                       f"got {full}")
+            w2: np.ndarray = ww[0].reshape(full[-2], full[-1])  # drop the 1 x 1 of a conv
             wdim = int(w2.shape[1])
+            _check_whiten(wdim, where, f"{wname} whitening matrix (K*D x OUT)")
             wm = _expect(w2, (k * d, wdim), where, f"{wname} whitening matrix (K*D x OUT)")
             wb = _expect(ww[1].reshape(-1) if ww[1].size == wdim else ww[1], (wdim,), where,
                          f"{wname} whitening bias")
@@ -357,8 +417,12 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
 
     meta = _field(net, "meta", where, "net")
     norm = _field(meta, "normalization", where, "net.meta")
-    avg = np.asarray(_field(norm, "averageImage", where, "net.meta.normalization"),
-                     dtype=np.float64)
+    avg = np.asarray(_field(norm, "averageImage", where, "net.meta.normalization"))
+    if avg.dtype.kind not in "fiu":
+        raise CheckpointError(f"{where}: net.meta.normalization.averageImage: expected an RGB "
+                              f"mean of numbers (3,) or (H, W, 3), got dtype {avg.dtype}"
+                              f"{f' ({avg.item()!r})' if avg.size == 1 else ''}")
+    avg = avg.astype(np.float64)
     if avg.ndim >= 1 and avg.shape[-1] == 3 and avg.size >= 3:
         pix = avg.reshape(-1, 3)
         if not np.allclose(pix, pix[0]):
@@ -370,9 +434,8 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
                               f"mean (3,) or (H, W, 3), got shape {avg.shape}")
     if not all(np.isfinite(mean)):
         raise CheckpointError(f"{where}: net.meta.normalization.averageImage is not finite")
-    spec = NetVLADSpec(backbone="vgg16", width=out0 / 64.0, clusters=k, vlad_bias=False,
-                       whiten_dim=wdim, input_scale=255.0, mean=mean,  # type: ignore[arg-type]
-                       std=(1.0, 1.0, 1.0))
+    spec = _spec(where, backbone="vgg16", width=out0 / 64.0, clusters=k, vlad_bias=False,
+                 whiten_dim=wdim, input_scale=255.0, mean=mean, std=(1.0, 1.0, 1.0))
     logger.info("netvlad: %s: MATLAB VGG16 NetVLAD, K = %d, D = %d, whitening %s", where, k, d,
                 wdim or "none")
     return _finish(spec, state, where, clusters, whiten_dim)
@@ -391,16 +454,32 @@ def _numpy_safe_globals() -> list[Any]:
 def _torch_load(p: Path) -> Any:
     try:
         with torch.serialization.safe_globals(_numpy_safe_globals()):
-            return torch.load(p, map_location="cpu", weights_only=True)
+            obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # RuntimeError, UnpicklingError, EOFError, zip errors, ...
         raise CheckpointError(f"{p}: cannot be loaded as a weights-only PyTorch checkpoint "
                               f"(truncated, corrupted or holding objects other than tensors): "
                               f"{str(e).splitlines()[0] if str(e) else type(e).__name__}"
                               ) from e
+    check_tensor_storage(obj, str(p))
+    return obj
+
+
+#: The parts of a NetVLAD model that pytorch-NetVlad may wrap in ``nn.DataParallel``.
+_PARALLEL_PARTS = ("encoder", "pool", "WPCA")
 
 
 def _strip_parallel(key: str) -> str:
-    return ".".join(part for part in key.split(".") if part != "module")
+    """``key`` without ``nn.DataParallel``'s ``module.``, where DataParallel puts it.
+
+    That is as a prefix (the whole model wrapped) or right after the name of one of
+    :data:`_PARALLEL_PARTS` (that part wrapped); a ``module`` anywhere else stays.
+    """
+    parts = key.split(".")
+    if parts[0] == "module" and len(parts) > 1:
+        parts = parts[1:]
+    if len(parts) > 2 and parts[0] in _PARALLEL_PARTS and parts[1] == "module":
+        parts = [parts[0], *parts[2:]]
+    return ".".join(parts)
 
 
 def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int] = None,
@@ -423,6 +502,7 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
         CheckpointError: Unreadable, truncated, another network, a missing, unexpected or
             mis-shaped tensor.
     """
+    check_bool(whiten, "whiten")
     p = Path(path)
     where = str(p)
     if obj is None:
@@ -435,7 +515,14 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
     sd = obj.get("state_dict", obj)
     if not isinstance(sd, Mapping):
         raise CheckpointError(f"{where}: 'state_dict' is a {type(sd).__name__}, not a dict")
-    tensors = {_strip_parallel(str(k)): v for k, v in sd.items()}
+    check_tensor_storage(sd, where)  # (again, for an ``obj`` from elsewhere: nothing is copied)
+    tensors: dict[str, Any] = {}
+    for key, v in sd.items():
+        name = _strip_parallel(str(key))
+        if name in tensors:
+            raise CheckpointError(f"{where}: two tensors are {name!r} once nn.DataParallel's "
+                                  f"'module.' is removed (one of them {key!r})")
+        tensors[name] = v
     bad = [k for k, v in tensors.items() if not isinstance(v, torch.Tensor)]
     if bad:
         raise CheckpointError(f"{where}: state_dict entries {bad[:5]} are not tensors")
@@ -454,9 +541,10 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
     if "encoder.0.weight" not in tensors:
         raise CheckpointError(f"{where}: missing tensor 'encoder.0.weight' (expected shape "
                               "(64, 3, 3, 3), VGG16's conv1_1)")
-    out0 = int(tensors["encoder.0.weight"].shape[0])
+    w0 = tensors["encoder.0.weight"]
+    out0 = int(w0.shape[0]) if w0.ndim >= 1 else -1
     state: dict[str, torch.Tensor] = {}
-    io_ch = _vgg16_shapes(out0)
+    io_ch = _vgg16_shapes(out0, where, "encoder.0.weight")
     for i, (cin, cout) in zip(idx, io_ch):
         state[f"encoder.{i}.weight"] = get(f"encoder.{i}.weight", (cout, cin, 3, 3))
         state[f"encoder.{i}.bias"] = get(f"encoder.{i}.bias", (cout,))
@@ -468,6 +556,7 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
                               f"{where}: pool.centroids: expected shape (K, {d}), got "
                               f"{tuple(cent.shape)}")
     k = int(cent.shape[0])
+    _check_clusters(k, where, "pool.centroids")
     state["pool.centroids"] = get("pool.centroids", (k, d))
     state["pool.conv.weight"] = get("pool.conv.weight", (k, d, 1, 1))
     has_bias = "pool.conv.bias" in tensors
@@ -481,6 +570,7 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
             raise CheckpointError(f"{where}: missing tensor 'WPCA.0.weight' (expected shape "
                                   f"(OUT, {k * d}, 1, 1)); has {sorted(wkeys)}")
         wdim = int(w.shape[0]) if w.ndim >= 1 else 0
+        _check_whiten(wdim, where, "WPCA.0.weight")
         shape = (wdim, k * d, 1, 1) if w.ndim == 4 else (wdim, k * d)
         state["whiten.weight"] = get("WPCA.0.weight", shape).reshape(wdim, k * d)
         state["whiten.bias"] = get("WPCA.0.bias", (wdim,))
@@ -491,8 +581,8 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
         raise CheckpointError(f"{where}: unexpected tensors {extra[:6]}"
                               f"{' ...' if len(extra) > 6 else ''}: not VGG16 cropped at "
                               "conv5_3 + NetVLAD (+ WPCA)")
-    spec = NetVLADSpec(backbone="vgg16", width=out0 / 64.0, clusters=k, vlad_bias=has_bias,
-                       whiten_dim=wdim)
+    spec = _spec(where, backbone="vgg16", width=out0 / 64.0, clusters=k, vlad_bias=has_bias,
+                 whiten_dim=wdim)
     logger.info("netvlad: %s: pytorch-NetVlad VGG16, K = %d, D = %d, whitening %s", where, k,
                 d, wdim or "none")
     return _finish(spec, state, where, clusters, whiten_dim)
@@ -525,21 +615,23 @@ def save_netvlad(path: PathLike, model: NetVLADModel,
 
 def _load_ganloc(obj: Mapping[str, Any], where: str, clusters: Optional[int],
                  whiten_dim: Optional[int]) -> NetVLADModel:
+    """A :func:`save_netvlad` file (its tensors' storage already checked by the caller)."""
     verify_digest(obj, where)
     if "spec" not in obj or "model" not in obj:
         raise CheckpointError(f"{where}: a ganloc NetVLAD checkpoint without spec / model")
+    if not isinstance(obj["spec"], Mapping) or not isinstance(obj["model"], Mapping):
+        raise CheckpointError(f"{where}: spec / model are not dicts")
     try:
         spec = NetVLADSpec.from_dict(obj["spec"])
     except (ParameterError, TypeError) as e:
         raise CheckpointError(f"{where}: bad NetVLAD spec: {e}") from e
-    want = NetVLADModel(spec).state_dict()
+    want = spec.parameter_shapes()  # from the spec alone: nothing is allocated yet
     sd = obj["model"]
-    for key, v in want.items():
+    for key, shape in want.items():
         if key not in sd:
-            raise CheckpointError(f"{where}: missing tensor {key!r} (expected shape "
-                                  f"{tuple(v.shape)})")
-    state = {key: torch.from_numpy(_expect(sd[key], tuple(v.shape), where, key))
-             for key, v in want.items()}
+            raise CheckpointError(f"{where}: missing tensor {key!r} (expected shape {shape})")
+    state = {key: torch.from_numpy(_expect(sd[key], shape, where, key))
+             for key, shape in want.items()}
     extra = sorted(set(sd) - set(want))
     if extra:
         raise CheckpointError(f"{where}: unexpected tensors {extra[:6]}")
@@ -570,6 +662,7 @@ def load_netvlad(path: PathLike, format: str = "auto", *, whiten: bool = True,
     """
     from ganloc.utils import resolve_device
 
+    check_bool(whiten, "whiten")
     if format not in FORMATS:
         raise ParameterError(f"format: expected one of {list(FORMATS)}, got {format!r}")
     p = Path(path)

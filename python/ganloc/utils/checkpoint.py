@@ -18,8 +18,8 @@ import torch
 
 from ganloc.exceptions import CheckpointError
 
-__all__ = ["CheckpointError", "check_finite_tensors", "load_checkpoint", "save_checkpoint",
-           "state_digest", "verify_digest"]
+__all__ = ["CheckpointError", "check_finite_tensors", "check_tensor_storage", "load_checkpoint",
+           "save_checkpoint", "state_digest", "verify_digest"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -80,7 +80,65 @@ def load_checkpoint(
                               f"(truncated, corrupted or unsafe): {e}") from e
     if not isinstance(obj, dict):
         raise CheckpointError(f"{p}: expected a dict checkpoint, got {type(obj).__name__}")
+    check_tensor_storage(obj, str(p))
     return obj
+
+
+def _tensors(obj: Any, prefix: str = "") -> Any:
+    """(path, tensor) of every tensor in a nested state; paths join keys with ``/``."""
+    if isinstance(obj, torch.Tensor):
+        yield prefix, obj
+    elif isinstance(obj, Mapping):
+        for k, v in obj.items():
+            yield from _tensors(v, f"{prefix}/{k}" if prefix else str(k))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _tensors(v, f"{prefix}/{i}" if prefix else str(i))
+
+
+def check_tensor_storage(obj: Any, where: str) -> None:
+    """Reject tensors that claim more bytes than the file holds for them.
+
+    A saved tensor is a view (shape, strides, offset) of a storage whose bytes the file
+    holds. A stride-0 view (``torch.zeros(1).expand(2_000_000, 512)``) or views of one
+    storage that overlap claim more elements than those bytes: a few KB on disk that
+    become gigabytes as soon as anything copies them. Per storage, the bytes its distinct
+    views claim (``numel * element_size``; a view repeated under several keys counts once)
+    must fit in ``untyped_storage().nbytes()``, so everything a loader builds from the
+    tensors is bounded by the size of the file. Nothing is copied.
+
+    Args:
+        obj: A loaded checkpoint: nested dicts / lists / tuples of tensors and plain values.
+        where: How to name the file in errors.
+
+    Raises:
+        CheckpointError: Naming the file and the first tensor (``key/subkey`` path) whose
+            claim exceeds its storage, or a sparse (not strided) tensor.
+    """
+    used: dict[Any, int] = {}
+    seen: set[Any] = set()
+    for name, t in _tensors(obj):
+        if t.layout != torch.strided:
+            raise CheckpointError(f"{where}: tensor {name!r} has layout {t.layout}; expected "
+                                  "dense (strided) tensors")
+        n = t.numel()
+        if n == 0 or t.device.type == "meta":
+            continue
+        st = t.untyped_storage()
+        sid = (st.device.type, st.data_ptr(), st.nbytes())
+        view = (sid, t.storage_offset(), tuple(t.shape), t.stride(), t.dtype)
+        if view in seen:
+            continue
+        seen.add(view)
+        need = n * t.element_size()
+        used[sid] = used.get(sid, 0) + need
+        if used[sid] > st.nbytes():
+            what = ("a stride-0 or overlapping view" if need > st.nbytes()
+                    else "overlapping the tensors before it in one storage")
+            raise CheckpointError(
+                f"{where}: tensor {name!r} of shape {tuple(t.shape)} claims {need} bytes but "
+                f"the file holds {st.nbytes()} for its storage ({what}): refusing a file "
+                "that declares more memory than it contains")
 
 
 def state_digest(obj: Any, h: Optional[Any] = None) -> str:
