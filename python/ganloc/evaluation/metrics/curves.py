@@ -16,7 +16,13 @@ import numpy.typing as npt
 import ganloc._core as _core
 from ganloc._logging import logger
 from ganloc.evaluation.metrics.ground_truth import _F64, _I64, GroundTruth, _resolve_gt
-from ganloc.exceptions import GanlocValueError, ParameterError, ShapeError, check_ndim
+from ganloc.exceptions import (
+    GanlocValueError,
+    ParameterError,
+    ShapeError,
+    check_bool,
+    check_ndim,
+)
 
 __all__ = ["PRCurve", "Protocol", "best_matches", "binary_pr_curve", "pr_curve",
            "pr_from_matches"]
@@ -145,7 +151,8 @@ def best_matches(
         TypeError: Wrong dtype. ShapeError: Not 2-D or empty. NonFiniteError: NaN/Inf.
     """
     s = _as_scores(scores, "scores", 2)
-    scan = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better), threads=threads)
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
+    scan = _core.pr_scan_rows(s, None, higher_is_better=higher_is_better, threads=threads)
     return scan.best_index, scan.best_score
 
 
@@ -202,9 +209,10 @@ def pr_from_matches(
     idx: Union[_I64, npt.NDArray[np.uint64]] = (
         np.ascontiguousarray(bi, dtype=np.uint64) if bi.dtype.kind == "u" and bi.dtype.itemsize == 8
         else np.ascontiguousarray(bi, dtype=np.int64))
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
     raw = _core.pr_matches_curve(
         idx, np.ascontiguousarray(cf, dtype=np.float64),
-        g._core_args(), higher_is_better=bool(higher_is_better), protocol=protocol)
+        g._core_args(), higher_is_better=higher_is_better, protocol=protocol)
     curve = _make_curve(raw, protocol, higher_is_better,
                         n_ignored=int(np.sum(raw.outcome == -2)))
     if curve.n_relevant == 0:
@@ -259,17 +267,18 @@ def pr_curve(
         ([0.7, 0.8, 0.9], [0.6666666666666666, 1.0, 1.0, 1.0], [1.0, 1.0, 0.5, 0.0])
     """
     protocol = _check_protocol(protocol)  # type: ignore[assignment]
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
     s = _as_scores(scores, "scores", 2)
     g = _resolve_gt(gt, soft, s.shape)
     if protocol == "multi":
-        raw = _core.pr_multi_curve(s, g._core_args(), higher_is_better=bool(higher_is_better),
+        raw = _core.pr_multi_curve(s, g._core_args(), higher_is_better=higher_is_better,
                                    binned=binned, threads=threads)
         n_ign = g.n_ignored_pairs if g.has_soft else 0
         return _make_curve(raw, "multi", higher_is_better, n_ignored=n_ign)
     if binned is not None:
         raise ParameterError(f"binned: only the 'multi' protocol is binned (protocol={protocol!r} "
                              f"sweeps one score per query)")
-    scan = _core.pr_scan_rows(s, None, higher_is_better=bool(higher_is_better), threads=threads)
+    scan = _core.pr_scan_rows(s, None, higher_is_better=higher_is_better, threads=threads)
     return pr_from_matches(scan.best_index, scan.best_score, g,
                            higher_is_better=higher_is_better, protocol=protocol)
 
@@ -312,7 +321,8 @@ def binary_pr_curve(
         raise ShapeError(f"y_true: must have the shape of y_score {s.shape}, got {y.shape}")
     if not y.any():
         raise GanlocValueError("y_true: has no positive label, so recall is undefined")
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
     raw = _core.pr_binary_curve(s, np.ascontiguousarray(y),
-                                higher_is_better=bool(higher_is_better), binned=binned,
+                                higher_is_better=higher_is_better, binned=binned,
                                 threads=threads)
     return _make_curve(raw, "binary", higher_is_better)

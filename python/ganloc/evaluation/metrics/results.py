@@ -28,7 +28,7 @@ from ganloc.evaluation.metrics.scalars import (
     max_f1,
     recall_at_100_precision,
 )
-from ganloc.exceptions import GanlocValueError, ParameterError
+from ganloc.exceptions import GanlocValueError, ParameterError, check_bool
 
 __all__ = ["EvalResult", "evaluate", "evaluate_matches"]
 
@@ -143,7 +143,8 @@ def evaluate(
     k = _check_ks(ks)
     s = _as_scores(scores, "scores", 2)
     g = _resolve_gt(gt, soft, s.shape)
-    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
+    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=higher_is_better,
                               threads=threads)
     idx, val, rank = scan.best_index, scan.best_score, scan.rank
     if protocol == "multi":

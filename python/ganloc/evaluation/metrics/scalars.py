@@ -11,7 +11,7 @@ import numpy.typing as npt
 import ganloc._core as _core
 from ganloc.evaluation.metrics.curves import PRCurve, _as_scores
 from ganloc.evaluation.metrics.ground_truth import _F64, _I64, GroundTruth, _resolve_gt
-from ganloc.exceptions import GanlocValueError, ParameterError
+from ganloc.exceptions import GanlocValueError, ParameterError, check_bool
 
 __all__ = ["auc_pr", "average_precision", "extended_precision", "max_f1",
            "recall_at_100_precision", "recall_at_k"]
@@ -134,6 +134,7 @@ def recall_at_k(
     k = _check_ks(ks)
     s = _as_scores(scores, "scores", 2)
     g = _resolve_gt(gt, soft, s.shape)
-    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=bool(higher_is_better),
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
+    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=higher_is_better,
                               threads=threads)
     return _recall_from_ranks(scan.rank, k)
