@@ -30,7 +30,11 @@ __all__ = [
     "quat_to_matrix",
     "rotation_error_deg",
     "se3_from_xyzrpy",
+    "stable_norm",
 ]
+
+# Below this, squares may have lost bits to underflow (1e-154 ** 2 is subnormal).
+_NORM_TINY = 1e-140
 
 
 def _as_float(a: object, name: str, last: int | tuple[int, ...]) -> np.ndarray:
@@ -41,6 +45,37 @@ def _as_float(a: object, name: str, last: int | tuple[int, ...]) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise NonFiniteError(f"{name}: contains NaN or Inf")
     return arr
+
+
+def stable_norm(a: object, axis: int | None = None, keepdims: bool = False) -> np.ndarray:
+    """The 2-norm of ``np.linalg.norm(a, axis=axis, keepdims=keepdims)``, without overflow.
+
+    ``np.linalg.norm`` squares the values, so ``(1e200, 1e200)`` gives ``inf`` (and
+    ``(1e-200, 0)`` gives 0). Where that happens - a result that is not finite or below
+    1e-140 - the norm is recomputed as ``m * ||a / m||`` with ``m = max |a|``; everywhere
+    else the result is ``np.linalg.norm``'s, bit for bit. Infinite inputs give ``inf``.
+
+    Args:
+        a: Values (converted to float64).
+        axis: The axis to take the norm over (None: all values).
+        keepdims: Keep the reduced axis with size 1.
+
+    Returns:
+        The norms as a float64 array (0-d for ``axis=None`` without ``keepdims``).
+    """
+    x = np.asarray(a, dtype=np.float64)
+    with np.errstate(over="ignore", under="ignore"):
+        n = np.asarray(np.linalg.norm(x, axis=axis, keepdims=True), dtype=np.float64)
+    redo = ~np.isfinite(n) | (n < _NORM_TINY)
+    if np.any(redo) and x.size:
+        m = np.max(np.abs(x), axis=axis, keepdims=True)
+        with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
+            scaled = m * np.linalg.norm(x / np.where(m > 0, m, 1.0), axis=axis, keepdims=True)
+        scaled = np.where(np.isinf(m), np.inf, scaled)
+        n = np.where(redo, scaled, n)
+    if keepdims:
+        return n
+    return n.reshape(()) if axis is None else np.squeeze(n, axis=axis)
 
 
 def normalize_quat(q: np.ndarray) -> np.ndarray:
@@ -56,7 +91,7 @@ def normalize_quat(q: np.ndarray) -> np.ndarray:
         ParameterError: If a quaternion has (near) zero norm.
     """
     q = _as_float(q, "q", 4)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n = stable_norm(q, axis=-1, keepdims=True)  # (1e200, 1e200, 0, 0) is a rotation too
     if np.any(n < 1e-12):
         raise ParameterError("q: zero-norm quaternion")
     out: np.ndarray = q / n

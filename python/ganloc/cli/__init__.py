@@ -467,9 +467,14 @@ def _cmd_eval_pose(args: argparse.Namespace) -> int:
 
     from ganloc.data.folder import read_poses_csv
     from ganloc.evaluation.pose import evaluate_poses
+    from ganloc.exceptions import DatasetError
 
     pred = read_poses_csv(args.predicted)
     gt = read_poses_csv(args.ground_truth)
+    for path, poses in ((args.predicted, pred), (args.ground_truth, gt)):
+        if not poses:
+            raise DatasetError(f"{path}: no poses (only the header "
+                               "name,x,y,z,qw,qx,qy,qz)")
     missing = sorted(set(gt) - set(pred))
     if missing:
         raise ValueError(f"{args.predicted}: no pose for {len(missing)} ground-truth images, "

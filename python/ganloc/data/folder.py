@@ -48,6 +48,7 @@ from ganloc.data.base import Route, atomic_directory
 from ganloc.data.depth import DEPTH_EXTENSIONS, validate_intrinsics, write_depth_png
 from ganloc.data.images import PathLike, Size, resize_image, size_hw
 from ganloc.exceptions import DatasetError, DatasetNotFoundError
+from ganloc.geometry import stable_norm
 
 __all__ = ["IMAGE_EXTENSIONS", "POSES_HEADER", "list_images", "load_folder",
            "read_intrinsics_json", "read_poses_csv", "save_folder", "write_poses_csv"]
@@ -78,20 +79,33 @@ def read_poses_csv(path: PathLike) -> dict[str, np.ndarray]:
     """Parse a ``poses.csv`` file into ``name -> (7,) float64 [x, y, z, qw, qx, qy, qz]``.
 
     Args:
-        path: The CSV file (header ``name,x,y,z,qw,qx,qy,qz``; extra columns after are ignored).
+        path: The CSV file: UTF-8 text (a leading byte-order mark is skipped), header
+            ``name,x,y,z,qw,qx,qy,qz``; extra columns after are ignored.
 
     Returns:
-        Mapping from the ``name`` column to the pose row (quaternion normalised, ``w >= 0``).
+        Mapping from the ``name`` column to the pose row (quaternion normalised, ``w >= 0``;
+        any finite non-zero quaternion, ``(1e200, 1e200, 0, 0)`` too). Empty for a file
+        with only the header.
 
     Raises:
-        DatasetError: Wrong header, wrong column count, non-numeric or non-finite values,
-            zero quaternion or duplicated name; the message names the file and line.
+        DatasetError: Not UTF-8 text (e.g. UTF-16) or not CSV, wrong header, wrong column
+            count, non-numeric or non-finite values, zero quaternion or duplicated name; the
+            message names the file (and the line).
     """
     p = Path(path)
     if not p.is_file():
         raise DatasetNotFoundError(f"pose file not found: {p}")
+    try:
+        return _read_poses(p)
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{p}: not UTF-8 text (save the CSV as UTF-8): {e}") from None
+    except csv.Error as e:
+        raise DatasetError(f"{p}: not a readable CSV file: {e}") from None
+
+
+def _read_poses(p: Path) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
-    with open(p, newline="", encoding="utf-8") as f:
+    with open(p, newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)
         try:
             header = next(reader)
@@ -117,7 +131,7 @@ def read_poses_csv(path: PathLike) -> dict[str, np.ndarray]:
                                    f"{row[1:8]}") from None
             if not np.all(np.isfinite(vals)):
                 raise DatasetError(f"{p}, line {line}: NaN or Inf in pose")
-            qn = np.linalg.norm(vals[3:])
+            qn = stable_norm(vals[3:])
             if qn < 1e-9:
                 raise DatasetError(f"{p}, line {line}: zero-norm quaternion")
             if name in out:

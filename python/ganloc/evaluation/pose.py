@@ -23,7 +23,7 @@ import numpy as np
 
 import ganloc.viz as viz
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
-from ganloc.geometry import rotation_error_deg
+from ganloc.geometry import rotation_error_deg, stable_norm
 
 __all__ = [
     "PoseErrors",
@@ -73,7 +73,7 @@ def check_poses(poses: Any, name: str = "poses", *, allow_empty: bool = False) -
         rows = np.flatnonzero(bad)
         raise NonFiniteError(f"{name}: {rows.size} pose(s) contain NaN/inf, first at row "
                              f"{int(rows[0])}: {arr[rows[0]].tolist()}")
-    norms = np.linalg.norm(arr[:, 3:], axis=1)
+    norms = stable_norm(arr[:, 3:], axis=1)
     zero = norms < _QUAT_EPS
     if zero.any():
         rows = np.flatnonzero(zero)
@@ -99,10 +99,25 @@ def translation_errors(pred: Any, gt: Any) -> np.ndarray:
         gt: (N, 7) ground-truth poses.
 
     Returns:
-        (N,) float64 errors in the poses' unit (metres).
+        (N,) float64 errors in the poses' unit (metres), exact for any finite positions
+        (no overflow of the squares).
+
+    Raises:
+        NonFiniteError: An error beyond the float64 range (positions ~1e308 apart).
     """
     p, g = _pair(pred, gt)
-    return np.asarray(np.linalg.norm(p[:, :3] - g[:, :3], axis=1))
+    with np.errstate(over="ignore"):
+        d = p[:, :3] - g[:, :3]
+    over = ~np.isfinite(d).all(axis=1)
+    d[over] = 0.5 * p[over, :3] - 0.5 * g[over, :3]  # halved: no overflow, the same direction
+    err = stable_norm(d, axis=1)
+    with np.errstate(over="ignore"):
+        err[over] *= 2.0
+    if not np.isfinite(err).all():
+        row = int(np.flatnonzero(~np.isfinite(err))[0])
+        raise NonFiniteError(f"pred and gt: row {row}: the position error exceeds the float64 "
+                             f"range (pred {p[row, :3].tolist()}, gt {g[row, :3].tolist()})")
+    return np.asarray(err)
 
 
 def rotation_errors(pred: Any, gt: Any) -> np.ndarray:
@@ -120,6 +135,25 @@ def rotation_errors(pred: Any, gt: Any) -> np.ndarray:
     """
     p, g = _pair(pred, gt)
     return np.asarray(rotation_error_deg(g[:, 3:], p[:, 3:]), dtype=np.float64)
+
+
+def _mean(x: np.ndarray) -> float:
+    """The mean, also of values near the float64 limit (whose sum overflows)."""
+    with np.errstate(over="ignore"):
+        m = float(np.mean(x))
+    return m if math.isfinite(m) or not np.isfinite(x).all() else float(np.sum(x / x.size))
+
+
+def _median(x: np.ndarray) -> float:
+    """The median, also of values near the float64 limit (two of which overflow a sum)."""
+    with np.errstate(over="ignore"):
+        m = float(np.median(x))
+    return m if math.isfinite(m) or not np.isfinite(x).all() else 2.0 * float(np.median(x / 2))
+
+
+def _num(v: float) -> str:
+    """``v`` with 2 decimals, or 3 significant digits when that would be very long."""
+    return f"{v:.2f}" if abs(v) < 1e9 else f"{v:.3g}"
 
 
 @dataclass(frozen=True)
@@ -142,22 +176,22 @@ class PoseErrors:
     @property
     def mean_translation(self) -> float:
         """Mean position error (m)."""
-        return float(np.mean(self.translation))
+        return _mean(self.translation)
 
     @property
     def median_translation(self) -> float:
         """Median position error (m)."""
-        return float(np.median(self.translation))
+        return _median(self.translation)
 
     @property
     def mean_rotation(self) -> float:
         """Mean orientation error (deg)."""
-        return float(np.mean(self.rotation))
+        return _mean(self.rotation)
 
     @property
     def median_rotation(self) -> float:
         """Median orientation error (deg)."""
-        return float(np.median(self.rotation))
+        return _median(self.rotation)
 
     def summary(self) -> dict[str, float]:
         """Mean and median translation/rotation errors as a flat dict."""
@@ -168,8 +202,8 @@ class PoseErrors:
                 "median_rotation_deg": self.median_rotation}
 
     def __str__(self) -> str:
-        return (f"{self.mean_translation:.2f} m, {self.mean_rotation:.2f} deg (mean); "
-                f"{self.median_translation:.2f} m, {self.median_rotation:.2f} deg (median); "
+        return (f"{_num(self.mean_translation)} m, {_num(self.mean_rotation)} deg (mean); "
+                f"{_num(self.median_translation)} m, {_num(self.median_rotation)} deg (median); "
                 f"n = {self.n}")
 
 
