@@ -195,11 +195,39 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_images(folder: Path) -> Any:
-    from ganloc.data import load_folder
+def _image_files(folder: Path) -> list[Path]:
+    """The image files directly in ``folder``, in natural order (at least one).
 
-    route = load_folder(folder.parent, [folder.name])
-    return route.load_images(folder.name)
+    Only the images count: a ``poses.csv``, ``route.json`` or anything else in the folder
+    or its parent is no concern of ``extract``.
+    """
+    from ganloc.data.folder import IMAGE_EXTENSIONS, list_images
+    from ganloc.exceptions import DatasetError
+
+    if not folder.is_dir():
+        raise FileNotFoundError(f"--images: folder not found: {folder}")
+    files = list_images(folder)
+    if not files:
+        raise DatasetError(f"--images: no image files ({', '.join(IMAGE_EXTENSIONS)}) in "
+                           f"{folder}")
+    return files
+
+
+def _read_images(files: list[Path], side: int) -> list[Any]:
+    """``files`` as (H, W, 3) uint8 RGB arrays.
+
+    Images may differ in size (every image is resized to the network input ``side`` x
+    ``side`` anyway); a note says so.
+    """
+    from ganloc.data.images import read_rgb
+
+    imgs = [read_rgb(f) for f in files]
+    sizes = sorted({im.shape[:2] for im in imgs})
+    if len(sizes) > 1:
+        shown = ", ".join(f"{h} x {w}" for h, w in sizes[:3]) + (" ..." if len(sizes) > 3 else "")
+        print(f"extract: the {len(imgs)} images have {len(sizes)} sizes ({shown}); each is "
+              f"resized to the network input {side} x {side} (--image-size)", file=sys.stderr)
+    return imgs
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
@@ -209,19 +237,18 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     from ganloc.features import FeatureExtractor
     from ganloc.models.cyclegan import load_generator
 
-    if not args.images.is_dir():
-        raise FileNotFoundError(f"--images: folder not found: {args.images}")
+    files = _image_files(args.images)
     for opt, v in (("--image-size", args.image_size), ("--out-size", args.out_size)):
         if not 1 <= v <= _MAX_IMAGE_SIDE:
             raise ParameterError(f"{opt}: must be in 1..={_MAX_IMAGE_SIDE} pixels, got {v}")
     _check_out(args.out)
     if args.method == "netvlad":
-        return _extract_netvlad(args)
+        return _extract_netvlad(args, files)
     gen = load_generator(args.checkpoint)
     fx = FeatureExtractor(gen, layers=(args.layer,), tap=args.tap, out_size=args.out_size,
                           image_size=args.image_size, device=args.device, progress=True)
     try:
-        maps = fx.extract(_load_images(args.images))[args.layer]
+        maps = fx.extract(_read_images(files, args.image_size))[args.layer]
     except RuntimeError as e:  # torch's allocators: CPU "can't allocate memory", CUDA OOM
         if "memory" not in str(e).lower():
             raise
@@ -232,7 +259,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     return 0
 
 
-def _extract_netvlad(args: argparse.Namespace) -> int:
+def _extract_netvlad(args: argparse.Namespace, files: list[Path]) -> int:
     """NetVLAD descriptors (N, dim) float32 of a folder, from the weights in --checkpoint."""
     import numpy as np
 
@@ -240,9 +267,16 @@ def _extract_netvlad(args: argparse.Namespace) -> int:
 
     model = load_netvlad(args.checkpoint, args.format, whiten=not args.no_whiten,
                          device=args.device)
+    imgs = _read_images(files, args.image_size)
+    by_size: dict[Any, list[int]] = {}
+    for i, im in enumerate(imgs):
+        by_size.setdefault(im.shape, []).append(i)
+    d = np.empty((len(imgs), model.spec.output_dim), np.float32)
     try:
-        d = model.describe(_load_images(args.images),
-                           image_size=(args.image_size, args.image_size), progress=True)
+        for idx in by_size.values():  # describe() takes one stack of equal-sized images
+            d[idx] = model.describe(np.stack([imgs[i] for i in idx]),
+                                    image_size=(args.image_size, args.image_size),
+                                    progress=True)
     except RuntimeError as e:
         if "memory" not in str(e).lower():
             raise
@@ -548,7 +582,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="--method netvlad: the weights format (auto: detected)")
     sp.add_argument("--no-whiten", action="store_true",
                     help="--method netvlad: skip the file's PCA whitening layer")
-    sp.add_argument("--images", type=Path, required=True, help="folder of images")
+    sp.add_argument("--images", type=Path, required=True,
+                    help="folder of images (only its image files are read; their sizes may "
+                         "differ, every image is resized to --image-size)")
     sp.add_argument("--out", type=Path, required=True,
                     help="output .npy, (N, h, w) float32, written under exactly this name")
     sp.add_argument("--layer", default="conv3", help="layer to tap (conv1..uconv3)")
