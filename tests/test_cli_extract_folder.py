@@ -131,3 +131,24 @@ def test_extract_folder_without_images(tmp_path: Path, capsys: Any) -> None:
                       "--images", str(empty), "--out", str(tmp_path / "d.npy"))
     assert rc == 2 and len(err) == 1 and "no image files" in err[0] and str(empty) in err[0], err
     assert not (tmp_path / "d.npy").exists()
+
+
+@pytest.mark.parametrize("method", ["fused", "netvlad"])
+def test_extract_stride0_weights_one_line(tmp_path: Path, capsys: Any, method: str) -> None:
+    """Issue 26.3: the few-KB files that claimed 720 GB / 4 GB, one line through the CLI."""
+    folder = _make_folder(tmp_path, [(32, 32)], ())
+    w = tmp_path / "hostile.pth"
+    if method == "fused":
+        torch.save({"model.1.weight": torch.zeros(1).expand(100000, 3, 7, 7),
+                    "model.17.weight": torch.zeros(1).expand(3, 100000, 7, 7)}, w)
+    else:
+        sd = torch.load(_netvlad_weights(tmp_path / "Tiny.pth"))["state_dict"]
+        sd["pool.centroids"] = torch.zeros(1).expand(2_000_000, 32)
+        sd["pool.conv.weight"] = torch.zeros(1).expand(2_000_000, 32, 1, 1)
+        torch.save({"state_dict": sd}, w)
+    out = tmp_path / "o.npy"
+    rc, _, err = _run(capsys, "extract", "--method", method, "--checkpoint", str(w),
+                      "--images", str(folder), "--out", str(out), "--image-size", "32")
+    assert rc == 2 and len(err) == 1, err
+    assert err[0].startswith("ganloc: error: ") and "hostile.pth" in err[0], err
+    assert "storage" in err[0] and not out.exists()
