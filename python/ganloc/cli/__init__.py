@@ -204,8 +204,6 @@ def _image_files(folder: Path) -> list[Path]:
     from ganloc.data.folder import IMAGE_EXTENSIONS, list_images
     from ganloc.exceptions import DatasetError
 
-    if not folder.is_dir():
-        raise FileNotFoundError(f"--images: folder not found: {folder}")
     files = list_images(folder)
     if not files:
         raise DatasetError(f"--images: no image files ({', '.join(IMAGE_EXTENSIONS)}) in "
@@ -237,14 +235,16 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     from ganloc.features import FeatureExtractor
     from ganloc.models.cyclegan import load_generator
 
-    files = _image_files(args.images)
+    if not args.images.is_dir():
+        raise FileNotFoundError(f"--images: folder not found: {args.images}")
     for opt, v in (("--image-size", args.image_size), ("--out-size", args.out_size)):
         if not 1 <= v <= _MAX_IMAGE_SIDE:
             raise ParameterError(f"{opt}: must be in 1..={_MAX_IMAGE_SIDE} pixels, got {v}")
     _check_out(args.out)
     if args.method == "netvlad":
-        return _extract_netvlad(args, files)
+        return _extract_netvlad(args)
     gen = load_generator(args.checkpoint)
+    files = _image_files(args.images)
     fx = FeatureExtractor(gen, layers=(args.layer,), tap=args.tap, out_size=args.out_size,
                           image_size=args.image_size, device=args.device, progress=True)
     try:
@@ -259,7 +259,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     return 0
 
 
-def _extract_netvlad(args: argparse.Namespace, files: list[Path]) -> int:
+def _extract_netvlad(args: argparse.Namespace) -> int:
     """NetVLAD descriptors (N, dim) float32 of a folder, from the weights in --checkpoint."""
     import numpy as np
 
@@ -267,7 +267,7 @@ def _extract_netvlad(args: argparse.Namespace, files: list[Path]) -> int:
 
     model = load_netvlad(args.checkpoint, args.format, whiten=not args.no_whiten,
                          device=args.device)
-    imgs = _read_images(files, args.image_size)
+    imgs = _read_images(_image_files(args.images), args.image_size)
     by_size: dict[Any, list[int]] = {}
     for i, im in enumerate(imgs):
         by_size.setdefault(im.shape, []).append(i)
