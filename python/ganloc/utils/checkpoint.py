@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Optional, Union
 
@@ -84,7 +84,7 @@ def load_checkpoint(
     return obj
 
 
-def _tensors(obj: Any, prefix: str = "") -> Any:
+def _tensors(obj: Any, prefix: str = "") -> Iterator[tuple[str, torch.Tensor]]:
     """(path, tensor) of every tensor in a nested state; paths join keys with ``/``."""
     if isinstance(obj, torch.Tensor):
         yield prefix, obj
