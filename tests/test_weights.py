@@ -81,3 +81,32 @@ def test_readout_for_other_layers_than_the_generator_is_refused(fake_root):
     bundle.record_file(d, bundle.READOUT)
     with pytest.raises(MapError, match=r"does not fit the generator .*weights\['conv1'\]"):
         FusedFeatures.named("mine")
+
+
+def test_extract_cli_with_named_weights(tmp_path, capsys):
+    import cv2
+
+    from ganloc.cli import main
+
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(0)
+    for i, (h, w) in enumerate([(96, 128), (128, 128), (60, 80)]):
+        cv2.imwrite(str(imgs / f"{i:03d}.png"), rng.integers(0, 255, (h, w, 3), np.uint8))
+    out = tmp_path / "maps.npy"
+    assert main(["extract", "--weights", "demo", "--images", str(imgs), "--out", str(out)]) == 0
+    maps = np.load(out)
+    feats = FusedFeatures.named("demo", device="cpu")
+    assert maps.shape == (3, sum(feats.readout.groups), 64, 64)
+    from ganloc.data.images import read_rgb
+
+    want = feats.extract([read_rgb(imgs / "001.png")])
+    np.testing.assert_allclose(maps[1:2], want, rtol=0, atol=1e-5)
+    for extra in (["--layer", "conv2"], ["--checkpoint", str(out)], []):
+        args = ["extract", "--images", str(imgs), "--out", str(tmp_path / "x.npy")]
+        args += ["--weights", "demo"] if extra != [] else []
+        capsys.readouterr()
+        assert main(args + extra) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("ganloc: error: --"), err
+    assert not (tmp_path / "x.npy").exists()

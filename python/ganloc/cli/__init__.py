@@ -237,6 +237,15 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 
     if not args.images.is_dir():
         raise FileNotFoundError(f"--images: folder not found: {args.images}")
+    if (args.checkpoint is None) == (args.weights is None) or \
+            (args.weights is not None and args.method != "fused"):
+        raise ParameterError("--checkpoint, --weights: give one (--weights: fused maps only)")
+    if args.weights is not None:
+        return _extract_named(args)
+    for name, default in (("layer", "conv3"), ("tap", "conv"), ("out_size", 64),
+                          ("image_size", 256)):
+        if getattr(args, name) is None:
+            setattr(args, name, default)
     for opt, v in (("--image-size", args.image_size), ("--out-size", args.out_size)):
         if not 1 <= v <= _MAX_IMAGE_SIDE:
             raise ParameterError(f"{opt}: must be in 1..={_MAX_IMAGE_SIDE} pixels, got {v}")
@@ -256,6 +265,28 @@ def _cmd_extract(args: argparse.Namespace) -> int:
                           "use a smaller --image-size or another --device") from e
     out = _save_npy(args.out, np.asarray(maps, dtype=np.float32))
     print(f"{out}: {maps.shape[0]} fused {args.layer} maps of {maps.shape[1:]}")
+    return 0
+
+
+def _extract_named(args: argparse.Namespace) -> int:
+    """Fused maps of a folder with pretrained weights that ship with ganloc (--weights)."""
+    import numpy as np
+
+    from ganloc.exceptions import ParameterError
+    from ganloc.localization import FusedFeatures
+
+    for opt in ("layer", "tap", "out_size", "image_size"):
+        if getattr(args, opt) is not None:
+            raise ParameterError(f"--{opt.replace('_', '-')}: --weights {args.weights} has "
+                                 "its read-out (layers, tap, sizes); leave it out")
+    _check_out(args.out)
+    feats = FusedFeatures.named(args.weights, device=args.device)
+    ro = feats.readout
+    side = ro.image_size if isinstance(ro.image_size, int) else max(ro.image_size)
+    maps = feats.extract(_read_images(_image_files(args.images), side), progress=True)
+    out = _save_npy(args.out, np.asarray(maps, dtype=np.float32))
+    print(f"{out}: {maps.shape[0]} fused maps of {maps.shape[1:]} ({args.weights}: "
+          f"{'+'.join(ro.layers)})")
     return 0
 
 
@@ -574,10 +605,14 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--method", default="fused", choices=["fused", "netvlad"],
                     help="fused: CycleGAN fused maps (N, h, w); netvlad: NetVLAD global "
                          "descriptors (N, dim) of the weights in --checkpoint")
-    sp.add_argument("--checkpoint", type=Path, required=True,
+    sp.add_argument("--checkpoint", type=Path, default=None,
                     help="ganloc CycleGAN checkpoint or official latest_net_G_A.pth; with "
                          "--method netvlad: NetVLAD weights (MATLAB *_struct.mat, "
                          "pytorch-NetVlad .pth[.tar] or a ganloc NetVLAD model.pt)")
+    sp.add_argument("--weights", default=None, metavar="NAME",
+                    help="instead of --checkpoint: pretrained weights that ship with ganloc "
+                         "(demo, nordland-64x32), their generator and fitted read-out: "
+                         "(N, K, h, w) maps; the read-out fixes layer, tap and sizes")
     sp.add_argument("--format", default="auto", choices=["auto", "matlab", "pytorch", "ganloc"],
                     help="--method netvlad: the weights format (auto: detected)")
     sp.add_argument("--no-whiten", action="store_true",
@@ -587,11 +622,12 @@ def _parser() -> argparse.ArgumentParser:
                          "differ, every image is resized to --image-size)")
     sp.add_argument("--out", type=Path, required=True,
                     help="output .npy, (N, h, w) float32, written under exactly this name")
-    sp.add_argument("--layer", default="conv3", help="layer to tap (conv1..uconv3)")
-    sp.add_argument("--tap", default="conv", choices=["relu", "norm", "conv"],
-                    help="tap point (conv = before instance norm, the default)")
-    sp.add_argument("--out-size", type=int, default=64, help="fused map side")
-    sp.add_argument("--image-size", type=int, default=256, help="network input side")
+    sp.add_argument("--layer", default=None, help="layer to tap (conv1..uconv3; default conv3)")
+    sp.add_argument("--tap", default=None, choices=["relu", "norm", "conv"],
+                    help="tap point (default conv = before instance norm)")
+    sp.add_argument("--out-size", type=int, default=None, help="fused map side (default 64)")
+    sp.add_argument("--image-size", type=int, default=None,
+                    help="network input side (default 256)")
     sp.add_argument("--device", default=None, help="auto, cpu, cuda")
     sp.set_defaults(func=_cmd_extract)
 
