@@ -9,6 +9,9 @@ import numpy as np
 import pytest
 
 _HERE = Path(__file__).resolve().parent
+#: The real 64 x 32 Nordland frames (``summer/``, ``winter/``): ``GANLOC_NORDLAND_64X32``, else
+#: the development checkout's sibling data folder (a test-only fallback; the tests that need
+#: the frames skip when neither exists).
 NORDLAND_64X32 = Path(
     os.environ.get("GANLOC_NORDLAND_64X32",
                    _HERE.parent.parent / "shared" / "data" / "nordland-64x32")

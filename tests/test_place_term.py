@@ -297,7 +297,8 @@ def test_shipped_configurations_state_the_place_term() -> None:
     from ganloc.pipeline.config import load_config
 
     configs = Path(__file__).resolve().parent.parent / "configs"
-    nordland = gan_config(load_config(configs / "nordland-64x32.toml"))
+    nordland = gan_config(load_config(configs / "nordland-64x32.toml",
+                                      overrides=({"data": {"root": "frames"}},)))
     # the CPU Nordland config trains with the term at the feature input size (README)
     assert nordland.lambda_place == 10.0 and nordland.place_size == [32, 64]
     demo = gan_config(load_config())  # the demo (cpu-demo): the term at 64 x 64, 8 places

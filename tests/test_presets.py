@@ -32,6 +32,8 @@ else:  # pragma: no cover
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
 PAPER_CONFIGS = [p for p in CONFIGS if p.stem.endswith("-paper")]
+#: A dataset folder for the configs that need one (configs/nordland-64x32.toml names none).
+DATA_ROOT = ({"data": {"root": "/data/frames"}},)
 
 
 def test_shipped_configs_found():
@@ -90,7 +92,7 @@ def test_every_config_file_validates_and_is_consistent(path):
     from ganloc.features.fusion import output_sizes
     from ganloc.models.cyclegan import define_G
 
-    cfg = load_config(path)
+    cfg = load_config(path, overrides=DATA_ROOT)
     check_config(cfg)
     g = gan_config(cfg)
     f = cfg["features"]
@@ -203,7 +205,7 @@ def test_bad_component_values_are_one_parameter_error():
                          ids=lambda s: s[1].stem if isinstance(s[1], Path) else s[1])
 def test_dump_toml_round_trips(source, tmp_path):
     kind, what = source
-    cfg = load_config(what) if kind == "file" else load_config(preset=what)
+    cfg = load_config(what, overrides=DATA_ROOT) if kind == "file" else load_config(preset=what)
     text = dump_toml(cfg)
     assert tomllib.loads(text) == cfg
     f = tmp_path / "resolved.toml"

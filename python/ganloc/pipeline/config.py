@@ -301,7 +301,8 @@ def load_config(path: Union[str, Path, None] = None, *, preset: str | None = Non
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ParameterError: Invalid TOML, unknown preset, unknown key or wrong type.
+        ParameterError: Invalid TOML, unknown preset, unknown key or wrong type; a file
+            whose ``data.kind`` needs a dataset folder that no layer gives (``data.root``).
     """
     file_cfg: dict[str, Any] = {}
     if path is not None:
@@ -318,6 +319,11 @@ def load_config(path: Union[str, Path, None] = None, *, preset: str | None = Non
     _merge(cfg, file_cfg, "", strict=True)
     for o in overrides:
         _merge(cfg, o, "", strict=True)
+    # a file that names a real dataset but no folder for it: say so before anything runs
+    kind = file_cfg.get("data", {}).get("kind", "synthetic")
+    if kind != "synthetic" and not cfg["data"]["root"]:
+        raise ParameterError(f"data.root: {path} needs the folder of your {kind!r} dataset: "
+                             "--set data.root=PATH")
     cfg["preset"] = name
     return cfg
 
