@@ -84,12 +84,21 @@ def test_readme_is_a_short_users_guide() -> None:
     assert commands[1] in ci.splitlines()
 
 
+def _anchors(doc: Path) -> set[str]:
+    """GitHub's anchors of a Markdown file's headings (lower case, punctuation dropped)."""
+    heads = re.findall(r"^#+ (.+)$", doc.read_text(encoding="utf-8"), re.MULTILINE)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in heads}
+
+
 def test_relative_links_resolve() -> None:
-    """Every relative Markdown link of README.md and docs/*.md names a file that exists."""
-    link = re.compile(r"\]\(([^)#:\s]+)(?:#[^)]*)?\)")
-    for doc in [README, *sorted((ROOT / "docs").glob("*.md"))]:
-        for target in link.findall(doc.read_text(encoding="utf-8")):
-            assert (doc.parent / target).exists(), f"{doc.name}: {target}"
+    """Every relative link of README.md and docs/*.md names a file (and heading) that exists."""
+    link = re.compile(r"\]\(([^)#:\s]*)(?:#([^)\s]*))?\)")
+    for doc in [README, ROOT / "benches" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target, anchor in link.findall(doc.read_text(encoding="utf-8")):
+            path = doc.parent / target if target else doc
+            assert path.exists(), f"{doc.name}: {target}"
+            if anchor and path.suffix == ".md":
+                assert anchor in _anchors(path), f"{doc.name}: {target}#{anchor}"
 
 
 def test_nordland_config_needs_a_data_root() -> None:
