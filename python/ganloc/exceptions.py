@@ -91,15 +91,17 @@ def check_ndim(a: Any, name: str, ndims: Union[int, tuple[int, ...]], layout: st
                              f"got shape {tuple(a.shape)}")
 
 
-def check_int(value: Any, name: str, minimum: int) -> int:
+def check_int(value: Any, name: str, minimum: int, maximum: Union[int, None] = None) -> int:
     """``value`` as an int.
 
     Raises:
         TypeError: Not an integer (bools are not integers here).
-        ParameterError: Below ``minimum``.
+        ParameterError: Below ``minimum`` or above ``maximum`` (when given).
     """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
     if value < minimum:
         raise ParameterError(f"{name}: must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ParameterError(f"{name}: must be <= {maximum}, got {value}")
     return int(value)

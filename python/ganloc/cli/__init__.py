@@ -71,8 +71,10 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
 
 def _cmd_config_show(args: argparse.Namespace) -> int:
     from ganloc.pipeline.config import dump_toml, gan_config, pose_config
+    from ganloc.pipeline.experiment import check_inputs
 
-    cfg = _resolve(args)
+    cfg = _resolve(args)  # every setting
+    check_inputs(cfg)  # and the weights files it names (the dataset is not listed)
     print(f"# resolved configuration (preset {cfg['preset']!r}"
           + (f", file {args.config}" if args.config else "") + ")")
     print(dump_toml(cfg), end="")

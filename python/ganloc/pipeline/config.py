@@ -312,6 +312,11 @@ def load_config(path: Union[str, Path, None] = None, *, preset: str | None = Non
             file_cfg = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ParameterError(f"config: {p}: {e}") from e
+    for o in overrides:  # the preset is the first layer: it cannot come after the file
+        if "preset" in o:
+            raise ParameterError(f"config: 'preset' cannot be overridden (it is applied "
+                                 f"before the file and the other settings); choose it with "
+                                 f"--preset {o['preset']} or the file's preset key")
     name = preset or file_cfg.get("preset") or DEFAULTS["preset"]
     cfg = copy.deepcopy(DEFAULTS)
     _merge(cfg, _presets.get("pipeline", name), "", strict=True)
@@ -450,13 +455,23 @@ def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainC
 
 
 def check_config(cfg: Mapping[str, Any]) -> None:
-    """Validate the component configurations of a resolved configuration (nothing created).
+    """Validate every setting of a resolved configuration (values only; nothing is read).
+
+    The top-level keys here, ``[data]`` by :func:`ganloc.pipeline.dataset.check`, and every
+    other table by the ``check(cfg)`` of the stage module that owns it
+    (:data:`ganloc.pipeline.stages.STAGES`, in run order): types, ranges, finiteness, known
+    names and the component configurations (CycleGAN / PoseNet / NetVLAD fields).
 
     Raises:
-        ParameterError: The first problem, naming the table.
+        ParameterError: The first problem, naming the setting.
     """
+    from ganloc.pipeline import checks, dataset
+    from ganloc.pipeline.stages import STAGES
+
     seed = cfg["seed"]
     if not 0 <= seed < 2**32:
         raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
-    gan_config(cfg)
-    pose_config(cfg)
+    checks.device_name(cfg["device"], "device")
+    dataset.check(cfg)
+    for stage in STAGES:
+        stage.check(cfg)

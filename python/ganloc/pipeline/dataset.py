@@ -17,7 +17,7 @@ from ganloc.data.base import Route
 from ganloc.data.images import gray_images
 from ganloc.exceptions import ParameterError
 
-__all__ = ["check_conditions", "check_data", "condition_uses", "data_identity", "fingerprint",
+__all__ = ["check", "check_conditions", "check_data", "condition_uses", "data_identity", "fingerprint",
            "gray", "load_dataset", "needed_conditions", "pairs", "split"]
 
 
@@ -125,9 +125,52 @@ def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
     return uses
 
 
+def check(cfg: Mapping[str, Any]) -> None:
+    """Validate the ``[data]`` settings (values only: no file is read).
+
+    Raises:
+        ParameterError: The first bad setting, naming it.
+    """
+    import inspect
+
+    from ganloc import data as _data
+    from ganloc.pipeline import checks
+
+    d = cfg["data"]
+    kind = checks.choice(d["kind"], "data.kind", sorted(_data.DATASET_KINDS))
+    opts = d["options"]
+    if kind == "synthetic" and opts:
+        raise ParameterError(f"data.options: data.kind = 'synthetic' takes no loader options "
+                             f"(the [synth] table sets the route), got {sorted(opts)}")
+    if kind != "synthetic":
+        params = list(inspect.signature(_data.DATASET_KINDS[kind]).parameters.values())[1:]
+        if not any(p.kind is p.VAR_KEYWORD for p in params):  # (the first one is the root)
+            known = [p.name for p in params]
+            for k in opts:
+                if k not in known:
+                    raise ParameterError(f"data.options.{k}: not an option of the {kind!r} "
+                                         f"loader; it takes {known}")
+    checks.names(d["conditions"], "data.conditions")
+    mf = checks.integer(d["max_frames"], "data.max_frames", 0)
+    if mf == 1:
+        raise ParameterError("data.max_frames: expected 0 (all) or at least 2 frames, got 1")
+    checks.number(d["dark_threshold"], "data.dark_threshold", 0.0, 255.0)
+    # < 0: the dataset's own; beyond 1e9 (frames or metres) every pair matches anyway
+    checks.number(d["tolerance"], "data.tolerance", -1e9, 1e9)
+    for what in ("train_range", "eval_range"):
+        rng = d[what]
+        ok = (isinstance(rng, list) and len(rng) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in rng)
+              and 0.0 <= rng[0] < rng[1] <= 1.0)
+        if not ok:
+            raise ParameterError(f"data.{what}: expected [start, stop] with 0 <= start < stop "
+                                 f"<= 1, got {rng!r}")
+
+
 def check_data(cfg: Mapping[str, Any]) -> None:
     """Validate the dataset part of a configuration without reading any image.
 
+    (The settings' values are checked by :func:`check`, when the configuration is loaded.)
     Real datasets are listed (their loaders read only file names and pose files);
     synthetic ones are checked against ``synth.conditions``. Every condition the
     configuration names must exist.
@@ -138,23 +181,12 @@ def check_data(cfg: Mapping[str, Any]) -> None:
     d = cfg["data"]
     if d["kind"] == "synthetic":
         s = cfg["synth"]
-        for k in ("n_frames",):
-            if not isinstance(s[k], int) or s[k] < 2:
-                raise ParameterError(f"synth.{k}: must be an int >= 2, got {s[k]!r}")
-        sizes = s["size"] if isinstance(s["size"], list) else [s["size"]]
-        if any(not isinstance(v, int) or v < 16 for v in sizes):
-            raise ParameterError(f"synth.size: must be >= 16 pixels, got {s['size']!r}")
         have = list(d["conditions"] or s["conditions"])
         check_conditions(s["conditions"], have, "data.conditions")
     else:
         have = list(_open(cfg, None).conditions)  # lists files, reads no image
     for what, names in condition_uses(cfg):
         check_conditions(have, names, what)
-    for what in ("train_range", "eval_range"):
-        lo, hi = (float(v) for v in d[what])
-        if not 0.0 <= lo < hi <= 1.0:
-            raise ParameterError(f"data.{what}: expected 0 <= start < stop <= 1, "
-                                 f"got {d[what]}")
 
 
 def fingerprint(route: Route) -> str:

@@ -17,18 +17,20 @@ from typing import Any, Mapping, Optional
 from ganloc.pipeline.config import check_config
 from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.runner import StageRunner
-from ganloc.pipeline.stages import STAGE_NAMES, Context, netvlad, run_stages, train_gan
-from ganloc.pipeline.stages.match import METHOD_LABELS, check_methods
+from ganloc.pipeline.stages import STAGE_NAMES, STAGES, Context, run_stages
+from ganloc.pipeline.stages.match import METHOD_LABELS
 
-__all__ = ["METHOD_LABELS", "STAGE_NAMES", "run_pipeline", "validate"]
+__all__ = ["METHOD_LABELS", "STAGE_NAMES", "check_inputs", "run_pipeline", "validate"]
 
 
 def validate(cfg: Mapping[str, Any]) -> None:
     """Check a whole configuration before anything is created.
 
-    Component settings (CycleGAN / PoseNet fields), the method names, the dataset (root,
-    kind, loader options, every condition the configuration names; file listings only)
-    and the device.
+    Every setting (:func:`~ganloc.pipeline.config.check_config`: each stage module's
+    ``check``), the device, the dataset (root, kind, loader options, every condition the
+    configuration names; file listings only) and the files the stages read
+    (``check_inputs`` of the stage modules that have one: weights loaded strictly,
+    nothing written).
 
     Raises:
         ParameterError, FileNotFoundError: The first problem, naming the setting.
@@ -36,11 +38,23 @@ def validate(cfg: Mapping[str, Any]) -> None:
     from ganloc.utils import resolve_device
 
     check_config(cfg)
-    check_methods(list(cfg["experiment"]["methods"]))
     resolve_device(cfg["device"])
     check_data(cfg)
-    netvlad.check(cfg)  # [netvlad]: weights loaded strictly (nothing written) or training config
-    train_gan.check(cfg)  # gan.weights: a loadable generator, or the bundle for this config
+    check_inputs(cfg)
+
+
+def check_inputs(cfg: Mapping[str, Any]) -> None:
+    """The files a configuration names for the stages (weights): ``check_inputs`` of each.
+
+    Loaded strictly, nothing written; the dataset is not listed (:func:`validate` does).
+
+    Raises:
+        ParameterError, FileNotFoundError, CheckpointError: The first problem, naming it.
+    """
+    for stage in STAGES:
+        inputs = getattr(stage, "check_inputs", None)
+        if inputs is not None:
+            inputs(cfg)
 
 
 def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[str] = None

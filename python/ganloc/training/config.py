@@ -200,12 +200,17 @@ class CycleGANConfig:
             "n_samples": 1,
             "place_batch": 2,
         }
+        # sizes beyond these ask the allocator for terabytes (ngf 64 and 256 px in the paper)
+        maxima = {"image_size": 4096, "load_size": 4096, "ngf": 1024, "ndf": 1024,
+                  "n_blocks": 64, "n_layers_D": 8}
         for name, lo in ints.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
             if v < lo:
                 raise ParameterError(f"{name}: must be >= {lo}, got {v}")
+            if name in maxima and v > maxima[name]:
+                raise ParameterError(f"{name}: must be <= {maxima[name]}, got {v}")
         for name in ("init_gain", "lambda_gan", "lambda_cycle", "lambda_identity",
                      "lambda_feature", "lambda_place", "place_temperature", "place_jitter",
                      "lr", "beta1", "beta2", "eps"):

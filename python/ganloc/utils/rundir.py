@@ -11,7 +11,10 @@ import torch
 
 from ganloc.exceptions import ParameterError
 
-__all__ = ["new_run_dir", "resolve_device"]
+__all__ = ["DEVICE_TYPES", "check_device_name", "new_run_dir", "resolve_device"]
+
+#: The device types ganloc runs on.
+DEVICE_TYPES = ("cpu", "cuda")
 
 
 def new_run_dir(root: Union[str, os.PathLike[str]], name: str) -> Path:
@@ -40,6 +43,32 @@ def new_run_dir(root: Union[str, os.PathLike[str]], name: str) -> Path:
     raise FileExistsError(f"cannot create a new run directory under {base}")
 
 
+def check_device_name(device: Optional[str], what: str) -> Optional[torch.device]:
+    """Check that ``device`` names a device ganloc runs on (not that it is present).
+
+    Args:
+        device: ``None``/``"auto"``, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+        what: The setting's name, for the message.
+
+    Returns:
+        The device (None for ``None``/``"auto"``).
+
+    Raises:
+        ParameterError: Not a torch device name, or another type (``"meta"``, ``"mps"``).
+    """
+    if device is None or device == "auto":
+        return None
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ParameterError(f"{what}: {device!r} is not a torch device name; expected "
+                             "auto, cpu, cuda or cuda:N") from e
+    if dev.type not in DEVICE_TYPES:
+        raise ParameterError(f"{what}: {device!r} is not a device ganloc runs on; expected "
+                             "auto, cpu, cuda or cuda:N")
+    return dev
+
+
 def resolve_device(device: Optional[str] = None) -> torch.device:
     """Pick the torch device: ``None``/``"auto"`` = CUDA when available, else CPU.
 
@@ -51,14 +80,11 @@ def resolve_device(device: Optional[str] = None) -> torch.device:
 
     Raises:
         ParameterError: A CUDA device was asked for but none is available, or the name is
-            not a device.
+            not a device ganloc runs on (:func:`check_device_name`).
     """
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise ParameterError(f"device: {device!r} is not a torch device name") from e
+    dev = check_device_name(device, "device")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ParameterError(f"device: {device!r} was asked for but no CUDA GPU is available")
     if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():

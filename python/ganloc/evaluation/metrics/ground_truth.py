@@ -169,6 +169,10 @@ def _band(centres: _I64, n_db: int, tol: int) -> tuple[_I64, _I64]:
     return indptr, indices
 
 
+#: The most queries / database entries a ground truth may have (an int32 count).
+_MAX_COUNT = 2**31 - 1
+
+
 def gt_from_tolerance(
     n_q: int,
     n_db: int,
@@ -206,8 +210,8 @@ def gt_from_tolerance(
         >>> gt.positives(0).tolist(), gt.positives(2).tolist()
         ([0, 1], [1, 2, 3])
     """
-    n_q = check_int(n_q, "n_q", 1)
-    n_db = check_int(n_db, "n_db", 1)
+    n_q = check_int(n_q, "n_q", 1, _MAX_COUNT)
+    n_db = check_int(n_db, "n_db", 1, _MAX_COUNT)
     tolerance = check_int(tolerance, "tolerance", 0)
     if query_indices is None:
         centres = np.arange(n_q, dtype=np.int64)
@@ -221,7 +225,8 @@ def gt_from_tolerance(
             raise ParameterError(f"query_indices: values must lie in [0, {n_db}), got "
                                  f"[{qi.min()}, {qi.max()}]")
         centres = qi.astype(np.int64)
-    hp, hi = _band(centres, n_db, tolerance)
+    # a tolerance of D or more matches every pair: clamped (no overflow of huge values)
+    hp, hi = _band(centres, n_db, min(tolerance, n_db))
     if soft_tolerance is None:
         sp, si = _empty_csr(n_q)
     else:
@@ -229,7 +234,7 @@ def gt_from_tolerance(
         if soft_tolerance < tolerance:
             raise ParameterError(f"soft_tolerance: must be >= tolerance ({tolerance}), got "
                                  f"{soft_tolerance}")
-        sp, si = _band(centres, n_db, soft_tolerance)
+        sp, si = _band(centres, n_db, min(soft_tolerance, n_db))
     return GroundTruth(n_q, n_db, hp, hi, sp, si)
 
 

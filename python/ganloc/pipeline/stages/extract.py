@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
@@ -20,6 +20,10 @@ SUMMARY = None
 def applies(ctx: Context) -> bool:
     """Always."""
     return True
+
+
+def check(cfg: Mapping[str, Any]) -> None:
+    """No settings of its own: the read-out (``features``) is checked by select-layer."""
 
 
 def _feature_settings(ctx: Context) -> dict[str, Any]:

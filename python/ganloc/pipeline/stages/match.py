@@ -15,7 +15,7 @@ import numpy as np
 
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError
-from ganloc.pipeline import dataset
+from ganloc.pipeline import checks, dataset
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
@@ -60,10 +60,49 @@ def method_label(ctx: Context, method: str) -> str:
 
 def check_methods(methods: list[str]) -> None:
     """Raise a ParameterError for a method name :data:`METHOD_LABELS` does not know."""
-    for m in methods:
-        if m not in METHOD_LABELS:
-            raise ParameterError(f"experiment.methods: unknown {m!r}; choose from "
-                                 f"{list(METHOD_LABELS)}")
+    checks.names(methods, "experiment.methods", METHOD_LABELS, nonempty=True)
+
+
+#: The smallest raw-pixel side of the "flow" baseline (one HOG block).
+FLOW_MIN_SIDE = 16
+
+
+def check(cfg: Mapping[str, Any]) -> None:
+    """Validate the ``[experiment]`` table: conditions, methods, sizes, SeqSLAM preset, K.
+
+    Raises:
+        ParameterError: The first bad setting, naming it.
+    """
+    from ganloc import presets
+
+    e = cfg["experiment"]
+    if not isinstance(e["database"], str) or not e["database"]:
+        raise ParameterError(f"experiment.database: expected a condition name, got "
+                             f"{e['database']!r}")
+    checks.names(e["queries"], "experiment.queries")
+    pairs = e["pairs"]
+    for p in pairs:
+        if (not isinstance(p, list) or len(p) != 2
+                or not all(isinstance(c, str) and c for c in p)):
+            raise ParameterError(f"experiment.pairs: expected [[database, query], ...] "
+                                 f"condition names, got {p!r} in {pairs!r}")
+    if not pairs and not e["queries"]:
+        raise ParameterError("experiment.queries: no query condition (and no "
+                             "experiment.pairs): nothing to evaluate")
+    check_methods(list(e["methods"]))
+    lo = FLOW_MIN_SIDE if "flow" in e["methods"] else 1
+    raw = e["raw_size"]
+    if not isinstance(raw, list):  # [h, w] only (what the stages index)
+        raise ParameterError(f"experiment.raw_size: expected [height, width], got {raw!r}")
+    checks.size(raw, "experiment.raw_size" + (" (with the 'flow' method)" if lo > 1 else ""),
+                lo)
+    checks.choice(e["seqslam_preset"], "experiment.seqslam_preset", presets.names("seqslam"))
+    checks.integer(e["flow_fan_out"], "experiment.flow_fan_out", 1, 10_000)
+    ks = e["ks"]
+    if not isinstance(ks, list) or not ks:
+        raise ParameterError(f"experiment.ks: expected a non-empty list of K, got {ks!r}")
+    for k in ks:
+        checks.integer(k, "experiment.ks", 1)
 
 
 def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:

@@ -102,37 +102,49 @@ def load_weights(cfg: Mapping[str, Any]) -> NetVLADModel:
 
 
 def check(cfg: Mapping[str, Any]) -> None:
-    """Validate the ``[netvlad]`` table before anything is created (when it is used).
+    """Validate the ``[netvlad]`` table (values only; :func:`check_inputs` reads the weights).
 
-    The weights file is loaded (strictly; nothing is written); without one, the training
-    configuration is built and its conditions need at least two names.
+    Without weights, the training configuration is built and its conditions need at least
+    two names (when ``experiment.methods`` uses NetVLAD).
 
     Raises:
-        ParameterError, FileNotFoundError, CheckpointError: The first problem, naming it.
+        ParameterError: The first bad setting, naming it.
     """
     from ganloc.models.netvlad_weights import FORMATS
+    from ganloc.pipeline import checks
 
-    if "netvlad" not in cfg["experiment"]["methods"]:
-        return
     n = cfg["netvlad"]
-    if n["format"] not in FORMATS:
-        raise ParameterError(f"netvlad.format: expected one of {list(FORMATS)}, got "
-                             f"{n['format']!r}")
-    if not isinstance(n["batch_size"], int) or n["batch_size"] < 1:
-        raise ParameterError(f"netvlad.batch_size: expected a positive int, got "
-                             f"{n['batch_size']!r}")
-    if isinstance(n["image_size"], int) and n["image_size"] < 0:
-        raise ParameterError(f"netvlad.image_size: expected 0, an int or [h, w] > 0, got "
-                             f"{n['image_size']!r}")
-    if n["amp"] not in ("none", "bf16"):
-        raise ParameterError(f"netvlad.amp: expected 'none' or 'bf16', got {n['amp']!r}")
-    if n["weights"]:
-        load_weights(cfg)
+    checks.choice(n["format"], "netvlad.format", FORMATS)
+    checks.integer(n["batch_size"], "netvlad.batch_size", 1, 65_536)
+    checks.size(n["image_size"], "netvlad.image_size", zero=True)
+    checks.choice(n["amp"], "netvlad.amp", ("none", "bf16"))
+    checks.names(n["train_conditions"], "netvlad.train_conditions")
+    if "netvlad" not in cfg["experiment"]["methods"] or n["weights"]:
         return
-    train_config(cfg)
+    conf = train_config(cfg)
+    checks.device_name(conf.device, "netvlad.overrides.device")
     if len(train_conditions(cfg)) < 2:
         raise ParameterError(f"netvlad.train_conditions: need at least 2 conditions (positives "
                              f"come from another condition), got {train_conditions(cfg)}")
+
+
+def check_inputs(cfg: Mapping[str, Any]) -> None:
+    """Load ``netvlad.weights`` (strictly; nothing is written) when NetVLAD is used.
+
+    ``netvlad.image_size`` must be at least the loaded network's stride.
+
+    Raises:
+        FileNotFoundError, CheckpointError: The weights file.
+        ParameterError: An image size the network cannot describe.
+    """
+    if "netvlad" not in cfg["experiment"]["methods"] or not cfg["netvlad"]["weights"]:
+        return
+    model = load_weights(cfg)
+    size = _image_size(cfg)
+    stride = model.spec.stride
+    if size is not None and min(size) < stride:
+        raise ParameterError(f"netvlad.image_size: {list(size)} is smaller than the stride "
+                             f"({stride} pixels) of the network in {_weights_path(cfg)}")
 
 
 def label(cfg: Mapping[str, Any]) -> str:

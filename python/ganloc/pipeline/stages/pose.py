@@ -57,6 +57,38 @@ def applies(ctx: Context) -> bool:
     return bool(ctx.cfg["pose"]["enabled"] and ctx.full.has_poses)
 
 
+def check(cfg: Mapping[str, Any]) -> None:
+    """Validate the ``[pose]`` table: conditions, methods, baselines, sizes, hold-out, copies.
+
+    And the :class:`~ganloc.training.posenet.PoseTrainConfig` that ``pose.preset`` +
+    ``pose.overrides`` build, its device name included.
+
+    Raises:
+        ParameterError: The first bad setting, naming it.
+    """
+    from ganloc.pipeline import checks
+    from ganloc.pipeline.config import pose_config
+
+    p = cfg["pose"]
+    train = checks.names(p["train_conditions"], "pose.train_conditions", nonempty=True)
+    tests = checks.names(p["test_conditions"], "pose.test_conditions", nonempty=True)
+    ours = checks.names(p["ours_conditions"], "pose.ours_conditions")
+    leak = [t for t in tests if t in train or t in ours]
+    if leak:
+        raise ParameterError(f"pose.test_conditions: {leak} also used as training "
+                             "condition(s) (pose.train_conditions / ours_conditions)")
+    checks.size(p["image_size"], "pose.image_size", 16)
+    checks.names(p["methods"], "pose.methods", METHODS)
+    checks.names(p["baselines"], "pose.baselines", BASELINES)
+    every = p["holdout_every"]
+    if checks.integer(every, "pose.holdout_every", 0) == 1:
+        raise ParameterError("pose.holdout_every: expected 0 (no hold-out) or an int >= 2, "
+                             "got 1")
+    checks.integer(p["augment"], "pose.augment", 0, 1000)
+    conf = pose_config(cfg)
+    checks.device_name(conf.device, "pose.overrides.device")
+
+
 def key(ctx: Context) -> dict[str, Any]:
     """Pose settings, seed, generator, layer, read-out, raw size, route, weights' content.
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any, Mapping, Optional
+
+from ganloc.pipeline import checks
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
@@ -16,6 +18,19 @@ SUMMARY: Optional[str] = None
 def applies(ctx: Context) -> bool:
     """Only for ``data.kind = "synthetic"``."""
     return bool(ctx.cfg["data"]["kind"] == "synthetic")
+
+
+def check(cfg: Mapping[str, Any]) -> None:
+    """Validate the ``[synth]`` table (frame count, image size, conditions, pose jitter).
+
+    Raises:
+        ParameterError: The first bad setting, naming it.
+    """
+    s = cfg["synth"]
+    checks.integer(s["n_frames"], "synth.n_frames", 2, 100_000)
+    checks.size(s["size"], "synth.size", 16)
+    checks.names(s["conditions"], "synth.conditions", nonempty=True)
+    checks.number(s["jitter"], "synth.jitter", 0.0, 100.0)
 
 
 def key(ctx: Context) -> dict[str, Any]:

@@ -62,6 +62,34 @@ def _sha256(cfg: Mapping[str, Any]) -> str:
 
 
 def check(cfg: Mapping[str, Any]) -> None:
+    """Validate the ``[gan]`` table (values only; :func:`check_inputs` reads the weights).
+
+    The domains (distinct conditions, ``domain_b`` not among ``domain_a``), and the
+    :class:`~ganloc.training.CycleGANConfig` that ``gan.preset`` + ``gan.overrides`` build,
+    its device name included.
+
+    Raises:
+        ParameterError: The first bad setting, naming it.
+    """
+    from ganloc.pipeline import checks
+    from ganloc.pipeline.config import gan_config
+
+    g = cfg["gan"]
+    a = checks.names(g["domain_a"], "gan.domain_a", nonempty=True)
+    b = g["domain_b"]
+    if not isinstance(b, str) or not b:
+        raise ParameterError(f"gan.domain_b: expected a condition name, got {b!r}")
+    if b in a:
+        raise ParameterError(f"gan.domain_b: {b!r} is also in gan.domain_a {a}; the CycleGAN "
+                             "translates domain A into another condition")
+    if not isinstance(g["weights"], str):
+        raise ParameterError(f"gan.weights: expected a path, 'bundled' or '', got "
+                             f"{g['weights']!r}")
+    conf = gan_config(cfg)
+    checks.device_name(conf.device, "gan.overrides.device")
+
+
+def check_inputs(cfg: Mapping[str, Any]) -> None:
     """Validate ``gan.weights`` before anything is created (nothing is written).
 
     A file must hold a loadable generator (strict, digest or finiteness checked by
@@ -75,8 +103,6 @@ def check(cfg: Mapping[str, Any]) -> None:
     from ganloc.pipeline import bundled
 
     w = cfg["gan"]["weights"]
-    if not isinstance(w, str):
-        raise ParameterError(f"gan.weights: expected a path, 'bundled' or '', got {w!r}")
     if not w:
         return
     if w == "bundled":
