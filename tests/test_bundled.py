@@ -64,7 +64,7 @@ def test_the_longer_pose_config_uses_the_bundle() -> None:
 
 def test_a_changed_configuration_does_not_match_the_bundle() -> None:
     for over in ({"seed": 1}, {"gan": {"overrides": {"n_iters": 10}}},
-                 {"synth": {"n_frames": 50}}, {"gan": {"domain_b": "winter"}}):
+                 {"synth": {"n_frames": 50}}, {"gan": {"domain_a": ["summer", "fall"]}}):
         cfg = load_config(preset="cpu-demo", overrides=(over,))
         assert bundled.mismatch(cfg) is not None, over
         cfg["gan"]["weights"] = "bundled"

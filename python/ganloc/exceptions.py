@@ -16,6 +16,8 @@ The rule (README "Errors"): a wrong type, dtype or number of dimensions raises t
 :class:`CheckpointError`   a missing, truncated, corrupted or foreign checkpoint
 :class:`MapError`          a localization map that is missing, truncated, corrupted, of
                            another format version, or built with other features
+:class:`RunDirError`       a run directory that ganloc did not make, or that another
+                           ganloc process is using
 =========================  ===========================================================
 
 :func:`check_ndim` and :func:`check_int` are the one place that decides which of these a
@@ -49,6 +51,7 @@ __all__ = [
     "MapError",
     "NonFiniteError",
     "ParameterError",
+    "RunDirError",
     "ShapeError",
     "check_int",
     "check_ndim",
@@ -76,6 +79,13 @@ class CheckpointError(GanlocValueError):
 
 class MapError(GanlocValueError):
     """A map that cannot be used: missing, truncated, corrupted, foreign or mismatched."""
+
+
+class RunDirError(GanlocValueError):
+    """A run directory that cannot be used: not made by ganloc, or locked by another process.
+
+    The message names the directory (and the process holding it).
+    """
 
 
 def check_ndim(a: Any, name: str, ndims: Union[int, tuple[int, ...]], layout: str = "") -> None:

@@ -91,13 +91,12 @@ def _cmd_config_show(args: argparse.Namespace) -> int:
 
 
 def _run_dir(args: argparse.Namespace, name: str) -> Path:
-    from ganloc.utils import new_run_dir
+    """The new (marked) run directory, or the ``--resume`` one if ganloc made it."""
+    from ganloc.pipeline.rundir import check_resumable, create_run_dir
 
     if args.resume is not None:
-        if not args.resume.is_dir():
-            raise FileNotFoundError(f"--resume: run directory not found: {args.resume}")
-        return Path(args.resume)
-    return new_run_dir(args.runs_root, name)
+        return check_resumable(args.resume)
+    return create_run_dir(args.runs_root, name)
 
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
@@ -111,29 +110,47 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
 
 
 def _pipeline(args: argparse.Namespace) -> int:
-    from ganloc.pipeline import run_pipeline, validate, write_report
+    from ganloc.pipeline import run_pipeline, validate
+    from ganloc.pipeline.rundir import RunLock, check_resumable
     from ganloc.utils import ddp
 
+    if args.resume is not None:  # a folder ganloc did not make: refused before reading it
+        check_resumable(args.resume)
     cfg = _resolve(args)
     if args.run_name == "demo":
         _demo_generator(cfg, args.train, args.resume)
     validate(cfg)  # the whole configuration and the dataset, before creating anything
     main = ddp.is_main()
     made: tuple[Optional[Path], str] = (None, "")
+    lock: Optional[RunLock] = None
     if main:
         try:
-            made = (_run_dir(args, args.run_name).resolve(), "")
+            rd = _run_dir(args, args.run_name).resolve()
+            lock = RunLock(rd).acquire()  # one process per run directory
+            made = (rd, "")
         except Exception as e:
             ddp.broadcast_object((None, str(e)))
             raise
-    run_dir, failed = ddp.broadcast_object(made)  # rank 0's new run directory
-    if run_dir is None:
-        return 2  # rank 0 reports the error
-    if main:
-        print(f"run directory: {run_dir}", file=sys.stderr)
-    summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)
-    if not main:
-        return 0
+    try:
+        run_dir, failed = ddp.broadcast_object(made)  # rank 0's new run directory
+        if run_dir is None:
+            return 2  # rank 0 reports the error
+        args.run_dir = run_dir  # named by main() if interrupted
+        if main:
+            print(f"run directory: {run_dir}", file=sys.stderr)
+        summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)
+        if not main:
+            return 0
+        return _finish(args, summary, run_dir)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _finish(args: argparse.Namespace, summary: dict[str, Any], run_dir: Path) -> int:
+    """The report and the F1 table of a finished run (rank 0)."""
+    from ganloc.pipeline import write_report
+
     if args.stop_after is None:
         md, html = write_report(summary, run_dir)
         from ganloc.pipeline.report import f1_table
@@ -632,8 +649,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return int(args.func(args))
     except KeyboardInterrupt:
-        print("ganloc: interrupted (finished stages are kept; rerun with --resume RUN_DIR)",
-              file=sys.stderr)
+        run_dir = getattr(args, "run_dir", None)  # set by the pipeline commands
+        if run_dir is not None:
+            import shlex
+
+            print(f"ganloc: interrupted (finished stages are kept; rerun with --resume "
+                  f"{shlex.quote(str(run_dir))})", file=sys.stderr)
+        else:
+            print("ganloc: interrupted", file=sys.stderr)
         return 130
     except (ValueError, OSError, TypeError, MemoryError) as e:
         # TypeError: a wrong dtype / shape of an input file, as the core reports it

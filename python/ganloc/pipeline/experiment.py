@@ -16,6 +16,7 @@ from typing import Any, Mapping, Optional
 
 from ganloc.pipeline.config import check_config
 from ganloc.pipeline.dataset import check_data
+from ganloc.pipeline.rundir import RunLock, claim_run_dir
 from ganloc.pipeline.runner import StageRunner
 from ganloc.pipeline.stages import STAGE_NAMES, STAGES, Context, run_stages
 from ganloc.pipeline.stages.match import METHOD_LABELS
@@ -75,15 +76,32 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     Under DDP (``torchrun``) every rank calls this with the same ``run_dir``; rank 0
     alone writes (see :class:`~ganloc.pipeline.runner.StageRunner`).
 
+    ``run_dir`` must be a ganloc run directory or empty (:func:`~ganloc.pipeline.rundir.
+    claim_run_dir`), and is locked (:class:`~ganloc.pipeline.rundir.RunLock`) while the
+    stages run: a second process fails at once.
+
     Returns:
         A summary dict (also written to ``run_dir/summary.json``).
+
+    Raises:
+        RunDirError: ``run_dir`` is a foreign folder or another process is using it.
     """
+    from ganloc.utils import ddp
+
+    run_dir = Path(run_dir)
+    if not ddp.is_main():
+        return _run(cfg, run_dir, stop_after)
+    claim_run_dir(run_dir)
+    with RunLock(run_dir):
+        return _run(cfg, run_dir, stop_after)
+
+
+def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> dict[str, Any]:
     from ganloc.models.cyclegan import count_parameters
     from ganloc.utils import ddp, resolve_device
 
     t_start = time.perf_counter()
     device = str(ddp.local_device(resolve_device(cfg["device"])))  # DDP: cuda:LOCAL_RANK
-    run_dir = Path(run_dir)
     runner = StageRunner(run_dir)
     if ddp.is_main():
         _write(run_dir / "config.json", cfg)
