@@ -36,6 +36,7 @@ BAD = [
     ("experiment.ks=[0,-1]", "experiment.ks"),
     ('experiment.seqslam_preset="x"', "experiment.seqslam_preset"),
     ("experiment.raw_size=[0,0]", "experiment.raw_size"),
+    ("features.out_size=8", "features.out_size"),  # found by the 11 x 11 SSIM window
     ("pose.augment=-1", "pose.augment"),
     ('pose.methods=["x"]', "pose.methods: unknown 'x'"),
     ('pose.baselines=["x"]', "pose.baselines: unknown 'x'"),

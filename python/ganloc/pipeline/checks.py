@@ -13,13 +13,16 @@ from typing import Any, Collection, Optional, Union
 
 from ganloc.exceptions import ParameterError
 
-__all__ = ["MAX_IMAGE_SIDE", "MAX_INT", "choice", "device_name", "integer", "names", "number",
+__all__ = ["MAX_IMAGE_SIDE", "MAX_INT", "SSIM_WINDOW", "choice", "device_name", "integer", "names", "number",
            "size"]
 
 #: The largest image side a setting may ask for (16 x the paper's 256; memory grows as side**2).
 MAX_IMAGE_SIDE = 4096
 #: The largest count or K a setting may hold (an int32: what the native code takes).
 MAX_INT = 2**31 - 1
+#: The side of the SSIM window the pipeline scores with (the default Gaussian window): the
+#: smallest fused map (``features.out_size``) and raw-pixel image (``experiment.raw_size``).
+SSIM_WINDOW = 11
 
 
 def _is_int(v: Any) -> bool:

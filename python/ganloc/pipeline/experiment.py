@@ -8,8 +8,6 @@ and pose regression. Every method's Q x D scores (ours, raw-pixel SSIM) or match
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -17,7 +15,7 @@ from typing import Any, Mapping, Optional
 from ganloc.pipeline.config import check_config
 from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.rundir import RunLock, claim_run_dir
-from ganloc.pipeline.runner import StageRunner
+from ganloc.pipeline.runner import StageRunner, write_json
 from ganloc.pipeline.stages import STAGE_NAMES, STAGES, Context, run_stages
 from ganloc.pipeline.stages.match import METHOD_LABELS
 
@@ -104,7 +102,7 @@ def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> di
     device = str(ddp.local_device(resolve_device(cfg["device"])))  # DDP: cuda:LOCAL_RANK
     runner = StageRunner(run_dir)
     if ddp.is_main():
-        _write(run_dir / "config.json", cfg)
+        write_json(run_dir / "config.json", cfg)
     ctx = Context(cfg, runner, device)
     summary: dict[str, Any] = {"run_dir": str(run_dir), "preset": cfg["preset"],
                                "device": device}
@@ -133,11 +131,5 @@ def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> di
     summary["resumed_stages"] = runner.resumed
     summary["total_seconds"] = time.perf_counter() - t_start
     if ddp.is_main():
-        _write(run_dir / "summary.json", summary)
+        write_json(run_dir / "summary.json", summary)
     return summary
-
-
-def _write(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)

@@ -11,6 +11,11 @@ outputs it reads), its status and its result:
 * anything else (other key, unreadable marker) -> the old folder is moved aside to
   ``<stage>.old-<time>`` (never deleted) and the stage runs fresh.
 
+The marker also records the SHA-256 of every file the result names (``outputs``, paths
+relative to the run directory; a named folder: every file under it). Before a finished
+stage is reused they are verified: a file deleted or replaced since (a checkpoint swapped
+for another run's) makes the stage run again, with a warning naming the file.
+
 Under DDP (``torchrun``, :mod:`ganloc.utils.ddp`) rank 0 alone reads and writes the
 markers and moves folders; a *collective* stage (one whose trainers use DDP: ``train-gan``,
 ``pose``) runs on every rank, any other on rank 0 while the others wait, and every rank
@@ -25,7 +30,6 @@ run directory refers to its own files.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import uuid
@@ -35,16 +39,28 @@ from typing import Any, Callable
 from ganloc._logging import logger
 from ganloc.pipeline.config import config_hash
 from ganloc.utils import ddp
+from ganloc.utils.files import atomic_file, file_sha256
 
-__all__ = ["StageRunner"]
+__all__ = ["StageRunner", "write_json"]
 
 StageFn = Callable[[Path, bool], dict[str, Any]]
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
+def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as JSON at ``path``, atomically (:func:`ganloc.utils.files.atomic_file`)."""
+    with atomic_file(path) as f:
+        f.write(json.dumps(obj, indent=2, default=str).encode())
+
+
+def _paths(obj: Any, prefix: str) -> list[str]:
+    """The strings in a stage result (nested dicts / lists) that start with ``prefix``."""
+    if isinstance(obj, str):
+        return [obj] if obj.startswith(prefix) else []
+    if isinstance(obj, dict):
+        return [p for v in obj.values() for p in _paths(v, prefix)]
+    if isinstance(obj, (list, tuple)):
+        return [p for v in obj for p in _paths(v, prefix)]
+    return []
 
 
 class StageRunner:
@@ -145,7 +161,14 @@ class StageRunner:
             except (json.JSONDecodeError, UnicodeDecodeError):
                 saved = {}
         same = saved.get("hash") == key
-        if same and saved.get("status", "done") == "done" and "result" in saved:
+        done = same and saved.get("status", "done") == "done" and "result" in saved
+        if done:
+            changed = self._changed_output(saved.get("outputs") or {})
+            if changed is not None:
+                logger.warning("stage %s: its output %s %s since the stage finished; "
+                               "computing the stage again", name, changed[0], changed[1])
+                same = done = False
+        if done:
             logger.info("stage %s: reusing the finished result in %s", name, d)
             self.skipped.append(name)
             self.timings[name] = 0.0
@@ -170,7 +193,7 @@ class StageRunner:
                 shutil.move(str(d), str(old))
             d.mkdir(parents=True)
             logger.info("stage %s: running", name)
-            _write_json(marker, {"hash": key, "status": "running", "params": params})
+            write_json(marker, {"hash": key, "status": "running", "params": params})
         if prepare_only:
             return "resume" if resume else "fresh"
         t0 = time.perf_counter()
@@ -179,13 +202,38 @@ class StageRunner:
         return result
 
     def _finish(self, name: str, params: Any, result: dict[str, Any], seconds: float) -> None:
-        """Record a finished stage: timing, a new token, the ``done`` marker."""
+        """Record a finished stage: timing, a new token, its outputs' digests, ``done``."""
         self.timings[name] = seconds
         token = uuid.uuid4().hex[:16]
         self.tokens[name] = token
-        _write_json(self.run_dir / name / "stage.json",
+        write_json(self.run_dir / name / "stage.json",
                     {"hash": config_hash(params), "status": "done", "token": token,
-                     "params": params, "result": result, "seconds": seconds})
+                     "params": params, "result": result, "seconds": seconds,
+                     "outputs": self._outputs(name, result)})
+
+    def _outputs(self, name: str, result: dict[str, Any]) -> dict[str, str]:
+        """Run-relative path -> SHA-256 of every file the result names (files under a
+        named folder included): what a later run reuses, verified by :meth:`_changed_output`."""
+        out: dict[str, str] = {}
+        for rel in _paths(result, f"{name}/"):
+            p = self.run_dir / rel
+            files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+            for f in files:
+                if f.is_file():
+                    out[f.relative_to(self.run_dir).as_posix()] = file_sha256(f)
+        return out
+
+    def _changed_output(self, outputs: dict[str, str]) -> tuple[str, str] | None:
+        """The first recorded output that is missing or changed: (path, "is missing" /
+        "changed"); None when every one is as recorded (or none was recorded)."""
+        for rel, digest in outputs.items():
+            p = self.run_dir / rel
+            try:
+                if file_sha256(p) != digest:
+                    return str(p), "changed"
+            except OSError:
+                return str(p), "is missing"
+        return None
 
     def rel(self, path: Path | str) -> str:
         """``path`` relative to the run directory (for stage results)."""

@@ -90,12 +90,13 @@ def check(cfg: Mapping[str, Any]) -> None:
         raise ParameterError("experiment.queries: no query condition (and no "
                              "experiment.pairs): nothing to evaluate")
     check_methods(list(e["methods"]))
-    lo = FLOW_MIN_SIDE if "flow" in e["methods"] else 1
+    flow = "flow" in e["methods"]
     raw = e["raw_size"]
     if not isinstance(raw, list):  # [h, w] only (what the stages index)
         raise ParameterError(f"experiment.raw_size: expected [height, width], got {raw!r}")
-    checks.size(raw, "experiment.raw_size" + (" (with the 'flow' method)" if lo > 1 else ""),
-                lo)
+    checks.size(raw, "experiment.raw_size" + (" (with the 'flow' method)" if flow else
+                                              " (raw-pixel SSIM: an 11 x 11 window)"),
+                FLOW_MIN_SIDE if flow else checks.SSIM_WINDOW)
     checks.choice(e["seqslam_preset"], "experiment.seqslam_preset", presets.names("seqslam"))
     checks.integer(e["flow_fan_out"], "experiment.flow_fan_out", 1, 10_000)
     ks = e["ks"]

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+import json
 import re
 from typing import TYPE_CHECKING, Any, Mapping
 
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import checks
+from ganloc.utils.files import atomic_file
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
@@ -49,7 +51,8 @@ def check(cfg: Mapping[str, Any]) -> None:
         raise ParameterError(f"features.layer: expected 'auto' or a generator layer ({names}), "
                              f"got {layer!r}")
     checks.choice(f["tap"], "features.tap", TAPS)
-    checks.size(f["out_size"], "features.out_size")
+    checks.size(f["out_size"], "features.out_size (maps are scored with an 11 x 11 SSIM "
+                "window)", checks.SSIM_WINDOW)
     checks.size(f["image_size"], "features.image_size", 8, multiple=4)
     for k in ("select_database", "select_query"):
         if not isinstance(f[k], str) or not f[k]:
@@ -88,6 +91,8 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
                        device=ctx.device, labels=(f["select_database"], f["select_query"]),
                        fusion=f["fusion"], n_maps=f["n_maps"], combine=f["combine"])
     res = sel.to_dict()
-    if "files" in res:
+    if "files" in res:  # relative to the run directory, here and in layer_selection.json
         res["files"] = {k: ctx.runner.rel(v) for k, v in res["files"].items()}
+        with atomic_file(stage / "layer_selection.json") as fh:
+            fh.write(json.dumps(res, indent=2).encode())
     return {**res, "selected": True}
