@@ -499,6 +499,16 @@ def _cmd_eval_pose(args: argparse.Namespace) -> int:
     return 0
 
 
+def _out_of_memory(e: BaseException) -> bool:
+    """Whether ``e`` is an allocation failure of torch (CPU allocator or CUDA)."""
+    import torch
+
+    if isinstance(e, torch.cuda.OutOfMemoryError):
+        return True
+    msg = str(e).lower()
+    return "out of memory" in msg or ("alloc" in msg and "memory" in msg)
+
+
 def _parser() -> argparse.ArgumentParser:
     from ganloc import __version__
 
@@ -658,10 +668,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         else:
             print("ganloc: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError, TypeError, MemoryError) as e:
-        # TypeError: a wrong dtype / shape of an input file, as the core reports it
-        if args.verbose:
+    except (ValueError, OSError, TypeError, MemoryError, RuntimeError) as e:
+        # TypeError: a wrong dtype / shape of an input file, as the core reports it;
+        # RuntimeError: only torch's allocators (CPU "not enough memory", CUDA OOM)
+        if args.verbose or (isinstance(e, RuntimeError) and not _out_of_memory(e)):
             raise
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if isinstance(e, RuntimeError):
+            run_dir = getattr(args, "run_dir", None)
+            msg = (f"out of memory ({msg.strip()}); use smaller sizes or another --device"
+                   + (f" (finished stages are kept in {run_dir})" if run_dir else ""))
         print(f"ganloc: error: {msg}", file=sys.stderr)
         return 2
