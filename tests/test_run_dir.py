@@ -81,7 +81,7 @@ def test_lock_in_process(tmp_path: Path) -> None:
         # another open file description of the same process is the "other process" here
         child = subprocess.run(
             [sys.executable, "-c", "import sys; from ganloc.pipeline.rundir import RunLock; "
-             f"RunLock(sys.argv[1]).acquire()", str(tmp_path)], capture_output=True, text=True)
+             "RunLock(sys.argv[1]).acquire()", str(tmp_path)], capture_output=True, text=True)
         assert child.returncode != 0 and "RunDirError" in child.stderr
         assert f"ganloc process {os.getpid()}" in child.stderr
     assert not (tmp_path / LOCK).exists()

@@ -13,8 +13,8 @@ from typing import Any, Collection, Optional, Union
 
 from ganloc.exceptions import ParameterError
 
-__all__ = ["MAX_IMAGE_SIDE", "MAX_INT", "SSIM_WINDOW", "choice", "device_name", "integer", "names", "number",
-           "size"]
+__all__ = ["MAX_IMAGE_SIDE", "MAX_INT", "SSIM_WINDOW", "choice", "device_name", "integer",
+           "names", "number", "size"]
 
 #: The largest image side a setting may ask for (16 x the paper's 256; memory grows as side**2).
 MAX_IMAGE_SIDE = 4096

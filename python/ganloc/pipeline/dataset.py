@@ -17,8 +17,8 @@ from ganloc.data.base import Route
 from ganloc.data.images import gray_images
 from ganloc.exceptions import ParameterError
 
-__all__ = ["check", "check_conditions", "check_data", "condition_uses", "data_identity", "fingerprint",
-           "gray", "load_dataset", "needed_conditions", "pairs", "split"]
+__all__ = ["check", "check_conditions", "check_data", "condition_uses", "data_identity",
+           "fingerprint", "gray", "load_dataset", "needed_conditions", "pairs", "split"]
 
 
 def data_identity(cfg: Mapping[str, Any]) -> dict[str, Any]:

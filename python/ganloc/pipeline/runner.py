@@ -212,8 +212,11 @@ class StageRunner:
                      "outputs": self._outputs(name, result)})
 
     def _outputs(self, name: str, result: dict[str, Any]) -> dict[str, str]:
-        """Run-relative path -> SHA-256 of every file the result names (files under a
-        named folder included): what a later run reuses, verified by :meth:`_changed_output`."""
+        """Run-relative path -> SHA-256 of every file the result names.
+
+        Files under a named folder included: what a later run reuses, verified by
+        :meth:`_changed_output`.
+        """
         out: dict[str, str] = {}
         for rel in _paths(result, f"{name}/"):
             p = self.run_dir / rel
@@ -224,8 +227,12 @@ class StageRunner:
         return out
 
     def _changed_output(self, outputs: dict[str, str]) -> tuple[str, str] | None:
-        """The first recorded output that is missing or changed: (path, "is missing" /
-        "changed"); None when every one is as recorded (or none was recorded)."""
+        """The first recorded output that is missing or changed.
+
+        Returns:
+            (path, ``"is missing"`` or ``"changed"``); None when every one is as recorded
+            (or none was recorded).
+        """
         for rel, digest in outputs.items():
             p = self.run_dir / rel
             try:

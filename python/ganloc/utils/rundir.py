@@ -85,6 +85,7 @@ def resolve_device(device: Optional[str] = None) -> torch.device:
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     dev = check_device_name(device, "device")
+    assert dev is not None  # (None only for None / "auto", handled above)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ParameterError(f"device: {device!r} was asked for but no CUDA GPU is available")
     if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 import json
 import re
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from ganloc.exceptions import ParameterError
