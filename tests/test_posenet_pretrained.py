@@ -150,7 +150,8 @@ def test_training_starts_from_the_pretrained_trunk(googlenet: torch.nn.Module,
 
 def test_pipeline_setting_resolves_and_keys_on_content(weights_file: Path,
                                                        tmp_path: Path) -> None:
-    from ganloc.pipeline.config import check_config, load_config, parse_override, pose_config
+    from ganloc.pipeline.config import load_config, parse_override, pose_config
+    from ganloc.pipeline.experiment import check_config
     from ganloc.pipeline.stages import pose as pose_stage
 
     cfg = load_config(overrides=(parse_override(f"pose.pretrained='{weights_file}'"),))

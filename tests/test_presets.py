@@ -17,13 +17,13 @@ import pytest
 from ganloc import presets
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline.config import (
-    check_config,
     dump_toml,
     gan_config,
     load_config,
     parse_override,
     pose_config,
 )
+from ganloc.pipeline.experiment import check_config
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -59,7 +59,8 @@ def _pipeline_args(p: argparse.ArgumentParser, default_preset: Optional[str]) ->
 
 
 def _resolve(args: argparse.Namespace) -> dict[str, Any]:
-    from ganloc.pipeline.config import check_config, load_config, parse_override
+    from ganloc.pipeline.config import load_config, parse_override
+    from ganloc.pipeline.experiment import check_config
 
     overrides = tuple(parse_override(o) for o in args.overrides)
     if getattr(args, "device", None):

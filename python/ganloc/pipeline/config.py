@@ -69,7 +69,6 @@ else:  # pragma: no cover
 __all__ = [
     "DEFAULTS",
     "PRESETS",
-    "check_config",
     "config_hash",
     "dump_toml",
     "gan_config",
@@ -452,26 +451,3 @@ def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainC
         else {}
     fields = {"seed": cfg["seed"], "device": device, **arch, **p["overrides"]}
     return _component(PoseTrainConfig.from_preset, "pose.overrides", p["preset"], fields)  # type: ignore[no-any-return]
-
-
-def check_config(cfg: Mapping[str, Any]) -> None:
-    """Validate every setting of a resolved configuration (values only; nothing is read).
-
-    The top-level keys here, ``[data]`` by :func:`ganloc.pipeline.dataset.check`, and every
-    other table by the ``check(cfg)`` of the stage module that owns it
-    (:data:`ganloc.pipeline.stages.STAGES`, in run order): types, ranges, finiteness, known
-    names and the component configurations (CycleGAN / PoseNet / NetVLAD fields).
-
-    Raises:
-        ParameterError: The first problem, naming the setting.
-    """
-    from ganloc.pipeline import checks, dataset
-    from ganloc.pipeline.stages import STAGES
-
-    seed = cfg["seed"]
-    if not 0 <= seed < 2**32:
-        raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
-    checks.device_name(cfg["device"], "device")
-    dataset.check(cfg)
-    for stage in STAGES:
-        stage.check(cfg)

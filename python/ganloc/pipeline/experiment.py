@@ -12,20 +12,42 @@ import time
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
-from ganloc.pipeline.config import check_config
+from ganloc.exceptions import ParameterError
+from ganloc.pipeline import checks, dataset
 from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.rundir import RunLock, claim_run_dir
 from ganloc.pipeline.runner import StageRunner, write_json
 from ganloc.pipeline.stages import STAGE_NAMES, STAGES, Context, run_stages
 from ganloc.pipeline.stages.match import METHOD_LABELS
 
-__all__ = ["METHOD_LABELS", "STAGE_NAMES", "check_inputs", "run_pipeline", "validate"]
+__all__ = ["METHOD_LABELS", "STAGE_NAMES", "check_config", "check_inputs", "run_pipeline",
+           "validate"]
+
+
+def check_config(cfg: Mapping[str, Any]) -> None:
+    """Validate every setting of a resolved configuration (values only; nothing is read).
+
+    The top-level keys here, ``[data]`` by :func:`ganloc.pipeline.dataset.check`, and every
+    other table by the ``check(cfg)`` of the stage module that owns it
+    (:data:`ganloc.pipeline.stages.STAGES`, in run order): types, ranges, finiteness, known
+    names and the component configurations (CycleGAN / PoseNet / NetVLAD fields).
+
+    Raises:
+        ParameterError: The first problem, naming the setting.
+    """
+    seed = cfg["seed"]
+    if not 0 <= seed < 2**32:
+        raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
+    checks.device_name(cfg["device"], "device")
+    dataset.check(cfg)
+    for stage in STAGES:
+        stage.check(cfg)
 
 
 def validate(cfg: Mapping[str, Any]) -> None:
     """Check a whole configuration before anything is created.
 
-    Every setting (:func:`~ganloc.pipeline.config.check_config`: each stage module's
+    Every setting (:func:`check_config`: each stage module's
     ``check``), the device, the dataset (root, kind, loader options, every condition the
     configuration names; file listings only) and the files the stages read
     (``check_inputs`` of the stage modules that have one: weights loaded strictly,

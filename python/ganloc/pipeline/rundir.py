@@ -40,7 +40,7 @@ PathLike = Union[str, "os.PathLike[str]"]
 
 
 def _write_marker(run_dir: Path, command: str) -> None:
-    from ganloc import __version__
+    from ganloc._core import __version__
 
     with atomic_file(run_dir / MARKER) as f:
         f.write(json.dumps({"ganloc": __version__, "command": command,
