@@ -16,6 +16,8 @@ The rule (README "Errors"): a wrong type, dtype or number of dimensions raises t
 :class:`CheckpointError`   a missing, truncated, corrupted or foreign checkpoint
 :class:`MapError`          a localization map that is missing, truncated, corrupted, of
                            another format version, or built with other features
+:class:`RunDirError`       a run directory that ganloc did not make, or that another
+                           ganloc process is using
 =========================  ===========================================================
 
 :func:`check_ndim`, :func:`check_int` and :func:`check_bool` are the one place that decides
@@ -49,6 +51,7 @@ __all__ = [
     "MapError",
     "NonFiniteError",
     "ParameterError",
+    "RunDirError",
     "ShapeError",
     "check_bool",
     "check_int",
@@ -79,6 +82,13 @@ class MapError(GanlocValueError):
     """A map that cannot be used: missing, truncated, corrupted, foreign or mismatched."""
 
 
+class RunDirError(GanlocValueError):
+    """A run directory that cannot be used: not made by ganloc, or locked by another process.
+
+    The message names the directory (and the process holding it).
+    """
+
+
 def check_ndim(a: Any, name: str, ndims: Union[int, tuple[int, ...]], layout: str = "") -> None:
     """Raise :class:`DimensionError` unless ``a.ndim`` is one of ``ndims``.
 
@@ -92,17 +102,19 @@ def check_ndim(a: Any, name: str, ndims: Union[int, tuple[int, ...]], layout: st
                              f"got shape {tuple(a.shape)}")
 
 
-def check_int(value: Any, name: str, minimum: int) -> int:
+def check_int(value: Any, name: str, minimum: int, maximum: Union[int, None] = None) -> int:
     """``value`` as an int.
 
     Raises:
         TypeError: Not an integer (bools are not integers here).
-        ParameterError: Below ``minimum``.
+        ParameterError: Below ``minimum`` or above ``maximum`` (when given).
     """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
     if value < minimum:
         raise ParameterError(f"{name}: must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ParameterError(f"{name}: must be <= {maximum}, got {value}")
     return int(value)
 
 

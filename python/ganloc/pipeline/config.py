@@ -69,7 +69,6 @@ else:  # pragma: no cover
 __all__ = [
     "DEFAULTS",
     "PRESETS",
-    "check_config",
     "config_hash",
     "dump_toml",
     "gan_config",
@@ -313,6 +312,11 @@ def load_config(path: Union[str, Path, None] = None, *, preset: str | None = Non
             file_cfg = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ParameterError(f"config: {p}: {e}") from e
+    for o in overrides:  # the preset is the first layer: it cannot come after the file
+        if "preset" in o:
+            raise ParameterError(f"config: 'preset' cannot be overridden (it is applied "
+                                 f"before the file and the other settings); choose it with "
+                                 f"--preset {o['preset']} or the file's preset key")
     name = preset or file_cfg.get("preset") or DEFAULTS["preset"]
     cfg = copy.deepcopy(DEFAULTS)
     _merge(cfg, _presets.get("pipeline", name), "", strict=True)
@@ -453,16 +457,3 @@ def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainC
         else {}
     fields = {"seed": cfg["seed"], "device": device, **arch, **p["overrides"]}
     return _component(PoseTrainConfig.from_preset, "pose.overrides", p["preset"], fields)  # type: ignore[no-any-return]
-
-
-def check_config(cfg: Mapping[str, Any]) -> None:
-    """Validate the component configurations of a resolved configuration (nothing created).
-
-    Raises:
-        ParameterError: The first problem, naming the table.
-    """
-    seed = cfg["seed"]
-    if not 0 <= seed < 2**32:
-        raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
-    gan_config(cfg)
-    pose_config(cfg)

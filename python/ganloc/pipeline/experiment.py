@@ -8,27 +8,50 @@ and pose regression. Every method's Q x D scores (ours, raw-pixel SSIM) or match
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
-from ganloc.pipeline.config import check_config
+from ganloc.exceptions import ParameterError
+from ganloc.pipeline import checks, dataset
 from ganloc.pipeline.dataset import check_data
-from ganloc.pipeline.runner import StageRunner
-from ganloc.pipeline.stages import STAGE_NAMES, Context, netvlad, run_stages, train_gan
-from ganloc.pipeline.stages.match import METHOD_LABELS, check_methods
+from ganloc.pipeline.rundir import RunLock, claim_run_dir
+from ganloc.pipeline.runner import StageRunner, write_json
+from ganloc.pipeline.stages import STAGE_NAMES, STAGES, Context, run_stages
+from ganloc.pipeline.stages.match import METHOD_LABELS
 
-__all__ = ["METHOD_LABELS", "STAGE_NAMES", "run_pipeline", "validate"]
+__all__ = ["METHOD_LABELS", "STAGE_NAMES", "check_config", "check_inputs", "run_pipeline",
+           "validate"]
+
+
+def check_config(cfg: Mapping[str, Any]) -> None:
+    """Validate every setting of a resolved configuration (values only; nothing is read).
+
+    The top-level keys here, ``[data]`` by :func:`ganloc.pipeline.dataset.check`, and every
+    other table by the ``check(cfg)`` of the stage module that owns it
+    (:data:`ganloc.pipeline.stages.STAGES`, in run order): types, ranges, finiteness, known
+    names and the component configurations (CycleGAN / PoseNet / NetVLAD fields).
+
+    Raises:
+        ParameterError: The first problem, naming the setting.
+    """
+    seed = cfg["seed"]
+    if not 0 <= seed < 2**32:
+        raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
+    checks.device_name(cfg["device"], "device")
+    dataset.check(cfg)
+    for stage in STAGES:
+        stage.check(cfg)
 
 
 def validate(cfg: Mapping[str, Any]) -> None:
     """Check a whole configuration before anything is created.
 
-    Component settings (CycleGAN / PoseNet fields), the method names, the dataset (root,
-    kind, loader options, every condition the configuration names; file listings only)
-    and the device.
+    Every setting (:func:`check_config`: each stage module's
+    ``check``), the device, the dataset (root, kind, loader options, every condition the
+    configuration names; file listings only) and the files the stages read
+    (``check_inputs`` of the stage modules that have one: weights loaded strictly,
+    nothing written).
 
     Raises:
         ParameterError, FileNotFoundError: The first problem, naming the setting.
@@ -36,11 +59,23 @@ def validate(cfg: Mapping[str, Any]) -> None:
     from ganloc.utils import resolve_device
 
     check_config(cfg)
-    check_methods(list(cfg["experiment"]["methods"]))
     resolve_device(cfg["device"])
     check_data(cfg)
-    netvlad.check(cfg)  # [netvlad]: weights loaded strictly (nothing written) or training config
-    train_gan.check(cfg)  # gan.weights: a loadable generator, or the bundle for this config
+    check_inputs(cfg)
+
+
+def check_inputs(cfg: Mapping[str, Any]) -> None:
+    """The files a configuration names for the stages (weights): ``check_inputs`` of each.
+
+    Loaded strictly, nothing written; the dataset is not listed (:func:`validate` does).
+
+    Raises:
+        ParameterError, FileNotFoundError, CheckpointError: The first problem, naming it.
+    """
+    for stage in STAGES:
+        inputs = getattr(stage, "check_inputs", None)
+        if inputs is not None:
+            inputs(cfg)
 
 
 def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[str] = None
@@ -61,18 +96,35 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     Under DDP (``torchrun``) every rank calls this with the same ``run_dir``; rank 0
     alone writes (see :class:`~ganloc.pipeline.runner.StageRunner`).
 
+    ``run_dir`` must be a ganloc run directory or empty (:func:`~ganloc.pipeline.rundir.
+    claim_run_dir`), and is locked (:class:`~ganloc.pipeline.rundir.RunLock`) while the
+    stages run: a second process fails at once.
+
     Returns:
         A summary dict (also written to ``run_dir/summary.json``).
+
+    Raises:
+        RunDirError: ``run_dir`` is a foreign folder or another process is using it.
     """
+    from ganloc.utils import ddp
+
+    run_dir = Path(run_dir)
+    if not ddp.is_main():
+        return _run(cfg, run_dir, stop_after)
+    claim_run_dir(run_dir)
+    with RunLock(run_dir):
+        return _run(cfg, run_dir, stop_after)
+
+
+def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> dict[str, Any]:
     from ganloc.models.cyclegan import count_parameters
     from ganloc.utils import ddp, resolve_device
 
     t_start = time.perf_counter()
     device = str(ddp.local_device(resolve_device(cfg["device"])))  # DDP: cuda:LOCAL_RANK
-    run_dir = Path(run_dir)
     runner = StageRunner(run_dir)
     if ddp.is_main():
-        _write(run_dir / "config.json", cfg)
+        write_json(run_dir / "config.json", cfg)
     ctx = Context(cfg, runner, device)
     summary: dict[str, Any] = {"run_dir": str(run_dir), "preset": cfg["preset"],
                                "device": device}
@@ -101,11 +153,5 @@ def run_pipeline(cfg: Mapping[str, Any], run_dir: Path, *, stop_after: Optional[
     summary["resumed_stages"] = runner.resumed
     summary["total_seconds"] = time.perf_counter() - t_start
     if ddp.is_main():
-        _write(run_dir / "summary.json", summary)
+        write_json(run_dir / "summary.json", summary)
     return summary
-
-
-def _write(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
