@@ -110,3 +110,46 @@ def test_extract_cli_with_named_weights(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("ganloc: error: --"), err
     assert not (tmp_path / "x.npy").exists()
+
+
+_NAMED = ["--set", 'gan.weights="demo"', "--set", 'features.layer="shipped"', "--set",
+          'features.fusion="fitted"', "--set", "features.image_size=128", "--set",
+          "features.out_size=64"]
+
+
+def test_experiment_with_named_weights_trains_nothing(tmp_path, capsys):
+    from ganloc.cli import main
+
+    rc = main(["experiment", "--preset", "tiny", "--runs-root", str(tmp_path), *_NAMED,
+               "--set", "pose.enabled=false", "--set", 'experiment.methods=["ours", "ssim"]'])
+    assert rc == 0, capsys.readouterr().err
+    run = next((tmp_path / "experiment").iterdir())
+    gan = json.loads((run / "train-gan" / "stage.json").read_text())["result"]
+    assert gan["weights"]["named"] == "demo" and "n_iters" in gan["config"]
+    sel = json.loads((run / "select-layer" / "stage.json").read_text())["result"]
+    ro = FusedFeatures.named("demo").readout
+    assert sel["readout"] == "demo" and list(sel["layers"]) == list(ro.layers)
+    for ly in ro.layers:
+        np.testing.assert_array_equal(np.asarray(sel["layers"][ly]["weights"], np.float32),
+                                      ro.weights[ly])
+    report = (run / "report.md").read_text()
+    assert "Nothing was trained in this run" in report and "`demo`" in report
+    assert not (run / "train-gan" / "cyclegan" / "checkpoints").exists()
+
+
+@pytest.mark.parametrize("change, match", [
+    (['gan.weights=""'], "features.layer = 'shipped': takes the read-out shipped with"),
+    (["features.image_size=64"], "features.image_size: the read-out of gan.weights = 'demo' "
+                                 "takes 128"),
+])
+def test_shipped_readout_must_fit_the_configuration(tmp_path, capsys, change, match):
+    from ganloc.cli import main
+
+    args = ["experiment", "--preset", "tiny", "--runs-root", str(tmp_path), *_NAMED]
+    for c in change:
+        args += ["--set", c]
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0], err
+    assert not (tmp_path / "experiment").exists()

@@ -136,7 +136,7 @@ def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> di
         given = ctx.results["train-gan"].get("weights")  # not trained in this run
         label = "CycleGAN generator G_AB" + (
             "" if not given else " (bundled)" if given["source"] == "bundled"
-            else " (gan.weights)")
+            else f" (pretrained {given['named']})" if given.get("named") else " (gan.weights)")
         size = gc.get("image_size")
         summary["networks"] = {label: {
             "parameters": count_parameters(g), "preset": gc.get("preset") or "-",

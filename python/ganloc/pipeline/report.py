@@ -111,6 +111,13 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
                            f"configuration (`{w.get('command', '')}`; sha256 "
                            f"`{str(w.get('sha256', ''))[:16]}`). The figures are from that "
                            "training. `ganloc demo --train` trains it from scratch."))
+        elif isinstance(w, Mapping) and w.get("named"):
+            b.append(("p", f"Nothing was trained in this run: G_AB and its read-out are the "
+                           f"pretrained weights **`{w['named']}`** that ship with ganloc"
+                           f"{': ' + w['description'] if w.get('description') else ''} "
+                           f"(made by `{w.get('command', '')}`; generator sha256 "
+                           f"`{str(w.get('sha256', ''))[:16]}`). The figures are from that "
+                           "training."))
         elif isinstance(w, Mapping):
             b.append(("p", f"Not trained in this run: G_AB loaded from `{w.get('source')}` "
                            f"(`gan.weights`, sha256 `{str(w.get('sha256', ''))[:16]}`)."))
@@ -133,6 +140,10 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
                 b.append(("img", Path(files["bar_chart"]), "Max F1 per layer (cf. Fig. 5)"))
             if "overview" in files:
                 b.append(("img", Path(files["overview"]), "Fused maps per layer (cf. Fig. 3)"))
+        elif layer.get("readout"):
+            ly = list(layer.get("layers") or {}) or [layer["best_layer"]]
+            b.append(("p", f"Nothing selected or fitted: the read-out shipped with "
+                           f"`{layer['readout']}` (layers {', '.join(ly)})."))
         else:
             b.append(("p", f"Layer fixed by the configuration: **{layer['best_layer']}**."))
     pr = summary.get("place_recognition")

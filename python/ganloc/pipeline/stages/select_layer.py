@@ -7,6 +7,8 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
+import numpy as np
+
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import checks
 from ganloc.utils.files import atomic_file
@@ -46,7 +48,9 @@ def check(cfg: Mapping[str, Any]) -> None:
         layer, str) else False
     if known and blocks is not None and layer.startswith("res"):
         known = int(layer[3:]) <= blocks
-    if layer != "auto" and not known:
+    if layer == SHIPPED:
+        known = True
+    if layer not in ("auto", SHIPPED) and not known:
         names = "conv1-3, res1-res{}, uconv1-3".format(blocks if blocks is not None else "B")
         raise ParameterError(f"features.layer: expected 'auto' or a generator layer ({names}), "
                              f"got {layer!r}")
@@ -58,7 +62,7 @@ def check(cfg: Mapping[str, Any]) -> None:
         if not isinstance(f[k], str) or not f[k]:
             raise ParameterError(f"features.{k}: expected a condition name, got {f[k]!r}")
     fusion = checks.choice(f["fusion"], "features.fusion", FUSIONS)
-    if fusion == "fitted" and layer != "auto":
+    if fusion == "fitted" and layer not in ("auto", SHIPPED):
         raise ParameterError("features.fusion='fitted' needs features.layer='auto' (the "
                              "weights are fitted during layer selection)")
     n_maps = f["n_maps"]
@@ -69,6 +73,65 @@ def check(cfg: Mapping[str, Any]) -> None:
                              f"[1, 4096], got {n_maps!r}")
     n_layers = 6 + blocks if blocks is not None else checks.MAX_INT
     checks.integer(f["combine"], "features.combine", 1, n_layers)
+
+
+#: ``features.layer`` for the read-out shipped with ``gan.weights`` (a pretrained set).
+SHIPPED = "shipped"
+
+
+def _shipped_readout(cfg: Mapping[str, Any]) -> Any:
+    """The :class:`~ganloc.localization.Readout` shipped with ``gan.weights``.
+
+    Raises:
+        ParameterError: ``gan.weights`` names no shipped set, its read-out is unreadable, or
+            ``features.tap`` / ``out_size`` / ``image_size`` differ from it.
+    """
+    from ganloc.localization import MapError, Readout
+    from ganloc.models.bundle import READOUT, weights_dir
+    from ganloc.pipeline.stages.train_gan import shipped_name
+
+    w = cfg["gan"]["weights"]
+    if not shipped_name(w):
+        raise ParameterError(f"features.layer = 'shipped': takes the read-out shipped with "
+                             f"gan.weights, which must name a pretrained set that ships with "
+                             f"ganloc (e.g. 'nordland-64x32'), got gan.weights = {w!r}")
+    path = weights_dir(w) / READOUT
+    try:
+        ro = Readout.from_dict(json.loads(path.read_text()), str(path))
+    except (OSError, ValueError, MapError) as e:
+        raise ParameterError(f"features.layer = 'shipped': cannot read {path}: {e}") from None
+    f = cfg["features"]
+    for k in ("tap", "out_size", "image_size"):
+        want = getattr(ro, k)
+        have = f[k] if k == "tap" or isinstance(f[k], int) else tuple(f[k])
+        if isinstance(want, tuple) and isinstance(have, int):
+            have = (have, have)
+        if isinstance(have, tuple) and isinstance(want, int):
+            want = (want, want)
+        if have != want:
+            raise ParameterError(f"features.{k}: the read-out of gan.weights = {w!r} takes "
+                                 f"{list(want) if isinstance(want, tuple) else want!r}, the "
+                                 f"configuration says {f[k]!r}; set features.{k} to match")
+    return ro
+
+
+def shipped_selection(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The select-layer result of a shipped read-out (nothing selected, nothing fitted)."""
+    ro = _shipped_readout(cfg)
+    res: dict[str, Any] = {"best_layer": ro.layers[0], "selected": False,
+                           "readout": cfg["gan"]["weights"]}
+    if ro.weights is not None:
+        res["fusion"] = "fitted"
+        res["layers"] = {ly: {"weights": np.asarray(ro.weights[ly]).tolist(),
+                              "n_maps": int(np.asarray(ro.weights[ly]).shape[1])}
+                         for ly in ro.layers}
+    return res
+
+
+def check_inputs(cfg: Mapping[str, Any]) -> None:
+    """With ``features.layer = "shipped"``: the shipped read-out fits the configuration."""
+    if cfg["features"]["layer"] == SHIPPED:
+        _shipped_readout(cfg)
 
 
 def key(ctx: Context) -> dict[str, Any]:
@@ -82,6 +145,8 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     from ganloc.features import select_layer
 
     f = ctx.cfg["features"]
+    if f["layer"] == SHIPPED:
+        return shipped_selection(ctx.cfg)
     if f["layer"] != "auto":  # (check: a fixed layer goes with fusion "sum")
         return {"best_layer": f["layer"], "selected": False}
     route = ctx.train_route

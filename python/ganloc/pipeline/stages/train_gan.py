@@ -1,8 +1,10 @@
 """Stage ``train-gan``: the multi-condition CycleGAN (domain A = several conditions).
 
-With ``gan.weights`` set nothing is trained: G_AB comes from that file, or from the
-generator bundled with ganloc (``"bundled"``, :mod:`ganloc.pipeline.bundled`), copied into
-the stage folder so the run directory stays self-contained.
+With ``gan.weights`` set nothing is trained: G_AB comes from that file, from the generator
+bundled with ganloc for the demo (``"bundled"``, :mod:`ganloc.pipeline.bundled`, only for
+the configuration it was trained with), or from a named pretrained set that ships with
+ganloc (``"nordland-64x32"``, ``"demo"``: :mod:`ganloc.models.bundle`, for any data), copied
+into the stage folder so the run directory stays self-contained.
 """
 
 from __future__ import annotations
@@ -36,18 +38,29 @@ def key(ctx: Context) -> dict[str, Any]:
 
     w = ctx.cfg["gan"]["weights"]
     if w:  # by content: a moved file is the same generator, a changed one is not
-        return {"weights": _weights_file(ctx.cfg).name, "sha256": _sha256(ctx.cfg),
-                "bundled": w == "bundled"}
+        key = {"weights": _weights_file(ctx.cfg).name, "sha256": _sha256(ctx.cfg),
+               "bundled": w == "bundled"}
+        return {**key, "named": w} if shipped_name(w) else key
     # without "weights", so a run directory from before that key existed keeps its training
     gan = {k: v for k, v in ctx.cfg["gan"].items() if k != "weights"}
     return {"gan": gan, "seed": ctx.cfg["seed"], "data": ctx.data_key("train"),
             **place_input(ctx.cfg)}
 
 
+def shipped_name(w: str) -> bool:
+    """Whether ``gan.weights`` names a pretrained set that ships with ganloc (not "bundled")."""
+    from ganloc.models.bundle import weight_names
+
+    return bool(w) and w != "bundled" and w in weight_names()
+
+
 def _weights_file(cfg: Mapping[str, Any]) -> Path:
+    from ganloc.models.bundle import weights_dir
     from ganloc.pipeline.bundled import BUNDLE_DIR, FILES
 
     w = cfg["gan"]["weights"]
+    if shipped_name(w):
+        return weights_dir(w) / FILES[0]
     return BUNDLE_DIR / FILES[0] if w == "bundled" else Path(w).expanduser()
 
 
@@ -105,6 +118,14 @@ def check_inputs(cfg: Mapping[str, Any]) -> None:
     w = cfg["gan"]["weights"]
     if not w:
         return
+    if shipped_name(w):
+        from ganloc.models.bundle import verify_bundle
+
+        try:
+            verify_bundle(w)
+        except CheckpointError as e:
+            raise ParameterError(f"gan.weights = {w!r}: {e}") from None
+        return
     if w == "bundled":
         diff = bundled.mismatch(cfg)
         if diff is not None:
@@ -150,15 +171,23 @@ def _use_weights(ctx: Context, stage: Path) -> dict[str, Any]:
     w = ctx.cfg["gan"]["weights"]
     out = stage / "cyclegan"
     out.mkdir(parents=True, exist_ok=True)
+    from ganloc.models.bundle import READOUT, verify_bundle
+
     src = _weights_file(ctx.cfg)
-    names = bundled.FILES if w == "bundled" else (src.name,)
+    named = shipped_name(w)
+    names: tuple[str, ...] = (*bundled.FILES, READOUT) if named else \
+        bundled.FILES if w == "bundled" else (src.name,)
     for name in names:
-        copy_atomic(src.parent / name, out / name)
-    info: dict[str, Any] = {"source": "bundled" if w == "bundled" else str(src),
-                            "sha256": _sha256(ctx.cfg)}
+        if (src.parent / name).is_file():
+            copy_atomic(src.parent / name, out / name)
+    info: dict[str, Any] = {"source": w if named else "bundled" if w == "bundled"
+                            else str(src), "sha256": _sha256(ctx.cfg)}
     config: dict[str, Any] = {}
-    if w == "bundled":
-        man = bundled.load_manifest()
+    if w == "bundled" or named:
+        man = bundled.load_manifest() if w == "bundled" else verify_bundle(w)
         info["command"], config = man["command"], man["config"]
+        if named:
+            info["named"] = w
+            info["description"] = man.get("description", "")
     return {"run_dir": ctx.runner.rel(out), "checkpoint": ctx.runner.rel(out / names[0]),
             "config": config, "weights": info}
