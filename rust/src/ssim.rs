@@ -73,7 +73,10 @@ mod tests;
 pub use pack::PLAIN_ERROR_BUDGET;
 
 use kernel::{run_units, KernelConsts};
-use pack::{filter_valid, map_stats, pack_group_isa, pack_query_isa, risk_max, Geom, PackedGroup, PackedQuery};
+use pack::{
+    filter_valid, map_stats, pack_group_isa, pack_query_isa, pixel_risk, risk_max, window_cov, Geom, PackedGroup, PackedQuery,
+    RECOMPUTE_RISK,
+};
 
 /// Bytes of packed map data the score matrix keeps per side (queries, database) at a time.
 pub const BLOCK_BUDGET_BYTES: usize = 64 << 20;
@@ -603,7 +606,13 @@ where
     let mut total = 0.0;
     for (p, &e) in exy.iter().enumerate() {
         let (ma, mb) = (sa.mu[p], sb.mu[p]);
-        let vxy = k.cov_norm * (e - (ma - sa.mean) * (mb - sb.mean));
+        let (ca, cb) = (sa.cmu[p], sb.cmu[p]);
+        // As the variances (`map_stats`): about the local means where the separable
+        // `w * a'b' − Sa Sb` would lose more than ~1e-9 of the denominator (Cauchy–Schwarz
+        // bounds its rounding by the geometric mean of the two maps' pixel risks).
+        let risky = pixel_risk(ca, sa.var[p], &k) * pixel_risk(cb, sb.var[p], &k) > RECOMPUTE_RISK * RECOMPUTE_RISK;
+        let cross = if risky { window_cov(&sa.centered, &sb.centered, g, &k.w64, p, ca, cb) } else { e - ca * cb };
+        let vxy = k.cov_norm * cross;
         total += ((2.0 * ma * mb + k.c1) * (2.0 * vxy + k.c2))
             / ((ma * ma + mb * mb + k.c1) * (sa.var[p] + sb.var[p] + k.c2));
     }

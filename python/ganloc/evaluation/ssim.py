@@ -140,9 +140,10 @@ def score_matrix(
         qa = qa[None]
     if da.ndim == 2:
         da = da[None]
-    # The core checks every option (types and ranges, `out` included) and names it.
+    # The core checks every option (types and ranges, `out` included) and names it; a
+    # `normalize` that is not a bool (``"no"``) is a TypeError there, never coerced here.
     opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
-                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+                             data_range=data_range, normalize=normalize, k1=k1, k2=k2)
     if device is not None:
         return _score_matrix_torch(qa, da, opts, out, threads, device, dict(
             window=window, win_size=win_size, sigma=sigma, data_range=data_range,
@@ -241,5 +242,5 @@ def ssim(
     if aa.shape != ba.shape:
         raise ShapeError(f"b: must have the shape of a {aa.shape}, got {ba.shape}")
     opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
-                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+                             data_range=data_range, normalize=normalize, k1=k1, k2=k2)
     return float(_core.ssim(aa, ba, opts))

@@ -5,7 +5,8 @@ operations for an accelerator:
 
 * Per map, once (float64 on the device): the min-max normalisation, the division by
   ``data_range``, the map's mean, its local means ``mu = w * x`` and local variances
-  ``n (w * x^2 - mu^2)`` over the valid region, the mean-centred map ``x'`` rounded to
+  ``n (w * x'^2 - (w * x')^2)`` of the mean-centred map ``x'`` over the valid region
+  (about each window's own mean where that would cancel: :data:`RECOMPUTE_RISK`), ``x'`` rounded to
   float32, its local sums ``S = w' * x'`` under the window ``w'`` that the float32 filter
   coefficients realise exactly, and which of its windows are flat (hold a single value).
 * Per pair, only the cross term ``v = w' * (a' b')``, in float32, as two banded matrix
@@ -41,7 +42,7 @@ import torch
 
 from ganloc.exceptions import ParameterError
 
-__all__ = ["CHUNK_BYTES", "MAP_BYTES", "Plan", "TorchSsim", "plan", "resolve_device",
+__all__ = ["CHUNK_BYTES", "MAP_BYTES", "RECOMPUTE_RISK", "Plan", "TorchSsim", "plan", "resolve_device",
            "score_matrix_torch"]
 
 #: Bytes of per-pair intermediate tensors (product maps, their filtered versions, the SSIM
@@ -52,6 +53,15 @@ CHUNK_BYTES: dict[str, int] = {"cuda": 256 << 20, "cpu": 16 << 20}
 
 #: Bytes of per-map statistics (with their float64 temporaries) kept per side at a time.
 MAP_BYTES = 256 << 20
+
+#: Pixels whose local second moment exceeds this multiple of their local variance (+ C2 / 2)
+#: get their variance recomputed about the window's own mean (``RECOMPUTE_RISK`` in
+#: ``rust/src/ssim/pack.rs``): plateaus far from the map's mean, where ``w * x^2 - mu^2``
+#: would cancel.
+RECOMPUTE_RISK = 1e5
+
+#: Windows recomputed per tensor operation there (bounds that step's memory, 8 win^2 bytes each).
+_RECOMPUTE_CHUNK = 1 << 16
 
 
 def resolve_device(device: Any) -> torch.device:
@@ -236,6 +246,26 @@ def _rows_outer(x: torch.Tensor) -> torch.Tensor:
     return x.to(torch.float32).permute(1, 0, 2).contiguous()
 
 
+def _recompute_risky(var: torch.Tensor, x: torch.Tensor, cmu: torch.Tensor,
+                     k: TorchSsim) -> None:
+    """Replace ``var`` (in place) by the two-pass variance about the local mean wherever
+    the separable ``w * x^2 - mu^2`` of the centred maps ``x`` may cancel (``pixel_risk`` >
+    ``RECOMPUTE_RISK`` in ``rust/src/ssim/pack.rs``)."""
+    v = var.clamp(min=0.0)
+    risky = (cmu * cmu + v / k.cov_norm) > RECOMPUTE_RISK * (v + 0.5 * k.c2)
+    if not bool(risky.any()):
+        return
+    win = k.win
+    w1 = torch.as_tensor(k.w64, dtype=torch.float64, device=x.device)
+    w2 = w1[:, None] * w1[None, :]
+    windows = x.unfold(1, win, 1).unfold(2, win, 1)  # (M, Hv, Wv, win, win), a view
+    where = risky.nonzero(as_tuple=True)
+    for i in range(0, where[0].numel(), _RECOMPUTE_CHUNK):
+        m, r, c = (t[i:i + _RECOMPUTE_CHUNK] for t in where)
+        d = windows[m, r, c] - cmu[m, r, c][:, None, None]
+        var[m, r, c] = k.cov_norm * (w2 * d * d).sum(dim=(1, 2))
+
+
 def _map_stats(maps: npt.NDArray[np.floating[Any]], k: TorchSsim, bands: _Bands,
                device: torch.device) -> _MapStats:
     """Statistics of (M, H, W) host maps, computed in float64 on ``device``.
@@ -254,10 +284,13 @@ def _map_stats(maps: npt.NDArray[np.floating[Any]], k: TorchSsim, bands: _Bands,
     if k.data_range != 1.0:
         x = x / k.data_range
     mean = x.mean(dim=(1, 2), keepdim=True)
-    mu = _filter64(x, bands.h64, bands.w64)
-    var = k.cov_norm * (_filter64(x * x, bands.h64, bands.w64) - mu * mu)
-    centred = (x - mean).to(torch.float32)
-    del x
+    x = x - mean  # no product sees the values' offset from zero
+    cmu = _filter64(x, bands.h64, bands.w64)
+    var = k.cov_norm * (_filter64(x * x, bands.h64, bands.w64) - cmu * cmu)
+    _recompute_risky(var, x, cmu, k)
+    mu = cmu + mean
+    centred = x.to(torch.float32)
+    del x, cmu
     s = _filter64(centred.to(torch.float64), bands.hk, bands.wk)
     # A window is flat where its (separable) running maximum equals its minimum.
     win = k.win

@@ -25,14 +25,49 @@ impl Geom {
 
 /// What one map contributes, independent of the other map of a pair.
 pub(super) struct MapStats {
-    /// The (normalised) map minus its mean, row-major `h × w`.
+    /// The (normalised) map divided by `data_range`, minus its mean, row-major `h × w`.
     pub(super) centered: Vec<f64>,
     /// The mean subtracted.
     pub(super) mean: f64,
-    /// Local means over the valid region, `ho × wo`.
+    /// Local means of `centered` over the valid region, `ho × wo`.
+    pub(super) cmu: Vec<f64>,
+    /// Local means over the valid region (`cmu + mean`).
     pub(super) mu: Vec<f64>,
-    /// Local variances `n (w * x² − μ²)` over the valid region.
+    /// Local variances `n Σ w (x − μ)²` over the valid region.
     pub(super) var: Vec<f64>,
+}
+
+/// A pixel whose [`pixel_risk`] exceeds this has its variance (and, in [`super::ssim_f64`],
+/// its covariance) recomputed about its local mean ([`window_cov`]): the separable
+/// `w * x² − μ²` loses about `(2 win + 4) u ρ` of `σ² + C2 / 2` to rounding (`u = 2⁻⁵³`),
+/// at most 6e-10 of it here, so the SSIM of the other pixels is exact to ~1e-9.
+pub(super) const RECOMPUTE_RISK: f64 = 1e5;
+
+/// `(S² + σ² / n) / (σ² + C2 / 2)`: the local second moment of the centred map (`S` its
+/// local mean) over the local variance, the factor by which rounding in `w * x² − S²` is
+/// amplified relative to the SSIM denominator.
+#[inline(always)]
+pub(super) fn pixel_risk(sm: f64, var: f64, k: &SsimKernel) -> f64 {
+    let v = var.max(0.0);
+    (sm * sm + v / k.cov_norm) / (v + 0.5 * k.c2)
+}
+
+/// `Σ_{i,j} w[i] w[j] (a − ma)(b − mb)` over the window of valid pixel `p` (row-major
+/// `h × w` maps): the covariance about the local means, two-pass, without cancellation.
+#[inline(always)]
+pub(super) fn window_cov(a: &[f64], b: &[f64], g: Geom, w: &[f64], p: usize, ma: f64, mb: f64) -> f64 {
+    let (r, c) = (p / g.wo, p % g.wo);
+    let mut total = 0.0;
+    for (i, &wi) in w.iter().enumerate() {
+        let o = (r + i) * g.w + c;
+        let (ra, rb) = (&a[o..o + w.len()], &b[o..o + w.len()]);
+        let mut s = 0.0;
+        for ((&wj, &x), &y) in w.iter().zip(ra).zip(rb) {
+            s += wj * ((x - ma) * (y - mb));
+        }
+        total += wi * s;
+    }
+    total
 }
 
 /// What the `f32` kernel reads of one map: the centred map rounded to `f32`, and its local
@@ -124,6 +159,10 @@ pub(super) fn min_max(x: &[f64]) -> (f64, f64) {
     (lo, hi)
 }
 
+/// The statistics of one map. Everything is computed on the map centred on its mean, so
+/// no product sees the offset of the values from zero; pixels whose local mean is still far
+/// from the map's mean against their local spread ([`RECOMPUTE_RISK`]: plateaus, a
+/// saturated sky) get their variance about the local mean instead.
 #[inline(always)]
 pub(super) fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> MapStats {
     let mut x: Vec<f64> = map.iter().map(|&v| v.into()).collect();
@@ -142,12 +181,18 @@ pub(super) fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k:
         x.iter_mut().for_each(|v| *v /= k.data_range);
     }
     let mean = sum8(&x) / x.len() as f64;
-    let mu = filter_valid(&x, g, &k.w64);
+    x.iter_mut().for_each(|v| *v -= mean);
+    let cmu = filter_valid(&x, g, &k.w64);
     let sq: Vec<f64> = x.iter().map(|v| v * v).collect();
     let exx = filter_valid(&sq, g, &k.w64);
-    let var = exx.iter().zip(&mu).map(|(e, m)| k.cov_norm * (e - m * m)).collect();
-    x.iter_mut().for_each(|v| *v -= mean);
-    MapStats { centered: x, mean, mu, var }
+    let mut var: Vec<f64> = exx.iter().zip(&cmu).map(|(e, m)| k.cov_norm * (e - m * m)).collect();
+    for (p, (v, &m)) in var.iter_mut().zip(&cmu).enumerate() {
+        if pixel_risk(m, *v, k) > RECOMPUTE_RISK {
+            *v = k.cov_norm * window_cov(&x, &x, g, &k.w64, p, m, m);
+        }
+    }
+    let mu = cmu.iter().map(|&m| m + mean).collect();
+    MapStats { centered: x, mean, cmu, mu, var }
 }
 
 /// A query map, packed for the kernel: the centred map `a'` and per valid pixel

@@ -369,3 +369,106 @@ fn strided_inputs_and_outputs() {
     score_matrix_into(q, q, &p, None, view, &mut || true).expect("valid");
     assert_eq!(store.slice(ndarray::s![.., ..;2]), want);
 }
+
+/// SSIM from the definition about each window's own means (two-pass, f64): no cancellation,
+/// so exact to ~1e-12 also where [`naive`]'s `w * x² − μ²` loses every digit.
+fn two_pass(a: &Array2<f64>, b: &Array2<f64>, p: &SsimParams) -> f64 {
+    let k = p.kernel().expect("valid params");
+    let prep = |x: &Array2<f64>| {
+        let (lo, hi) = (x.fold(f64::INFINITY, |m, &v| m.min(v)), x.fold(f64::NEG_INFINITY, |m, &v| m.max(v)));
+        let x = if !p.normalize {
+            x.clone()
+        } else if hi > lo {
+            x.mapv(|v| (v - lo) / (hi - lo))
+        } else {
+            x.mapv(|_| 0.0)
+        };
+        x.mapv(|v| v / p.data_range)
+    };
+    let (a, b) = (prep(a), prep(b));
+    let (h, w) = a.dim();
+    let (win, n) = (k.win, k.cov_norm);
+    let wt = |i: usize, j: usize| k.w64[i] * k.w64[j];
+    let mut total = 0.0;
+    for r in 0..=h - win {
+        for c in 0..=w - win {
+            let at = |x: &Array2<f64>, i, j| x[[r + i, c + j]];
+            let (mut ma, mut mb) = (0.0, 0.0);
+            for i in 0..win {
+                for j in 0..win {
+                    ma += wt(i, j) * at(&a, i, j);
+                    mb += wt(i, j) * at(&b, i, j);
+                }
+            }
+            let (mut va, mut vb, mut vab) = (0.0, 0.0, 0.0);
+            for i in 0..win {
+                for j in 0..win {
+                    let (x, y) = (at(&a, i, j) - ma, at(&b, i, j) - mb);
+                    va += wt(i, j) * x * x;
+                    vb += wt(i, j) * y * y;
+                    vab += wt(i, j) * x * y;
+                }
+            }
+            let (c1, c2) = (p.k1 * p.k1, p.k2 * p.k2);
+            total += ((2.0 * ma * mb + c1) * (2.0 * n * vab + c2)) / ((ma * ma + mb * mb + c1) * (n * (va + vb) + c2));
+        }
+    }
+    total / ((h - win + 1) * (w - win + 1)) as f64
+}
+
+/// Issue 26.1: a textured band of height `amp` over an exact plateau at `base` (the band's
+/// rows chosen by `seed`), 15 × 12.
+fn band_over_plateau(n: usize, base: f64, amp: f64, seed: u64) -> Array3<f64> {
+    let r = rand_maps(n, 15, 12, seed);
+    Array3::from_shape_fn((n, 15, 12), |(i, y, x)| {
+        let rows = 3 + (i * 5 + seed as usize) % 9;
+        if y < rows {
+            base + amp * f64::from(r[[i, y, x]])
+        } else {
+            base
+        }
+    })
+}
+
+#[test]
+fn plateau_maps_at_any_scale_and_small_data_ranges_are_exact() {
+    // The local means sit ~1e7 x data_range from zero and far from the map's mean against
+    // the plateau's spread: `w * x² − μ²` on the raw values used to give SSIM off by up to
+    // 0.98 (and -0.32 from the f64 path).
+    for (base, amp) in [(0.999, 1e-3), (0.5, 1e-5), (-3.0, 1.0)] {
+        for scale_exp in [-12, -6, 0, 6, 12] {
+            let s = 10f64.powi(scale_exp);
+            let q = band_over_plateau(2, base, amp, 41).mapv(|v| v * s);
+            let db = band_over_plateau(17, base, amp, 42).mapv(|v| v * s);
+            let max_abs = q.iter().chain(db.iter()).fold(0.0f64, |m, &v| m.max(v.abs()));
+            for window in [Window::Gaussian, Window::Uniform] {
+                for (normalize, data_range) in
+                    [(true, 1e-7), (true, 1.0), (false, amp * s * 1e-3), (false, max_abs * 1.01e-8), (false, s)]
+                {
+                    let data_range = if normalize { data_range } else { data_range.max(max_abs * 1.01e-8) };
+                    let p = SsimParams { window, normalize, data_range, ..Default::default() };
+                    let want: Vec<f64> = (0..17)
+                        .map(|j| two_pass(&q.index_axis(Axis(0), 0).to_owned(), &db.index_axis(Axis(0), j).to_owned(), &p))
+                        .collect();
+                    let one = ssim_f64(q.index_axis(Axis(0), 0), db.index_axis(Axis(0), 0), &p).expect("valid");
+                    assert!((one - want[0]).abs() < 1e-9, "{window:?} {normalize} {data_range:e} s={s:e}: {one} vs {}", want[0]);
+                    for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+                        if !isa.supported() {
+                            continue;
+                        }
+                        let mut out = Array2::<f32>::zeros((2, 17));
+                        score_matrix_into_isa(q.view(), db.view(), &p, Some(2), out.view_mut(), &mut || true, isa)
+                            .expect("valid input");
+                        for (j, w) in want.iter().enumerate() {
+                            let got = f64::from(out[[0, j]]);
+                            assert!(
+                                (got - w).abs() < 1e-5,
+                                "{window:?} {isa:?} {normalize} {data_range:e} s={s:e} [0,{j}]: {got} vs {w}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
