@@ -125,11 +125,19 @@ def test_zarr_store_round_trip_atomic_and_no_overwrite(client, maps, tmp_path):
 
 def test_failed_run_leaves_nothing(client, maps, tmp_path):
     q, db, _ = maps
-    bad = db.copy()
+    src, dest = tmp_path / "in", tmp_path / "out"
+    src.mkdir()
+    dest.mkdir()
+    bad = np.lib.format.open_memmap(src / "db.npy", mode="w+", dtype=db.dtype, shape=db.shape)
+    bad[:] = db
     bad[70, 3, 3] = np.nan
+    bad.flush()
+    # file-backed, so read (and checked) by the tasks; in-memory inputs are checked before
+    # any task (test_distributed_aliasing.py)
+    bad = np.load(src / "db.npy", mmap_mode="r")
     with pytest.raises(NonFiniteError, match=r"NaN at \[10, 3, 3\].*db rows 60\.\."):
-        gd.score_matrix(q, bad, client=client, block=(30, 30), out=tmp_path / "S.zarr")
-    assert list(tmp_path.iterdir()) == []
+        gd.score_matrix(q, bad, client=client, block=(30, 30), out=dest / "S.zarr")
+    assert list(dest.iterdir()) == []
 
 
 def test_open_zarr_array_out_is_written_in_place(client, maps, tmp_path):

@@ -14,7 +14,13 @@
 //! `C2 = (k2 L)²`.
 //!
 //! Everything that depends on one map only (μ, σ², the min–max normalisation) is computed once
-//! per map in `f64`. Only the cross term `w * ab` depends on the pair; it is computed in `f32`
+//! per map in `f64`, on the map divided by `data_range` and centred on its mean, so that no
+//! product sees the values' offset from zero; where a window's mean is still far from the
+//! map's mean against its spread (plateaus) the variance is taken about the window's own
+//! mean (`RECOMPUTE_RISK` in `ssim/pack.rs`). Evaluating `w * x² − μ²` on the raw values, as
+//! scikit-image does, cancels there (plateau maps with `data_range = 1e-7` gave SSIM off by
+//! 0.98; scikit-image is off by 0.04–0.3 on such maps): the reference is exact arithmetic.
+//! Only the cross term `w * ab` depends on the pair; it is computed in `f32`
 //! on maps centred on their own mean, 16 database maps at a time with the database index in
 //! the SIMD lanes: the product, the horizontal and the vertical pass are pure lane-wise FMAs
 //! without shuffles, and the vertical pass streams through ring buffers of rows, so the working
@@ -36,6 +42,12 @@
 //!   kernel's `f32` coefficients realise exactly, which sums to 1: the subtraction cancels
 //!   exactly on flat windows instead of leaving `(W² − 1) Sa Sb` for weights of sum `W ≠ 1`;
 //! * a window on which the query map is constant has `σab = 0` exactly, and is given that.
+//!
+//! What `f32` cannot do: windows that are *nearly* (not exactly) constant, with a spread near
+//! `k2`, at a level `D` (in units of `data_range`) from their map's mean lose about
+//! `1e-6 D²` in the rounding of `v ≈ Sa Sb` (measured worst: 3e-6 at `D = 1`, the most
+//! `normalize` allows; 3e-5 at `D = 3`, 2e-2 at `D = 100`). Exactly constant regions at any
+//! `D` (and everything [`ssim_f64`] computes) are exact.
 //!
 //! The difference form costs ~20 % more, so it is used where it is needed: each map gets a
 //! [`cancellation_risk`] (how much its cross term can exceed its covariance, relative to the
@@ -585,7 +597,9 @@ where
 }
 
 /// Mean SSIM of one pair of maps, computed entirely in `f64` (a reference path: it does not
-/// use the packed kernel).
+/// use the packed kernel): on the centred maps divided by `data_range`, in difference form
+/// (`w * a'b' − Sa Sb`), and about the windows' own means wherever that would cancel, so it
+/// agrees with exact arithmetic to ~1e-9 at any scale within [`MAX_SCALED_VALUE`].
 ///
 /// # Errors
 /// As [`score_matrix_into`].

@@ -38,6 +38,7 @@ __all__ = [
     "as_parts",
     "check_block",
     "check_client",
+    "check_out_not_input",
     "float_maps_info",
     "new_store",
     "resolve",
@@ -218,6 +219,89 @@ def as_parts(x: Any, name: str, bounds: Sequence[tuple[int, int]], token: str) -
     """One part per ``(start, stop)`` of ``bounds`` (see :class:`Parts`)."""
     parts = Parts(x, name, bounds, token)
     return [parts(s, e) for s, e in bounds]
+
+
+# ---------------------------------------------------------------------------- aliasing
+def _backing(x: Any) -> list[Any]:
+    """The NumPy and zarr arrays whose memory or store input ``x`` is read from: ``x``
+    itself, or for a Dask array the ones its graph holds (``da.from_array``,
+    ``da.from_zarr``)."""
+    if isinstance(x, (np.ndarray, zarr.Array)):
+        return [x]
+    if not isinstance(x, da.Array):
+        return []
+    try:
+        from dask._task_spec import DataNode
+    except ImportError:  # pragma: no cover - older dask: plain graph values
+        DataNode = ()  # noqa: N806
+    found = []
+    for v in dict(x.__dask_graph__()).values():
+        if isinstance(v, DataNode):
+            v = v.value
+        if isinstance(v, (np.ndarray, zarr.Array)):
+            found.append(v)
+    return found
+
+
+def _zarr_location(z: Any) -> tuple[Any, str]:
+    """(store folder, or the store object for other stores; array path) of a zarr array."""
+    store = z.store
+    root = getattr(store, "root", None) or getattr(store, "path", None)  # zarr 3 / zarr 2
+    if isinstance(root, (str, os.PathLike)) and str(root):
+        return os.path.realpath(os.fspath(root)), str(z.path or "")
+    return id(store), str(z.path or "")
+
+
+def _memmap_bytes(x: np.ndarray) -> Optional[tuple[str, Optional[tuple[int, int]]]]:
+    """(real file path, the byte range ``x`` covers in it, or None when unknown) of a memmap."""
+    if not isinstance(x, np.memmap) or getattr(x, "filename", None) is None:
+        return None
+    r = _memmap_reader(x)
+    span = (r.offset, r.offset + x.nbytes) if r is not None else None
+    return os.path.realpath(str(x.filename)), span
+
+
+def _shares(out: Any, x: Any) -> bool:
+    """Whether writing NumPy / zarr ``out`` could change what input array ``x`` reads."""
+    if isinstance(out, np.ndarray) and isinstance(x, np.ndarray):
+        if np.may_share_memory(out, x):
+            return True
+        fo, fx = _memmap_bytes(out), _memmap_bytes(x)
+        if fo is None or fx is None or fo[0] != fx[0]:
+            return False
+        if fo[1] is None or fx[1] is None:  # the same file, ranges unknown
+            return True
+        return fo[1][0] < fx[1][1] and fx[1][0] < fo[1][1]
+    if isinstance(out, zarr.Array) and isinstance(x, zarr.Array):
+        return _zarr_location(out) == _zarr_location(x)
+    return False
+
+
+def check_out_not_input(out: Any, inputs: dict[str, Any]) -> None:
+    """Refuse an ``out`` that an input is read from, before anything is scheduled.
+
+    As ``ganloc.score_matrix`` refuses an ``out`` sharing memory with ``q`` or ``db``: the
+    tasks read their input blocks while results are written, so such an ``out`` would
+    change the inputs of later tasks (and the input itself). ``out`` is a NumPy array
+    (memory maps of the same file count), a zarr array (the same array of the same store),
+    or the path of a new zarr store (an input zarr store at or inside that path). Dask
+    inputs are checked through the NumPy / zarr arrays their graph holds.
+
+    Raises:
+        ShapeError: ``out`` is (part of) the memory or the store of an input, named.
+    """
+    for name, x in inputs.items():
+        backing = _backing(x)
+        if isinstance(out, (str, os.PathLike)):
+            dest = os.path.realpath(os.fspath(out))
+            for z in backing:
+                loc = _zarr_location(z)[0] if isinstance(z, zarr.Array) else None
+                if isinstance(loc, str) and (loc == dest or loc.startswith(dest + os.sep)):
+                    raise ShapeError(f"out: {out} holds the zarr store {name} is read from; "
+                                     "write the result to another path")
+        elif any(_shares(out, b) for b in backing):
+            raise ShapeError(f"out: shares memory (or its store) with the input {name}; pass "
+                             "a separate array")
 
 
 # ---------------------------------------------------------------------------- zarr stores

@@ -15,6 +15,7 @@ import zarr
 from ganloc.distributed._common import (
     as_parts,
     check_client,
+    check_out_not_input,
     create_array,
     new_store,
     resolve,
@@ -100,6 +101,7 @@ def extract_features(
         TypeError: Bad ``images`` or ``extractor``.
         ParameterError: ``layer`` not among the extractor's layers (or none given with
             several), bad ``batch``.
+        ShapeError: ``out`` is (or holds) the zarr store ``images`` is read from.
         FileExistsError: ``out`` exists (without ``overwrite``, or not a zarr store).
     """
     if not isinstance(extractor, FeatureExtractor):
@@ -116,6 +118,7 @@ def extract_features(
     batch = check_int(batch, "batch", 1)
     check_client(client)
     images, n, first = _images(images)
+    check_out_not_input(out, {"images": images})
     probe = extractor.extract(first)[layer]  # validates the images and gives the map shape
     shape = (n, *probe.shape[1:])
     token = uuid.uuid4().hex[:12]

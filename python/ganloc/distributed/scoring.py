@@ -20,6 +20,7 @@ from ganloc.distributed._common import (
     Parts,
     check_block,
     check_client,
+    check_out_not_input,
     check_zarr_out,
     create_array,
     float_maps_info,
@@ -170,6 +171,13 @@ def _prepare(q: Any, db: Any, block: Any, ssim_options: dict[str, Any]) -> tuple
     # the options, the window against (H, W) and the dtypes, before anything is scheduled
     hw = tuple(int(s) for s in q.shape[1:])
     _score_matrix(np.zeros((1, *hw), qdt), np.zeros((1, *hw), ddt), **opts)
+    # ... and, as the single call, the values (finite, within 1e8 x data_range) of inputs
+    # held in memory here (file-backed and Dask inputs are read by the tasks, which check
+    # their blocks)
+    for name, x, other in (("q", q, db), ("db", db, q)):
+        if isinstance(x, np.ndarray) and not isinstance(x, np.memmap):
+            empty = np.zeros((0, *hw), np.dtype(other.dtype))
+            _score_matrix(*((x, empty) if name == "q" else (empty, x)), **opts)
     return q, db, (bq, bd), opts
 
 
@@ -264,11 +272,16 @@ def score_matrix(
         TypeError: A bad input type or dtype (named), unknown option (``device`` too: the
             tasks run the Rust path), bad ``client``.
         ShapeError: Different (H, W), no maps, maps smaller than the window, ``out`` of the
-            wrong shape.
+            wrong shape, or an ``out`` that an input is read from (sharing memory with a
+            NumPy ``q`` / ``db``, a memory map of the same file range, the same zarr array,
+            or a path holding an input's zarr store), as ``ganloc.score_matrix`` refuses.
         ParameterError: Bad ``block`` (or not a multiple of ``out``'s chunks), bad SSIM
             option.
         FileExistsError: ``out`` exists (without ``overwrite``, or not a zarr store).
-        NonFiniteError: NaN or Inf in a block (raised by the task; the message names the
+        NonFiniteError: NaN or Inf in ``q`` or ``db``: for in-memory NumPy inputs found
+            before any task is submitted (as ``ganloc.score_matrix``, with the same message;
+            values beyond 1e8 x ``data_range`` likewise give its ParameterError); in
+            file-backed or Dask inputs by the task that reads them (the message names the
             block).
 
     Example:
@@ -281,6 +294,8 @@ def score_matrix(
     q, db, (bq, bd), opts = _prepare(q, db, block, ssim_options)
     check_client(client)
     nq, nd = int(q.shape[0]), int(db.shape[0])
+    if out is not None:
+        check_out_not_input(out, {"q": q, "db": db})
 
     if out is None:
         plan, tasks = _pair_tasks(q, db, bq, bd, _score_block, "score", opts)

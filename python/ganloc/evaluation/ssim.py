@@ -67,9 +67,22 @@ def score_matrix(
     * ``window="uniform"``: 7 x 7 uniform window with sample covariance, scikit-image's
       defaults.
 
-    Per-map statistics are computed once per map in float64; the cross term runs in float32
-    on mean-centred maps (agreement with scikit-image better than 1e-5 absolute). Results
-    do not depend on ``threads``.
+    Per-map statistics are computed once per map in float64 on the map centred on its mean
+    (about each window's own mean where that would still cancel); the cross term runs in
+    float32 on the mean-centred maps. Results do not depend on ``threads``.
+
+    Accuracy: the contract is against the definition evaluated in exact arithmetic (tested
+    with :class:`fractions.Fraction`): within 1e-5 on random, textured and real maps, and on
+    maps with exactly constant regions (plateaus, a saturated sky) at any scale and any
+    ``data_range`` within the 1e8 limit below. scikit-image evaluates ``w * x^2 - mu^2`` on
+    the raw values, which cancels where the local means are far from zero against the local
+    spread (plateau maps with a small ``data_range``: 0.630 for an exact 0.674, 0.237 for an
+    exact 0.542); there it is off, and this function agrees with exact arithmetic instead.
+    Limit of the float32 cross term: windows that are *nearly* (not exactly) constant, with
+    a spread near ``k2 * data_range``, at a level ``D * data_range`` away from their map's
+    mean lose about 1e-6 x D^2 (measured worst: 3e-6 at D = 1, the most ``normalize=True``
+    with ``data_range=1`` allows; 3e-5 at D = 3, 2e-4 at D = 10, 2e-2 at D = 100); for such
+    maps use :func:`ssim`, which is exact, or a larger ``data_range``.
 
     Args:
         q: Query maps, shape (Q, H, W), or one (H, W) map. float32 or float64, any strides.
@@ -84,7 +97,7 @@ def score_matrix(
             ``|value| / L`` must stay within 1e8 (a ParameterError otherwise).
         normalize: Rescale each map to [0, 1] by its own min and max first (fused maps are
             unbounded channel sums); a constant map becomes all zeros. ``False`` uses the
-            values as given.
+            values as given. A bool (``"no"`` or ``0`` is a TypeError).
         k1: SSIM constant K1, in [1e-8, 1e4].
         k2: SSIM constant K2, in [1e-8, 1e4].
         out: Optional writable float32 array of shape (Q, D), e.g. an ``np.memmap``, filled
@@ -114,8 +127,8 @@ def score_matrix(
 
     Raises:
         TypeError: ``q``, ``db`` not float32/float64, or not 2-D/3-D; an option of the
-            wrong type (e.g. ``sigma="abc"``, ``threads=True``, ``device=0``), named in the
-            message.
+            wrong type (e.g. ``sigma="abc"``, ``normalize="no"``, ``threads=True``,
+            ``device=0``), named in the message.
         ShapeError: Different H, W; maps smaller than the window; ``out`` of the wrong
             shape.
         ParameterError: Even or too small ``win_size``; ``sigma``, ``data_range`` not finite
@@ -217,7 +230,12 @@ def ssim(
     """Mean SSIM of one pair of maps, computed in float64.
 
     The options are those of :func:`score_matrix`; this function does not use the batched
-    float32 kernel, so it also serves as a reference for it (they agree within 1e-6).
+    float32 kernel, so it also serves as a reference for it. It computes on the values
+    divided by ``data_range`` and centred on each map's mean, with the (co)variances of any
+    window whose separable ``w * x^2 - mu^2`` would cancel taken about that window's own
+    means: it agrees with exact (rational) arithmetic to about 1e-9 at any scale within the
+    1e8 limit (plateau maps included, where scikit-image can be off by 0.3, see
+    :func:`score_matrix`).
 
     Args:
         a: A map, shape (H, W), float32 or float64.
@@ -226,7 +244,7 @@ def ssim(
         win_size: Odd window side >= 3, or ``None`` for the window's default.
         sigma: Standard deviation of the Gaussian window.
         data_range: Dynamic range L used in C1 and C2.
-        normalize: Rescale each map to [0, 1] by its own min and max first.
+        normalize: Rescale each map to [0, 1] by its own min and max first (a bool).
         k1: SSIM constant K1 > 0.
         k2: SSIM constant K2 > 0.
 
@@ -234,7 +252,7 @@ def ssim(
         The mean SSIM, in [-1, 1].
 
     Raises:
-        TypeError: Wrong dtype or not 2-D.
+        TypeError: Wrong dtype or not 2-D; an option of the wrong type (``normalize="no"``).
         ShapeError, ParameterError, NonFiniteError: As in :func:`score_matrix`.
     """
     aa = _as_maps(a, "a", (2,))
