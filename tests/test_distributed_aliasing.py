@@ -142,3 +142,18 @@ def test_extract_features_out_holding_the_images_store_is_refused(submitted, tmp
         gd.extract_features(da.from_zarr(imgs), fx, tmp_path / "imgs.zarr", overwrite=True)
     assert submitted == []
     assert (imgs[:] == 7).all() and sorted(p.name for p in tmp_path.iterdir()) == ["imgs.zarr"]
+
+
+def test_flags_must_be_bools(client, submitted, tmp_path):
+    """Issue 26.9: ``overwrite="no"`` used to replace an existing store."""
+    q = _maps(3, 11)
+    gd.score_matrix(q, q, client=client, out=tmp_path / "S.zarr")
+    before = zarr.open_array(store=str(tmp_path / "S.zarr"), mode="r")[:]
+    submitted.clear()
+    for kw in (dict(overwrite="no"), dict(overwrite=0), dict(progress="no")):
+        with pytest.raises(TypeError, match=f"^{next(iter(kw))}: expected a bool"):
+            gd.score_matrix(q[:2], q, client=client, out=tmp_path / "S.zarr", **kw)
+    with pytest.raises(TypeError, match="^progress: expected a bool"):
+        gd.top_k(q, q, 1, client=client, progress=1)
+    assert submitted == []
+    assert np.array_equal(zarr.open_array(store=str(tmp_path / "S.zarr"), mode="r")[:], before)

@@ -38,6 +38,7 @@ __all__ = [
     "as_parts",
     "check_block",
     "check_client",
+    "check_flag",
     "check_out_not_input",
     "float_maps_info",
     "new_store",
@@ -108,6 +109,13 @@ def check_block(block: Any, name: str = "block") -> tuple[int, int]:
     bq = check_int(block[0], f"{name}[0]", 1)
     bd = check_int(block[1], f"{name}[1]", 1)
     return bq, bd
+
+
+def check_flag(value: Any, name: str) -> bool:
+    """``value`` as a bool, or a TypeError naming ``name`` (``"no"`` and ``1`` are not bools)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name}: expected a bool, got {type(value).__name__}")
+    return bool(value)
 
 
 def check_client(client: Any) -> None:
@@ -223,9 +231,11 @@ def as_parts(x: Any, name: str, bounds: Sequence[tuple[int, int]], token: str) -
 
 # ---------------------------------------------------------------------------- aliasing
 def _backing(x: Any) -> list[Any]:
-    """The NumPy and zarr arrays whose memory or store input ``x`` is read from: ``x``
-    itself, or for a Dask array the ones its graph holds (``da.from_array``,
-    ``da.from_zarr``)."""
+    """The NumPy and zarr arrays whose memory or store input ``x`` is read from.
+
+    ``x`` itself, or for a Dask array the ones its graph holds (``da.from_zarr``; NumPy
+    arrays that ``da.from_array`` keeps).
+    """
     if isinstance(x, (np.ndarray, zarr.Array)):
         return [x]
     if not isinstance(x, da.Array):

@@ -15,6 +15,7 @@ import zarr
 from ganloc.distributed._common import (
     as_parts,
     check_client,
+    check_flag,
     check_out_not_input,
     create_array,
     new_store,
@@ -116,6 +117,8 @@ def extract_features(
         raise ParameterError(f"layer: {layer!r} is not among the extractor's layers "
                              f"{extractor.layers}")
     batch = check_int(batch, "batch", 1)
+    overwrite = check_flag(overwrite, "overwrite")
+    progress = check_flag(progress, "progress")
     check_client(client)
     images, n, first = _images(images)
     check_out_not_input(out, {"images": images})

@@ -20,6 +20,7 @@ from ganloc.distributed._common import (
     Parts,
     check_block,
     check_client,
+    check_flag,
     check_out_not_input,
     check_zarr_out,
     create_array,
@@ -270,7 +271,8 @@ def score_matrix(
 
     Raises:
         TypeError: A bad input type or dtype (named), unknown option (``device`` too: the
-            tasks run the Rust path), bad ``client``.
+            tasks run the Rust path), bad ``client``, ``overwrite`` / ``progress`` (or an
+            SSIM flag such as ``normalize``) not a bool.
         ShapeError: Different (H, W), no maps, maps smaller than the window, ``out`` of the
             wrong shape, or an ``out`` that an input is read from (sharing memory with a
             NumPy ``q`` / ``db``, a memory map of the same file range, the same zarr array,
@@ -293,6 +295,8 @@ def score_matrix(
     """
     q, db, (bq, bd), opts = _prepare(q, db, block, ssim_options)
     check_client(client)
+    overwrite = check_flag(overwrite, "overwrite")
+    progress = check_flag(progress, "progress")
     nq, nd = int(q.shape[0]), int(db.shape[0])
     if out is not None:
         check_out_not_input(out, {"q": q, "db": db})
@@ -405,6 +409,7 @@ def top_k(
     """
     q, db, (bq, bd), opts = _prepare(q, db, block, ssim_options)
     check_client(client)
+    progress = check_flag(progress, "progress")
     nq, nd = int(q.shape[0]), int(db.shape[0])
     if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
         raise TypeError(f"k: expected an int, got {type(k).__name__}")

@@ -42,8 +42,8 @@ import torch
 
 from ganloc.exceptions import ParameterError
 
-__all__ = ["CHUNK_BYTES", "MAP_BYTES", "RECOMPUTE_RISK", "Plan", "TorchSsim", "plan", "resolve_device",
-           "score_matrix_torch"]
+__all__ = ["CHUNK_BYTES", "MAP_BYTES", "RECOMPUTE_RISK", "Plan", "TorchSsim", "plan",
+           "resolve_device", "score_matrix_torch"]
 
 #: Bytes of per-pair intermediate tensors (product maps, their filtered versions, the SSIM
 #: map) formed at a time, per device type: large on a GPU (few, long kernels), small on the
@@ -248,9 +248,12 @@ def _rows_outer(x: torch.Tensor) -> torch.Tensor:
 
 def _recompute_risky(var: torch.Tensor, x: torch.Tensor, cmu: torch.Tensor,
                      k: TorchSsim) -> None:
-    """Replace ``var`` (in place) by the two-pass variance about the local mean wherever
-    the separable ``w * x^2 - mu^2`` of the centred maps ``x`` may cancel (``pixel_risk`` >
-    ``RECOMPUTE_RISK`` in ``rust/src/ssim/pack.rs``)."""
+    """Recompute ``var`` (in place) about the local means where it may have cancelled.
+
+    Wherever the separable ``w * x^2 - mu^2`` of the centred maps ``x`` may cancel
+    (``pixel_risk`` > ``RECOMPUTE_RISK`` in ``rust/src/ssim/pack.rs``), the two-pass
+    ``n sum w (x - mu)^2`` of that window replaces it.
+    """
     v = var.clamp(min=0.0)
     risky = (cmu * cmu + v / k.cov_norm) > RECOMPUTE_RISK * (v + 0.5 * k.c2)
     if not bool(risky.any()):

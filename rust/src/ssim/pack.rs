@@ -186,9 +186,18 @@ pub(super) fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k:
     let sq: Vec<f64> = x.iter().map(|v| v * v).collect();
     let exx = filter_valid(&sq, g, &k.w64);
     let mut var: Vec<f64> = exx.iter().zip(&cmu).map(|(e, m)| k.cov_norm * (e - m * m)).collect();
-    for (p, (v, &m)) in var.iter_mut().zip(&cmu).enumerate() {
-        if pixel_risk(m, *v, k) > RECOMPUTE_RISK {
-            *v = k.cov_norm * window_cov(&x, &x, g, &k.w64, p, m, m);
+    // First whether any pixel has `pixel_risk > RECOMPUTE_RISK` (no division per pixel;
+    // random and textured maps have none), then those pixels.
+    let (inv_n, half_c2) = (1.0 / k.cov_norm, 0.5 * k.c2);
+    let risky = var.iter().zip(&cmu).any(|(&v, &m)| {
+        let v = v.max(0.0);
+        m * m + v * inv_n > RECOMPUTE_RISK * (v + half_c2)
+    });
+    if risky {
+        for (p, (v, &m)) in var.iter_mut().zip(&cmu).enumerate() {
+            if pixel_risk(m, *v, k) > RECOMPUTE_RISK {
+                *v = k.cov_norm * window_cov(&x, &x, g, &k.w64, p, m, m);
+            }
         }
     }
     let mu = cmu.iter().map(|&m| m + mean).collect();
