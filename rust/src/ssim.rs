@@ -14,7 +14,13 @@
 //! `C2 = (k2 L)²`.
 //!
 //! Everything that depends on one map only (μ, σ², the min–max normalisation) is computed once
-//! per map in `f64`. Only the cross term `w * ab` depends on the pair; it is computed in `f32`
+//! per map in `f64`, on the map divided by `data_range` and centred on its mean, so that no
+//! product sees the values' offset from zero; where a window's mean is still far from the
+//! map's mean against its spread (plateaus) the variance is taken about the window's own
+//! mean (`RECOMPUTE_RISK` in `ssim/pack.rs`). Evaluating `w * x² − μ²` on the raw values, as
+//! scikit-image does, cancels there (plateau maps with `data_range = 1e-7` gave SSIM off by
+//! 0.98; scikit-image is off by 0.04–0.3 on such maps): the reference is exact arithmetic.
+//! Only the cross term `w * ab` depends on the pair; it is computed in `f32`
 //! on maps centred on their own mean, 16 database maps at a time with the database index in
 //! the SIMD lanes: the product, the horizontal and the vertical pass are pure lane-wise FMAs
 //! without shuffles, and the vertical pass streams through ring buffers of rows, so the working
@@ -36,6 +42,12 @@
 //!   kernel's `f32` coefficients realise exactly, which sums to 1: the subtraction cancels
 //!   exactly on flat windows instead of leaving `(W² − 1) Sa Sb` for weights of sum `W ≠ 1`;
 //! * a window on which the query map is constant has `σab = 0` exactly, and is given that.
+//!
+//! What `f32` cannot do: windows that are *nearly* (not exactly) constant, with a spread near
+//! `k2`, at a level `D` (in units of `data_range`) from their map's mean lose about
+//! `1e-6 D²` in the rounding of `v ≈ Sa Sb` (measured worst: 3e-6 at `D = 1`, the most
+//! `normalize` allows; 3e-5 at `D = 3`, 2e-2 at `D = 100`). Exactly constant regions at any
+//! `D` (and everything [`ssim_f64`] computes) are exact.
 //!
 //! The difference form costs ~20 % more, so it is used where it is needed: each map gets a
 //! [`cancellation_risk`] (how much its cross term can exceed its covariance, relative to the
@@ -74,7 +86,10 @@ mod tests;
 pub use pack::PLAIN_ERROR_BUDGET;
 
 use kernel::{run_units, KernelConsts};
-use pack::{filter_valid, map_stats, pack_group_isa, pack_query_isa, risk_max, Geom, PackedGroup, PackedQuery};
+use pack::{
+    filter_valid, map_stats, pack_group_isa, pack_query_isa, pixel_risk, risk_max, window_cov, Geom, PackedGroup, PackedQuery,
+    RECOMPUTE_RISK,
+};
 
 /// Bytes of packed map data the score matrix keeps per side (queries, database) at a time.
 pub const BLOCK_BUDGET_BYTES: usize = 64 << 20;
@@ -606,7 +621,9 @@ where
 }
 
 /// Mean SSIM of one pair of maps, computed entirely in `f64` (a reference path: it does not
-/// use the packed kernel).
+/// use the packed kernel): on the centred maps divided by `data_range`, in difference form
+/// (`w * a'b' − Sa Sb`), and about the windows' own means wherever that would cancel, so it
+/// agrees with exact arithmetic to ~1e-9 at any scale within [`MAX_SCALED_VALUE`].
 ///
 /// # Errors
 /// As [`score_matrix_into`].
@@ -627,7 +644,13 @@ where
     let mut total = 0.0;
     for (p, &e) in exy.iter().enumerate() {
         let (ma, mb) = (sa.mu[p], sb.mu[p]);
-        let vxy = k.cov_norm * (e - (ma - sa.mean) * (mb - sb.mean));
+        let (ca, cb) = (sa.cmu[p], sb.cmu[p]);
+        // As the variances (`map_stats`): about the local means where the separable
+        // `w * a'b' − Sa Sb` would lose more than ~1e-9 of the denominator (Cauchy–Schwarz
+        // bounds its rounding by the geometric mean of the two maps' pixel risks).
+        let risky = pixel_risk(ca, sa.var[p], &k) * pixel_risk(cb, sb.var[p], &k) > RECOMPUTE_RISK * RECOMPUTE_RISK;
+        let cross = if risky { window_cov(&sa.centered, &sb.centered, g, &k.w64, p, ca, cb) } else { e - ca * cb };
+        let vxy = k.cov_norm * cross;
         total += ((2.0 * ma * mb + k.c1) * (2.0 * vxy + k.c2))
             / ((ma * ma + mb * mb + k.c1) * (sa.var[p] + sb.var[p] + k.c2));
     }
