@@ -32,7 +32,7 @@ use super::{check_inputs, check_values, compute_groups, SsimKernel, SsimParams};
 const TAIL: usize = 5;
 
 /// Bumped whenever the row layout or the packed statistics change.
-const LAYOUT_VERSION: u64 = 1;
+const LAYOUT_VERSION: u64 = 2;
 
 /// Words per prepared row for `h × w` maps and a window of side `win`.
 fn row_len(h: usize, w: usize, win: usize) -> usize {
