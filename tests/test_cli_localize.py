@@ -154,3 +154,20 @@ def test_stream_says_how_it_ordered_unsorted_names(built_map, synth_route, tmp_p
     assert main(["localize", str(built_map), *map(str, files[::-1]), "--out", str(out),
                  "--stream"]) == 0
     assert "order given on the command line" in capsys.readouterr().err
+
+
+def test_map_build_with_named_weights(synth_route, tmp_path, capsys):
+    from ganloc.localization import Map
+
+    out = tmp_path / "demo.map"
+    assert main(["map", "build", str(synth_route), "--condition", "summer", "--out", str(out),
+                 "--weights", "demo"]) == 0
+    assert Map.load(out).manifest["features"]["source"] == "demo"
+    for extra, match in ((["--weights", "nope"], "weights 'nope': weights: unknown name"),
+                         (["--weights", "demo", "--run", str(tmp_path)], "--run, --weights")):
+        capsys.readouterr()
+        assert main(["map", "build", str(synth_route), "--condition", "summer", "--out",
+                     str(tmp_path / "x.map"), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and match in err[0], err
+        assert not (tmp_path / "x.map").exists()
