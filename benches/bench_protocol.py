@@ -65,8 +65,13 @@ DS_CHOICES = (5, 10, 20, 40)
 MIX_CHOICES = (0.25, 0.5, 0.75)
 
 
-def load_data() -> dict[str, Any]:
-    """Images and ground truth of the three stretches."""
+def load_data(train_stretch: str = "train") -> dict[str, Any]:
+    """Images and ground truth of the three stretches.
+
+    Args:
+        train_stretch: The stretch the CycleGAN trains on: ``"train"`` (the protocol), or
+            ``"test"`` (the in-domain reference that pretrained weights are compared with).
+    """
     route = load_route("nordland", inv.DATA).filter_dark(5.0)
     n = route.n_images("summer")
     out: dict[str, Any] = {"n": n}
@@ -74,8 +79,9 @@ def load_data() -> dict[str, Any]:
         idx = np.arange(int(round(a * n)), int(round(b * n)))
         r = route.subset(idx)
         out[f"n_{name}"] = int(idx.size)
-        if name == "train":
+        if name == train_stretch:
             out["route"] = r
+        if name == "train":
             continue
         out[name] = {c: r.load_images(c) for c in ("summer", "winter")}
         out[name]["gt"] = metrics.gt_from_lists(r.ground_truth("winter", "summer", TOLERANCE),
@@ -204,13 +210,16 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         by.setdefault(r["variant"], []).append(r)
     for v, rs in by.items():
+        base_v, _, where = v.partition("@")
+        label = inv.VARIANTS[base_v][0] + (f" — trained on the {where} stretch" if where else "")
+
         def cell(m: str, rs: list[dict[str, Any]] = rs) -> str:
             return (f"{mean_sd([r['methods'][m]['select'] for r in rs])} → "
                     f"**{mean_sd([r['methods'][m]['test'] for r in rs])}**")
 
         gap = [r["methods"]["ours"]["oracle"] - r["methods"]["ours"]["test"] for r in rs]
         lines.append(
-            f"| {inv.VARIANTS[v][0]} | {len(rs)} | {cell('ours')} | {cell('ours_fitted3')} | "
+            f"| {label} | {len(rs)} | {cell('ours')} | {cell('ours_fitted3')} | "
             f"{cell('ours_seq')} | {cell('ours_fitted3_seq')} | {cell('ours_mix_sad_seq')} | "
             f"{cell('ours_mix_ssim_seq')} | {mean_sd(gap)} |")
     return "\n".join(lines)
@@ -223,12 +232,18 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("runs/bench_protocol"))
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--train-stretch", default="train", choices=["train", "test"],
+                    help="test: train on the test stretch itself (the in-domain reference; "
+                         "rows are named VARIANT@test)")
+    ap.add_argument("--results", type=Path, default=RESULTS,
+                    help="results file of this run (results/protocol*.json are merged for the "
+                         "table; give parallel runs their own)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = load_rows(RESULTS)
+    rows = load_rows(args.results)
     if not args.report_only:
-        data = load_data()
+        data = load_data(args.train_stretch)
         base = baselines(data)
         print("baselines:", {k: (v["select"], v["test"]) for k, v in base.items()}, flush=True)
         for seed in args.seeds:
@@ -236,17 +251,18 @@ def main() -> None:
                 t0 = time.perf_counter()
                 g_a, _, info = inv.train(v, seed, data, args.work)
                 methods = evaluate_model(g_a, data)
-                row = {"variant": v, "seed": seed, "iterations": info["iterations"],
+                name = v if args.train_stretch == "train" else f"{v}@{args.train_stretch}"
+                row = {"variant": name, "seed": seed, "iterations": info["iterations"],
                        "train_seconds": info["train_seconds"], "key": info["key"],
                        **{k: data[k] for k in ("n", "n_train", "n_select", "n_test")},
                        "baselines": base, "methods": methods,
                        "seconds": time.perf_counter() - t0}
-                rows = [r for r in rows if not (r["variant"] == v and r["seed"] == seed)]
+                rows = [r for r in rows if not (r["variant"] == name and r["seed"] == seed)]
                 rows.append(row)
-                save_rows(rows, RESULTS)
+                save_rows(rows, args.results)
                 write_block("protocol", "Three-stretch protocol (Nordland)",
                             markdown(merged_rows("protocol")))
-                print(f"{v} seed {seed}: " + ", ".join(
+                print(f"{name} seed {seed}: " + ", ".join(
                     f"{k} {m['select']:.3f}->{m['test']:.3f}" for k, m in methods.items()),
                     flush=True)
     write_block("protocol", "Three-stretch protocol (Nordland)", markdown(merged_rows("protocol")))
