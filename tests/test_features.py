@@ -283,6 +283,14 @@ def test_select_layer(gen: ResnetGenerator, rng: np.random.Generator, tmp_path) 
     for key in ("bar_chart", "overview", "json", *(f"grid:{n}" for n in names)):
         assert cv2.imread(str(res.files[key])) is not None or key == "json"
     assert len(list(tmp_path.glob("fused_*.png"))) == len(names) + 1
+    # the chart's reference: raw-pixel SSIM of the same pairs, grayscale at the maps' size
+    def gray(x: np.ndarray) -> np.ndarray:
+        return np.stack([cv2.resize(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), (16, 16),
+                                    interpolation=cv2.INTER_AREA) for im in x]).astype(np.float32)
+
+    raw = metrics.evaluate(score_matrix(gray(shifted), gray(base)), gt, protocol="single")
+    assert res.raw_ssim_f1 == pytest.approx(raw.max_f1, abs=1e-9)
+    assert res.to_dict()["raw_ssim_f1"] == res.raw_ssim_f1
 
 
 def test_select_layer_identical_sets_give_f1_one(

@@ -230,15 +230,24 @@ def plot_translations(rows: Sequence[tuple[str, Sequence[np.ndarray]]],
             if k == 0:
                 ax.set_ylabel(lab, fontsize=8)
     fig.suptitle(suptitle, fontsize=9)
-    fig.tight_layout()
+    # tight_layout ignores the suptitle: keep ~0.35 in above the column titles for it
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.35 / fig.get_figheight()))
     out = save_figure(fig, path, dpi=100)
     for extra in copies:
         save_figure(fig, extra, dpi=100)
     return out
 
 
-def plot_layer_f1(f1: Mapping[str, float], best: str, title: str, path: PathLike) -> Path:
+def plot_layer_f1(f1: Mapping[str, float], best: str, title: str, path: PathLike,
+                  reference: Optional[float] = None) -> Path:
     """Bar chart of the max F1 of every layer, the best one in red (Fig. 5).
+
+    Args:
+        f1: Layer -> max F1.
+        best: The chosen layer.
+        title: Chart title.
+        path: Output image file.
+        reference: Raw-pixel SSIM's max F1 on the same pairs, drawn as a dashed line.
 
     Returns:
         ``path``.
@@ -256,6 +265,10 @@ def plot_layer_f1(f1: Mapping[str, float], best: str, title: str, path: PathLike
     ax.set_title(title)
     for i, v in enumerate(vals):
         ax.text(i, v + 0.01, f"{v:.2f}", ha="center", fontsize=7)
+    if reference is not None:
+        ax.axhline(reference, color="0.3", linestyle="--", linewidth=1,
+                   label=f"raw-pixel SSIM, same pairs: {reference:.2f}")
+        ax.legend(loc="upper left", fontsize=7, frameon=False)
     fig.tight_layout()
     return save_figure(fig, path, dpi=110)
 
@@ -322,5 +335,5 @@ def plot_layer_grid(title: str, places: Sequence[int],
             if j == 0:
                 ax.set_ylabel(lab, fontsize=8)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.35 / fig.get_figheight()))
     return save_figure(fig, path, dpi=100)

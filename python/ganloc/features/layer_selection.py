@@ -53,6 +53,9 @@ class LayerSelection:
         f1_by_maps: ``"fitted"``: K -> layer -> max F1 for every candidate K.
         layers: ``"fitted"``: the ``combine`` best layers (best first) and, per layer,
             ``{"n_maps": K, "weights": (C, K) nested lists, "f1": ...}``.
+        raw_ssim_f1: Max F1 of raw-pixel SSIM on the same pairs (grayscale images at the
+            fused maps' size), the reference every layer is compared with; None when the
+            figures were not written.
     """
 
     best_layer: str
@@ -68,6 +71,7 @@ class LayerSelection:
     weights: Optional[list[list[float]]] = None
     f1_by_maps: dict[str, dict[str, float]] = field(default_factory=dict)
     layers: dict[str, dict[str, Any]] = field(default_factory=dict)
+    raw_ssim_f1: Optional[float] = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict."""
@@ -84,6 +88,7 @@ class LayerSelection:
             "weights": self.weights,
             "f1_by_maps": self.f1_by_maps,
             "layers": self.layers,
+            "raw_ssim_f1": self.raw_ssim_f1,
         }
 
 
@@ -250,6 +255,8 @@ def select_layer(
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         res.out_dir = out
+        res.raw_ssim_f1 = _raw_ssim_f1(images_a, images_b, maps_a[best].shape[-2:],
+                                       int(tolerance))
         res.files["bar_chart"] = _bar_chart(res, out / "layer_f1.png", labels)
         k = min(n_grid, n_a)
         idx = np.linspace(0, n_a - 1, k).round().astype(int) if k > 1 else np.array([0])
@@ -286,9 +293,24 @@ def _show_image(item: Any) -> np.ndarray:
     return as_rgb_uint8(item)
 
 
+def _raw_ssim_f1(images_a: Any, images_b: Any, hw: tuple[int, ...], tolerance: int) -> float:
+    """Max F1 of raw-pixel SSIM on the pairs: grayscale images at the maps' (h, w)."""
+    import cv2
+
+    from ganloc.evaluation.ssim import score_matrix
+
+    def gray(items: Any) -> np.ndarray:
+        return np.stack([cv2.resize(cv2.cvtColor(_show_image(it), cv2.COLOR_RGB2GRAY),
+                                    (int(hw[1]), int(hw[0])), interpolation=cv2.INTER_AREA)
+                         for it in items]).astype(np.float32)
+
+    return _evaluate(score_matrix(gray(images_b), gray(images_a)), tolerance)[0]
+
+
 def _bar_chart(res: LayerSelection, path: Path, labels: tuple[str, str]) -> Path:
     return viz.plot_layer_f1(res.f1, res.best_layer, f"F1 per layer, {labels[0]} vs {labels[1]} "
-                             f"({res.n_places} places, tap={res.tap})", path)
+                             f"({res.n_places} places, tap={res.tap})", path,
+                             reference=res.raw_ssim_f1)
 
 
 def _overview(

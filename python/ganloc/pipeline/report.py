@@ -223,9 +223,11 @@ def _html_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 _CSS = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:1.4}"
-        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
+        "table{border-collapse:collapse;margin:1em 0;display:block;max-width:100%;"
+        "overflow-x:auto}td,th{border:1px solid #bbb;"
         "padding:.25em .6em;text-align:left}img{max-width:100%}figure{margin:1em 0}"
-        "figcaption{font-size:.9em;color:#444}pre{background:#f4f4f4;padding:.5em}")
+        "figcaption{font-size:.9em;color:#444}pre{background:#f4f4f4;padding:.5em;"
+        "white-space:pre-wrap;overflow-wrap:anywhere}")  # nothing scrolls the page sideways
 
 
 def write_report(summary: Mapping[str, Any], run_dir: Union[str, os.PathLike[str]]
