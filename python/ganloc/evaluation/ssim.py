@@ -294,8 +294,14 @@ def prepare_database(
 
     Args:
         db: Database maps, shape (D, H, W) (or one (H, W) map), float32 or float64.
-        window, win_size, sigma, data_range, normalize, k1, k2: The SSIM options of
-            :func:`score_matrix` (the same ones must be passed to :func:`score_prepared`).
+        window: SSIM window, as in :func:`score_matrix` (the same options must be passed
+            to :func:`score_prepared`).
+        win_size: Window side, as in :func:`score_matrix`.
+        sigma: Gaussian window's standard deviation.
+        data_range: Dynamic range L.
+        normalize: Per-map min-max normalisation first.
+        k1: SSIM constant K1.
+        k2: SSIM constant K2.
         out: Optional writable uint32 array of shape (D, P) (e.g. an ``np.memmap`` from
             ``np.lib.format.open_memmap``), filled in place and returned; P is the row
             length of a new call's result.
@@ -343,8 +349,14 @@ def score_prepared(
             the rows scored are read).
         rows: Optional 1-D integer indices into ``db`` (any order, repeats allowed): score
             only those maps, in that order. ``None``: all D.
-        window, win_size, sigma, data_range, normalize, k1, k2: The options the database
-            was prepared with.
+        window: The SSIM window the database was prepared with (a row prepared with
+            other options is refused).
+        win_size: Its window side.
+        sigma: Its Gaussian window's standard deviation.
+        data_range: Its dynamic range L.
+        normalize: Its per-map min-max normalisation.
+        k1: Its SSIM constant K1.
+        k2: Its SSIM constant K2.
         out: Optional writable float32 array of shape (Q, len(rows)).
         threads: Worker threads, as in :func:`score_matrix`.
 

@@ -176,7 +176,8 @@ def combine_map_scores(score: Callable[[int], np.ndarray], n_maps: int,
         total = part if total is None else total + part
         start += g
     assert total is not None
-    return total / np.float32(len(sizes))
+    out: np.ndarray = total / np.float32(len(sizes))
+    return out
 
 
 def as_weights(obj: Mapping[str, Any]) -> dict[str, np.ndarray]:

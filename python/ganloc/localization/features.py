@@ -193,7 +193,7 @@ class FusedFeatures:
 
     @staticmethod
     def prepare(fused: np.ndarray, **options: Any) -> np.ndarray:
-        """Database fused maps prepared for :meth:`score_prepared` (:func:`ganloc.prepare_database`).
+        """Database fused maps prepared for :meth:`score_prepared` (`ganloc.prepare_database`).
 
         Args:
             fused: (N, h, w) or (N, K, h, w) fused maps.
