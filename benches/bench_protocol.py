@@ -49,8 +49,13 @@ import torch
 from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
-from ganloc.evaluation.seqslam import (enhance_contrast, preprocess, sad_matrix,
-                                       seqslam_params, seqslam_search)
+from ganloc.evaluation.seqslam import (
+    enhance_contrast,
+    preprocess,
+    sad_matrix,
+    seqslam_params,
+    seqslam_search,
+)
 from ganloc.features import FeatureExtractor, fused_score_matrix, select_layer
 from ganloc.features.fusion import layer_names
 

@@ -118,11 +118,16 @@ def demo_route(feats: FusedFeatures, work: Path) -> dict[str, Any]:
 
 def markdown(res: dict[str, Any]) -> str:
     names = list(res)
-    lines = ["Max F1 with shipped weights and nothing trained or fitted on these frames "
-             "(ours = fused-map SSIM of the weights' read-out; raw = raw-pixel SSIM of the "
-             "same frames). Nordland: winter vs summer, the test stretch "
+    lines = ["Max F1 with shipped weights, nothing trained or fitted in the run (ours = "
+             "fused-map SSIM of the weights' read-out; raw = raw-pixel SSIM of the same "
+             "frames). Nordland: winter vs summer, the test stretch "
              f"({next(iter(res.values()))['nordland']['n_places']} places), tolerance ±1 "
-             "frame; demo route: rain vs summer, 200 frames, tolerance 2.", "",
+             "frame; demo route: rain vs summer, 200 frames, tolerance 2. `nordland-64x32` "
+             "was trained on every Nordland frame here, these included: its Nordland rows "
+             "measure robustness to the perturbations, not transfer; `demo` never saw "
+             "Nordland, `nordland-64x32` never saw the synthetic route. resize: the frames "
+             "enlarged 2x (bicubic) and shrunk back with the user's resize; bright, gamma, "
+             "shift: queries only.", "",
              "| frames | " + " | ".join(f"{n}: ours / raw" for n in names) + " |",
              "|---|" + "---|" * len(names)]
     for p in PERTURBATIONS:
@@ -138,9 +143,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", nargs="+", default=["nordland-64x32", "demo"])
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--report-only", action="store_true",
+                    help="rewrite the table from benches/results/transfer.json")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.report_only:
+        res = json.loads(RESULTS.read_text())
+        write_block("transfer", "Pretrained weights: transfer and robustness", markdown(res))
+        print(markdown(res))
+        return
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.weights:
