@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import ganloc
 import numpy as np
 import pytest
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-import ganloc
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
 
 
 def _maps(n: int, h: int = 20, w: int = 18, seed: int = 0) -> np.ndarray:

@@ -7,7 +7,6 @@ import shutil
 
 import numpy as np
 import pytest
-
 from ganloc.exceptions import CheckpointError
 from ganloc.localization import FusedFeatures, MapError, Readout
 from ganloc.models import bundle
@@ -85,7 +84,6 @@ def test_readout_for_other_layers_than_the_generator_is_refused(fake_root):
 
 def test_extract_cli_with_named_weights(tmp_path, capsys):
     import cv2
-
     from ganloc.cli import main
 
     imgs = tmp_path / "imgs"
@@ -153,3 +151,16 @@ def test_shipped_readout_must_fit_the_configuration(tmp_path, capsys, change, ma
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0], err
     assert not (tmp_path / "experiment").exists()
+
+
+def test_other_image_sizes_are_resized_with_a_note(caplog):
+    import logging
+
+    feats = FusedFeatures.named("demo", device="cpu")
+    with caplog.at_level(logging.INFO, logger="ganloc"):
+        a = feats.extract(np.zeros((1, 64, 96, 3), np.uint8))
+        feats.extract(np.zeros((1, 64, 96, 3), np.uint8))
+    notes = [r.getMessage() for r in caplog.records if "resized" in r.getMessage()]
+    assert notes == ["fused maps: images of 64 x 96 are resized to the read-out's input "
+                     "128 x 128 (the size the weights were fitted at)"]
+    assert a.shape[0] == 1 and np.isfinite(a).all()

@@ -158,6 +158,7 @@ class FusedFeatures:
 
         self.generator = generator
         self.readout = readout
+        self._noted: set[tuple[int, ...]] = set()
         self.generator_sha256 = generator_sha256
         self.source = source
         self._fx = FeatureExtractor(generator, layers=readout.layers, tap=readout.tap,
@@ -178,12 +179,27 @@ class FusedFeatures:
         Returns:
             (N, h, w) float32, or (N, K, h, w) for a fitted read-out (all layers stacked).
         """
+        self._note_size(images)
         self._fx.progress = progress
         maps = self._fx.extract(images)
         if self.readout.weights is None:
             return np.asarray(maps[self.readout.layers[0]], np.float32)
         return np.concatenate([np.asarray(maps[ly], np.float32) for ly in self.readout.layers],
                               axis=1)
+
+    def _note_size(self, images: Any) -> None:
+        """Say once when images are resized to another input size than the read-out's."""
+        from ganloc._logging import logger
+
+        size = self.readout.image_size
+        want = (size, size) if isinstance(size, int) else tuple(size)
+        shapes = {tuple(np.shape(im)[:2]) for im in images} if isinstance(images, list) \
+            else {tuple(np.shape(images)[1:3])}
+        other = sorted(s for s in shapes if s != want)
+        if other and other[0] not in self._noted:
+            self._noted.add(other[0])
+            logger.info("fused maps: images of %d x %d are resized to the read-out's input "
+                        "%d x %d (the size the weights were fitted at)", *other[0], *want)
 
     def score(self, q: np.ndarray, db: np.ndarray, **options: Any) -> np.ndarray:
         """(Q, D) SSIM scores of fused maps (:func:`ganloc.features.fused_score_matrix`)."""
