@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 
 __all__ = [
     "canonical_quat",
@@ -349,8 +349,8 @@ def interpolate_poses(query_times: np.ndarray, pose_times: np.ndarray,
     """
     qt = np.asarray(query_times)
     pt = np.asarray(pose_times)
-    if qt.ndim != 1 or pt.ndim != 1:
-        raise ShapeError("query_times and pose_times must be 1-D")
+    check_ndim(qt, "query_times", 1)
+    check_ndim(pt, "pose_times", 1)
     tr = _as_float(transforms, "transforms", (4, 4))
     if tr.shape[0] != pt.shape[0]:
         raise ShapeError(f"transforms: {tr.shape[0]} transforms for {pt.shape[0]} pose times")

@@ -153,7 +153,8 @@ class FeatureExtractor:
                 self._squeeze.add(name)
                 t = t[:, None]
             c = layer_info[name].channels
-            if t.ndim != 2 or t.shape[0] != c or t.shape[1] < 1 or not torch.isfinite(t).all():
+            check_ndim(t, f"weights[{name!r}]", 2, f"({c}, K)")
+            if t.shape[0] != c or t.shape[1] < 1 or not torch.isfinite(t).all():
                 raise ShapeError(f"weights[{name!r}]: expected finite ({c},) or ({c}, K) "
                                  f"weights, got shape {tuple(t.shape)}")
             self.weights[name] = t.to(self.device)
@@ -192,7 +193,8 @@ class FeatureExtractor:
                 f"x: expected a floating torch.Tensor, got {type(x).__name__}"
                 + (f" of {x.dtype}" if isinstance(x, torch.Tensor) else "")
             )
-        if x.ndim != 4 or x.shape[1] != 3:
+        check_ndim(x, "x", 4, "(N, 3, H, W)")
+        if x.shape[1] != 3:
             raise ShapeError(f"x: expected shape (N, 3, H, W), got {tuple(x.shape)}")
         x = x.to(self.device, torch.float32)
         if self.image_size is not None:

@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 from ganloc.features.extractor import FeatureExtractor, SizeLike
 from ganloc.features.fusion import DEFAULT_TAP
 from ganloc.models.cyclegan import ResnetGenerator
@@ -140,7 +140,9 @@ def fused_score_matrix(q: np.ndarray, db: np.ndarray, groups: Optional[Sequence[
     q, db = np.asarray(q), np.asarray(db)
     if q.ndim != 4 and db.ndim != 4:
         return np.asarray(score_matrix(q, db, **options))
-    if q.ndim != 4 or db.ndim != 4 or q.shape[1] != db.shape[1]:
+    check_ndim(q, "q", 4, "(N, K, h, w)")
+    check_ndim(db, "db", 4, "(N, K, h, w)")
+    if q.shape[1] != db.shape[1]:
         raise ShapeError(f"q, db: expected (N, K, h, w) maps with the same K, got {q.shape} "
                          f"and {db.shape}")
     return combine_map_scores(lambda k: score_matrix(q[:, k], db[:, k], **options),

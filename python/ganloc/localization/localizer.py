@@ -31,7 +31,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ganloc.exceptions import ParameterError, ShapeError, check_int
+from ganloc.exceptions import ParameterError, ShapeError, check_int, check_ndim
 from ganloc.localization.features import FusedFeatures
 from ganloc.localization.map import Map, coarse_vectors, sequence_images
 from ganloc.localization.pnp import PnPResult, match_features_many, solve_pnp
@@ -112,7 +112,8 @@ def _check_images(images: Any, size: tuple[int, int], name: str = "images") -> n
         raise TypeError(f"{name}: expected uint8 RGB images, got dtype {a.dtype}")
     if a.ndim == 3:
         a = a[None]
-    if a.ndim != 4 or a.shape[-1] != 3:
+    check_ndim(a, name, 4, "(N, H, W, 3)")
+    if a.shape[-1] != 3:
         raise ShapeError(f"{name}: expected (N, H, W, 3) RGB images, got shape {a.shape}")
     if a.shape[1:3] != size:
         raise ShapeError(f"{name}: images of {a.shape[1]} x {a.shape[2]} pixels; the map's "

@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 
 __all__ = ["INPUT_NORMS", "Inception", "PoseNet", "PoseNetSpec", "local_normalize"]
 
@@ -403,7 +403,8 @@ class PoseNet(nn.Module):
             raise TypeError(f"x: expected a torch.Tensor, got {type(x).__name__}")
         if not x.is_floating_point():
             raise TypeError(f"x: expected a floating-point tensor, got {x.dtype}")
-        if x.ndim != 4 or x.shape[1] != self.spec.in_channels:
+        check_ndim(x, "x", 4, f"(N, {self.spec.in_channels}, H, W)")
+        if x.shape[1] != self.spec.in_channels:
             raise ShapeError(f"x: expected (N, {self.spec.in_channels}, H, W), "
                              f"got {tuple(x.shape)}")
         if self.spec.input_size is None and (x.shape[2] < 16 or x.shape[3] < 16):

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ganloc.exceptions import ParameterError, ShapeError
+from ganloc.exceptions import ParameterError, ShapeError, check_ndim
 
 __all__ = ["GANLoss", "GanMode", "place_contrastive_loss"]
 
@@ -80,7 +80,8 @@ def place_contrastive_loss(
         ShapeError: ``feats_a`` and ``feats_b`` differ in shape, are not 4-D or K < 2.
         ParameterError: ``temperature`` not finite and > 0.
     """
-    if feats_a.shape != feats_b.shape or feats_a.ndim != 4 or feats_a.shape[0] < 2:
+    check_ndim(feats_a, "feats_a", 4, "(K, C, h, w)")
+    if feats_a.shape != feats_b.shape or feats_a.shape[0] < 2:
         raise ShapeError(
             "feats_a, feats_b: expected two (K, C, h, w) tensors of the same shape with "
             f"K >= 2, got {tuple(feats_a.shape)} and {tuple(feats_b.shape)}"

@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 
 from ganloc import presets as _presets
 from ganloc._logging import logger
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 from ganloc.models.netvlad import NetVLADModel, NetVLADSpec, as_image_tensor
 from ganloc.models.netvlad_weights import save_netvlad
 from ganloc.utils.checkpoint import (
@@ -281,7 +281,8 @@ def kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> t
     Returns:
         (k, D) float32 centres (an empty cluster keeps its previous centre).
     """
-    if x.ndim != 2 or x.shape[0] < k:
+    check_ndim(x, "x", 2, "(M, D)")
+    if x.shape[0] < k:
         raise ShapeError(f"x: k-means of {k} centres needs (M >= {k}, D) points, got "
                          f"{tuple(x.shape)}")
     first = int(torch.randint(x.shape[0], (1,), generator=generator))

@@ -173,7 +173,8 @@ class FeatureCache:
         """
         if not isinstance(images, np.ndarray):
             raise TypeError(f"images: expected a numpy array, got {type(images).__name__}")
-        if images.ndim < 3 or images.shape[0] == 0:
+        check_ndim(images, "images", (3, 4), "(N, H, W[, C])")
+        if images.shape[0] == 0:
             raise ShapeError(f"images: expected a non-empty (N, H, W[, C]) array, "
                              f"got {images.shape}")
         digest = self._digest(images)
