@@ -47,7 +47,6 @@ def test_the_scan_finds_what_it_names():
 def test_a_rank_error_is_a_dimension_error_naming_the_argument():
     import numpy as np
     import pytest
-
     from ganloc.exceptions import DimensionError, ShapeError
     from ganloc.features.weights import fused_score_matrix
 
