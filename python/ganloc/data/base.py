@@ -29,11 +29,8 @@ Images always come out as RGB ``uint8``: ``load_image`` gives ``(H, W, 3)``, ``l
 
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
-import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -45,6 +42,7 @@ from ganloc.data.depth import read_depth, validate_intrinsics
 from ganloc.data.images import PathLike, Size, read_rgb, resize_image, size_hw
 from ganloc.exceptions import DatasetError, GanlocValueError
 from ganloc.geometry import canonical_quat
+from ganloc.utils.files import atomic_directory  # re-exported: it lives with the other writers
 
 if TYPE_CHECKING:  # pragma: no cover
     from ganloc.data.torch_dataset import TorchRouteDataset
@@ -52,41 +50,6 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["GT_MODES", "Route", "atomic_directory"]
 
 GT_MODES = ("place", "position", "explicit", "none")
-
-
-@contextlib.contextmanager
-def atomic_directory(out_dir: PathLike, *, overwrite: bool = False) -> Iterator[Path]:
-    """Build a directory in a temporary sibling and move it into place only on success.
-
-    Nothing is left at ``out_dir`` if the body raises; the temporary directory is removed.
-
-    Args:
-        out_dir: Final directory; must not exist unless ``overwrite``.
-        overwrite: Replace an existing ``out_dir`` (only after the new one is complete).
-
-    Yields:
-        The temporary directory to write into.
-
-    Raises:
-        FileExistsError: If ``out_dir`` exists and ``overwrite`` is False.
-    """
-    out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"output directory already exists: {out}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, old)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def _as_index_array(idx: Any, n: int, name: str) -> np.ndarray:

@@ -1,19 +1,30 @@
-"""Files that appear complete or not at all (:func:`atomic_file`), and file identities.
+"""Files and folders that appear complete or not at all, and file identities.
 
-A leaf module (standard library only), so writing a figure or a table never imports torch.
+Every write ganloc makes goes through here: :func:`atomic_file` (any bytes),
+:func:`atomic_text`, :func:`atomic_json`, :func:`atomic_npy` (on it), :func:`copy_atomic`,
+and :func:`atomic_directory` for a folder built in one go. A temporary file with a random name
+in the destination's folder is written, flushed to disk (``fsync``), renamed over the
+destination, and the folder itself is synced so that the rename survives a crash: a reader
+(or a process killed mid-write) finds the old file or the new one, never a part of one.
+
+A leaf module (standard library only; NumPy imported by :func:`atomic_npy` when called).
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 import secrets
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import BinaryIO, Union
+from typing import Any, BinaryIO, Union
 
-__all__ = ["atomic_file", "copy_atomic", "file_sha256"]
+__all__ = ["atomic_directory", "atomic_file", "atomic_json", "atomic_npy", "atomic_text",
+           "copy_atomic", "file_sha256", "sync_folder"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -52,12 +63,82 @@ def atomic_file(path: PathLike) -> Iterator[BinaryIO]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    sync_folder(dest.parent)
+
+
+def sync_folder(folder: PathLike) -> None:
+    """``fsync`` a folder, so that a rename into it is on disk (a no-op where unsupported)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - e.g. Windows cannot open folders
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - file systems without folder fsync
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_text(path: PathLike, text: str, encoding: str = "utf-8") -> Path:
+    """Write ``text`` to ``path`` through :func:`atomic_file`; returns the path."""
+    with atomic_file(path) as f:
+        f.write(text.encode(encoding))
+    return Path(path)
+
+
+def atomic_json(path: PathLike, obj: Any, **dumps: Any) -> Path:
+    """Write ``json.dumps(obj, **dumps)`` (plus a newline) to ``path`` atomically."""
+    return atomic_text(path, json.dumps(obj, **dumps) + "\n")
+
+
+def atomic_npy(path: PathLike, arr: Any) -> Path:
+    """``np.save`` of ``arr`` to exactly ``path`` (no ``.npy`` appended), atomically."""
+    import numpy as np
+
+    with atomic_file(path) as f:
+        np.save(f, np.asarray(arr), allow_pickle=False)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_directory(out_dir: PathLike, *, overwrite: bool = False) -> Iterator[Path]:
+    """Build a directory in a temporary sibling and move it into place only on success.
+
+    Nothing is left at ``out_dir`` if the body raises; the temporary directory is removed.
+
+    Args:
+        out_dir: Final directory; must not exist unless ``overwrite``.
+        overwrite: Replace an existing ``out_dir`` (only after the new one is complete).
+
+    Yields:
+        The temporary directory to write into.
+
+    Raises:
+        FileExistsError: If ``out_dir`` exists and ``overwrite`` is False.
+    """
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"output directory already exists: {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(3)}"
+        os.replace(out, old)
+    os.replace(tmp, out)
+    sync_folder(out.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def copy_atomic(src: PathLike, dst: PathLike) -> None:
     """Copy ``src`` to ``dst`` through :func:`atomic_file` (``dst`` complete or untouched)."""
-    import shutil
-
     with open(src, "rb") as fin, atomic_file(dst) as fout:
         shutil.copyfileobj(fin, fout, 1 << 20)
 

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
-import numpy as np
-
 from ganloc.pipeline import dataset
+from ganloc.utils.files import atomic_npy
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
@@ -43,10 +41,7 @@ def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     files = {}
     for c in dataset.needed_conditions(ctx.cfg):
         maps = ctx.features(ctx.eval_route.load_images(c))
-        path = stage / f"{c}.npy"
-        tmp = stage / f".{c}.tmp.npy"
-        np.save(tmp, maps)
-        os.replace(tmp, path)
+        path = atomic_npy(stage / f"{c}.npy", maps)
         files[c] = ctx.runner.rel(path)
     return {"files": files, "layer": ctx.layer, "layers": ctx.feature_layers,
             "groups": ctx.feature_groups}

@@ -10,7 +10,7 @@ checkpoint's iteration on resume, so a resumed run reproduces an uninterrupted o
 from __future__ import annotations
 
 import csv
-import os
+import io
 import random
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,6 +25,7 @@ from ganloc.exceptions import CheckpointError
 from ganloc.models.cyclegan import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from ganloc.utils import ddp
 from ganloc.utils.checkpoint import state_digest
+from ganloc.utils.files import atomic_text
 
 if TYPE_CHECKING:
     from ganloc.training.cyclegan.trainer import CycleGANTrainer
@@ -211,10 +212,9 @@ def truncate_loss_log(path: Path, iteration: int) -> None:
         return
     keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= iteration]
     if len(keep) != len(rows):
-        tmp = path.with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as fh:
-            csv.writer(fh).writerows(keep)
-        os.replace(tmp, path)
+        buf = io.StringIO(newline="")
+        csv.writer(buf).writerows(keep)
+        atomic_text(path, buf.getvalue())
 
 
 def read_loss_log(path: Path, iteration: int) -> list[dict[str, float]]:

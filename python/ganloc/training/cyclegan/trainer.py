@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import itertools
-import json
 import os
 import time
 from pathlib import Path
@@ -57,6 +56,7 @@ from ganloc.training.sampling import (
 from ganloc.utils import ddp
 from ganloc.utils.budget import CYCLEGAN_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 from ganloc.utils.checkpoint import load_checkpoint, save_checkpoint, state_digest
+from ganloc.utils.files import atomic_json
 from ganloc.utils.rundir import new_run_dir, resolve_device
 
 if TYPE_CHECKING:
@@ -727,9 +727,7 @@ class CycleGANTrainer:
         if self.world_size > 1:
             info["ddp"] = {"world_size": self.world_size,
                            "global_batch": self.world_size * self.config.batch_size}
-        tmp = self.run_dir / ".config.json.tmp"
-        tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
-        os.replace(tmp, self.run_dir / "config.json")
+        atomic_json(self.run_dir / "config.json", info, indent=2, sort_keys=True)
 
     def plot_losses(self, path: Optional[PathLike] = None) -> Optional[Path]:
         """Fig. 4: the Eq. 3 generator loss and the discriminator losses vs iteration.

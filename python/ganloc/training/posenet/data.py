@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from ganloc._logging import logger
 from ganloc.evaluation.pose import check_poses
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
+from ganloc.utils.files import atomic_npy
 
 __all__ = ["FeatureCache", "MapExtractor", "align_quaternions", "as_network_input",
            "fused_feature_fn", "pose_statistics"]
@@ -204,9 +205,7 @@ class FeatureCache:
             raise NonFiniteError(f"fn: feature maps of {self.key!r} contain NaN/inf")
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npy")
-            np.save(tmp, maps)
-            os.replace(tmp, path)
+            atomic_npy(path, maps)
         self._memory[digest] = maps
         return maps
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import time
@@ -30,6 +31,7 @@ from ganloc.utils.checkpoint import (
     state_digest,
     verify_digest,
 )
+from ganloc.utils.files import atomic_text
 from ganloc.utils.rundir import resolve_device
 
 __all__ = ["PoseLoss", "PoseTrainResult", "evaluate_model", "load_posenet", "predict_poses",
@@ -198,14 +200,13 @@ def _read_log(path: Path, upto: int) -> list[dict[str, float]]:
 
 
 def _write_log(path: Path, rows: Sequence[Mapping[str, float]]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=_LOG_FIELDS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if (isinstance(r.get(k), float) and math.isnan(r[k]))
-                            else r.get(k, "")) for k in _LOG_FIELDS})
-    os.replace(tmp, path)
+    f = io.StringIO(newline="")
+    w = csv.DictWriter(f, fieldnames=_LOG_FIELDS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if (isinstance(r.get(k), float) and math.isnan(r[k]))
+                        else r.get(k, "")) for k in _LOG_FIELDS})
+    atomic_text(path, f.getvalue())
 
 
 def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = None, *,
