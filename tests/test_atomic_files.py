@@ -11,9 +11,7 @@ import textwrap
 
 import numpy as np
 import pytest
-
-from ganloc.utils.files import (atomic_directory, atomic_file, atomic_json, atomic_npy,
-                                atomic_text)
+from ganloc.utils.files import atomic_directory, atomic_file, atomic_json, atomic_npy, atomic_text
 
 
 def test_writers_round_trip_and_leave_no_temporary_file(tmp_path):
