@@ -171,3 +171,23 @@ def test_map_build_with_named_weights(synth_route, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and match in err[0], err
         assert not (tmp_path / "x.map").exists()
+
+
+@pytest.mark.parametrize("setting, match", [
+    ("localize.top_k=0", "localize.top_k: must be >= 1"),
+    ("localize.ratio=2.0", "localize.ratio: must be a number in (0, 1]"),
+    ('localize.local_features="surf"', "localize.local_features: unknown 'surf'"),
+    ("localize.max_keypoints=2", "localize.max_keypoints: must be an int >= 8"),
+    ("localize.stream.ds=-1", "localize.stream.ds: must be >= 0"),
+    ("localize.stream.vmin=5.0", "localize.stream.vmax: must be finite and >= vmin"),
+    ("localize.stream.pixel_weight=1.5", "localize.stream.pixel_weight: must be in [0, 1]"),
+])
+def test_localize_settings_are_checked_when_the_configuration_loads(tmp_path, capsys, setting,
+                                                                    match):
+    capsys.readouterr()
+    assert main(["config", "show", "--preset", "tiny", "--set", setting]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0], err
+    assert main(["experiment", "--preset", "tiny", "--runs-root", str(tmp_path), "--set",
+                 setting]) == 2
+    assert not any(tmp_path.iterdir())

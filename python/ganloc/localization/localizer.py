@@ -36,7 +36,8 @@ from ganloc.localization.features import FusedFeatures
 from ganloc.localization.map import Map, coarse_vectors, sequence_images
 from ganloc.localization.pnp import PnPResult, match_features_many, solve_pnp
 
-__all__ = ["METHODS", "Localization", "LocalizationStream", "Localizer", "average_poses"]
+__all__ = ["METHODS", "Localization", "LocalizationStream", "Localizer", "average_poses",
+           "check_settings"]
 
 #: How a pose was obtained.
 METHODS = ("pnp", "interpolated", "retrieval")
@@ -122,6 +123,61 @@ def _check_images(images: Any, size: tuple[int, int], name: str = "images") -> n
     return a
 
 
+def _check_localizer_args(*, top_k: Any, shortlist: Any, min_inliers: Any,
+                          ransac_iterations: Any, ratio: Any, reprojection_px: Any, pool: Any,
+                          interp_radius: Any, max_offset: Any) -> None:
+    """The :class:`Localizer` arguments' rules (types and ranges), naming the argument."""
+    check_int(top_k, "top_k", 1)
+    check_int(shortlist, "shortlist", 0)
+    check_int(min_inliers, "min_inliers", 4)
+    check_int(ransac_iterations, "ransac_iterations", 1, 10**7)
+    for nm, v, lo, hi in (("ratio", ratio, 0.0, 1.0),
+                          ("reprojection_px", reprojection_px, 0.0, 1e3),
+                          ("pool", pool, -1e-12, 1e6),
+                          ("interp_radius", interp_radius, 0.0, 1e9),
+                          ("max_offset", max_offset, 0.0, 1e9)):
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                and math.isfinite(v) and lo < v <= hi):
+            raise ParameterError(f"{nm}: must be a number in ({lo:g}, {hi:g}], got {v!r}")
+
+
+def _check_stream_args(*, ds: Any, vmin: Any, vmax: Any, r_window: Any, contrast_window: Any,
+                       pixel_weight: Any) -> None:
+    """The :class:`LocalizationStream` arguments' rules, naming the argument."""
+    from ganloc.evaluation.seqslam import seqslam_velocities
+
+    check_int(ds, "ds", 0, 10**5)
+    check_int(r_window, "r_window", 0)
+    check_int(contrast_window, "contrast_window", 1)
+    if not (isinstance(pixel_weight, (int, float)) and not isinstance(pixel_weight, bool)
+            and 0.0 <= pixel_weight <= 1.0):
+        raise ParameterError(f"pixel_weight: must be in [0, 1], got {pixel_weight!r}")
+    if int(ds) > 0:
+        seqslam_velocities(int(ds), vmin, vmax)
+
+
+def check_settings(settings: Mapping[str, Any]) -> None:
+    """Validate a ``[localize]`` table (when a configuration is loaded; no map needed).
+
+    Raises:
+        ParameterError, TypeError: The first bad setting, named ``localize.<key>``.
+    """
+    from ganloc.localization.pnp import LocalFeatures
+
+    try:
+        LocalFeatures.from_settings(settings)
+        _check_localizer_args(**{k: settings[k] for k in Localizer.SETTINGS})
+    except (ParameterError, TypeError, ValueError) as e:
+        raise type(e)(f"localize.{e}") from None
+    stream = settings["stream"]
+    if not isinstance(stream, Mapping):
+        raise ParameterError(f"localize.stream: expected a table, got {stream!r}")
+    try:
+        _check_stream_args(**stream)
+    except (ParameterError, TypeError, ValueError) as e:
+        raise type(e)(f"localize.stream.{e}") from None
+
+
 class Localizer:
     """Localize images against a :class:`Map` (module docstring for the method).
 
@@ -166,18 +222,14 @@ class Localizer:
         else:
             map.check_features(features)
         self.features = features
-        self.top_k = min(check_int(top_k, "top_k", 1), len(map))
-        self.shortlist = check_int(shortlist, "shortlist", 0)
-        self.min_inliers = check_int(min_inliers, "min_inliers", 4)
-        self.ransac_iterations = check_int(ransac_iterations, "ransac_iterations", 1)
-        for nm, v, lo, hi in (("ratio", ratio, 0.0, 1.0),
-                              ("reprojection_px", reprojection_px, 0.0, 1e3),
-                              ("pool", pool, -1e-12, 1e6),
-                              ("interp_radius", interp_radius, 0.0, 1e9),
-                              ("max_offset", max_offset, 0.0, 1e9)):
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                    and math.isfinite(v) and lo < v <= hi):
-                raise ParameterError(f"{nm}: must be a number in ({lo:g}, {hi:g}], got {v!r}")
+        _check_localizer_args(top_k=top_k, shortlist=shortlist, min_inliers=min_inliers,
+                              ransac_iterations=ransac_iterations, ratio=ratio,
+                              reprojection_px=reprojection_px, pool=pool,
+                              interp_radius=interp_radius, max_offset=max_offset)
+        self.top_k = min(int(top_k), len(map))
+        self.shortlist = int(shortlist)
+        self.min_inliers = int(min_inliers)
+        self.ransac_iterations = int(ransac_iterations)
         self.ratio, self.reprojection_px = float(ratio), float(reprojection_px)
         self.pool, self.interp_radius = float(pool), float(interp_radius)
         self.max_offset = float(max_offset)
@@ -425,11 +477,10 @@ class LocalizationStream:
         from ganloc.evaluation.seqslam import seqslam_velocities
 
         self.localizer = localizer
-        self.ds = check_int(ds, "ds", 0)
-        self.r_window = check_int(r_window, "r_window", 0)
-        self.contrast_window = check_int(contrast_window, "contrast_window", 1)
-        if not (isinstance(pixel_weight, (int, float)) and 0.0 <= pixel_weight <= 1.0):
-            raise ParameterError(f"pixel_weight: must be in [0, 1], got {pixel_weight!r}")
+        _check_stream_args(ds=ds, vmin=vmin, vmax=vmax, r_window=r_window,
+                           contrast_window=contrast_window, pixel_weight=pixel_weight)
+        self.ds, self.r_window = int(ds), int(r_window)
+        self.contrast_window = int(contrast_window)
         self.pixel_weight = float(pixel_weight)
         self.velocities = seqslam_velocities(self.ds, vmin, vmax) if self.ds > 0 else [1.0]
         self._rows: collections.deque[np.ndarray] = collections.deque(maxlen=self.ds + 1)

@@ -42,6 +42,9 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     dataset.check(cfg)
     for stage in STAGES:
         stage.check(cfg)
+    from ganloc.localization.localizer import check_settings
+
+    check_settings(cfg["localize"])  # ganloc map build / localize read it
 
 
 def validate(cfg: Mapping[str, Any]) -> None:
