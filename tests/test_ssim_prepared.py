@@ -78,3 +78,11 @@ def test_refusals():
     with pytest.raises(NonFiniteError, match="q"):
         ganloc.score_prepared(bad, prepared)
     assert ganloc.score_prepared(q, prepared, rows=[]).shape == (2, 0)
+
+
+def test_normalize_must_be_a_bool_as_in_score_matrix():
+    db = _maps(2, 16, 16)
+    with pytest.raises(TypeError, match="normalize"):
+        ganloc.prepare_database(db, normalize="no")
+    with pytest.raises(TypeError, match="normalize"):
+        ganloc.score_prepared(db, ganloc.prepare_database(db), normalize="no")

@@ -317,7 +317,7 @@ def prepare_database(
     if da.ndim == 2:
         da = da[None]
     opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
-                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+                             data_range=data_range, normalize=normalize, k1=k1, k2=k2)
     res = _core.prepare_database(da, opts, out=out, threads=threads)
     if out is not None:
         return out
@@ -391,7 +391,7 @@ def score_prepared(
                              f"{db.shape[0]} maps")
         idx = np.ascontiguousarray(r, dtype=np.int64)
     opts = _core.SsimOptions(window=window, win_size=win_size, sigma=sigma,
-                             data_range=data_range, normalize=bool(normalize), k1=k1, k2=k2)
+                             data_range=data_range, normalize=normalize, k1=k1, k2=k2)
     res = _core.score_prepared(qa, db, opts, rows=idx, out=out, threads=threads)
     if out is not None:
         return out
