@@ -56,6 +56,7 @@ def localize_all(loc, images, gt):
     out["test_stretch"] = errors(pred[half:], gt[half:])
     out["methods"] = {m: sum(r.method == m for r in res) for m in ("pnp", "interpolated",
                                                                    "retrieval")}
+    out["refined"] = int(sum(r.refined for r in res))
     out["seconds_per_query_with_cnn"] = dt / len(images)
     out["median_inliers"] = float(np.median([r.inliers for r in res]))
     return out, res
@@ -153,8 +154,10 @@ def main() -> int:
         m = Map.build(route, "summer", feats, out=work / "summer.map", progress=False)
         results["map_build_seconds"] = time.perf_counter() - t0
     results["map_keypoints"] = int(m.kp_offsets[-1]) if m.has_keypoints else 0
-    variants = {"Ours + PnP": dict(), "Retrieval (ours) + interpolation": dict(verify=False),
-                "Retrieval (ours), top-1": dict(verify=False, top_k=1)}
+    variants = {"Ours + PnP + refinement": dict(), "Ours + PnP": dict(refine=False),
+                "Retrieval (ours) + interpolation + refinement": dict(verify=False),
+                "Retrieval (ours) + interpolation": dict(verify=False, refine=False),
+                "Retrieval (ours), top-1": dict(verify=False, top_k=1, refine=False)}
     locs = {k: Localizer(m, feats, **v) for k, v in variants.items()}
     for c in ("rain", "fog", "night") if "accuracy" in parts else ():
         imgs = route.load_images(c)
@@ -206,7 +209,8 @@ def main() -> int:
         row["ours single-frame top-1"] = correct(s_ours.argmax(1))
         for pw in (0.0, 0.5, 1.0):
             # places only: verification rarely changes a place; the default also gives poses
-            loc = locs["Ours + PnP" if pw == 0.5 else "Retrieval (ours) + interpolation"]
+            loc = locs["Ours + PnP + refinement" if pw == 0.5
+                       else "Retrieval (ours) + interpolation"]
             t0 = time.perf_counter()
             res = loc.stream(pixel_weight=pw).run(imgs)
             dt = time.perf_counter() - t0

@@ -1,8 +1,8 @@
 """The ``poses.csv`` that ``ganloc localize`` writes (and ``ganloc eval-pose`` reads).
 
-Header ``name,x,y,z,qw,qx,qy,qz,place,score,method,inliers,confidence``: the first eight
-columns are the ``poses.csv`` of a dataset folder (camera-to-world, metres, unit
-quaternion w first), so the file is a prediction ``ganloc eval-pose`` compares with the
+Header ``name,x,y,z,qw,qx,qy,qz,place,score,method,inliers,confidence,refined``: the
+first eight columns are the ``poses.csv`` of a dataset folder (camera-to-world, metres,
+unit quaternion w first), so the file is a prediction ``ganloc eval-pose`` compares with the
 ground truth as it is.
 """
 
@@ -19,7 +19,7 @@ from ganloc.localization.localizer import Localization
 __all__ = ["CSV_HEADER", "read_localizations", "write_localizations"]
 
 CSV_HEADER = ("name", "x", "y", "z", "qw", "qx", "qy", "qz", "place", "score", "method",
-              "inliers", "confidence")
+              "inliers", "confidence", "refined")
 
 
 def write_localizations(path: Union[str, os.PathLike[str]],

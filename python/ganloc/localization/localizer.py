@@ -16,6 +16,10 @@ Per query (:meth:`Localizer.localize`):
 3. Otherwise (no depth, or fewer than ``min_inliers``): a score-weighted interpolation of
    the candidates near the best one (``"interpolated"``), or the best candidate's pose
    (``"retrieval"``, also when ``top_k = 1``).
+4. **Dense refinement** (maps with their images and depth, ``refine=True``): whichever pose
+   came out is aligned to the ``refine_images`` map images nearest it, every textured pixel
+   with depth at once (:mod:`ganloc.localization.refine`); ``refined`` says whether the
+   alignment was accepted. ``method`` keeps saying where the starting pose came from.
 
 :meth:`Localizer.stream` is the causal sequence mode for a live camera: each
 :meth:`LocalizationStream.update` adds one frame, and the SeqSLAM trajectory search over the
@@ -25,16 +29,18 @@ frames seen so far (never a future one) picks the place, which is then verified 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ganloc.exceptions import ParameterError, ShapeError, check_int, check_ndim
+from ganloc.exceptions import ParameterError, ShapeError, check_bool, check_int, check_ndim
 from ganloc.localization.features import FusedFeatures
 from ganloc.localization.map import Map, coarse_vectors, sequence_images
 from ganloc.localization.pnp import PnPResult, match_features_many, solve_pnp
+from ganloc.localization.refine import DenseRefiner
 
 __all__ = ["METHODS", "Localization", "LocalizationStream", "Localizer", "average_poses",
            "check_settings"]
@@ -63,6 +69,8 @@ class Localization:
             pose is never as sure as a verified one.
         top_k: (K,) int64 candidate database indices, best first.
         top_k_scores: (K,) float32 their scores.
+        refined: Whether dense refinement moved the pose (see
+            :mod:`ganloc.localization.refine`).
     """
 
     name: Optional[str]
@@ -75,6 +83,7 @@ class Localization:
     confidence: float
     top_k: np.ndarray = field(repr=False)
     top_k_scores: np.ndarray = field(repr=False)
+    refined: bool = False
 
     def row(self) -> dict[str, Any]:
         """The ``poses.csv`` row (see :func:`ganloc.localization.io.write_localizations`)."""
@@ -82,7 +91,7 @@ class Localization:
         return {"name": self.name or "", "x": x, "y": y, "z": z, "qw": qw, "qx": qx, "qy": qy,
                 "qz": qz, "place": self.place_name, "score": float(self.score),
                 "method": self.method, "inliers": int(self.inliers),
-                "confidence": float(self.confidence)}
+                "confidence": float(self.confidence), "refined": int(self.refined)}
 
 
 def average_poses(poses: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -125,8 +134,11 @@ def _check_images(images: Any, size: tuple[int, int], name: str = "images") -> n
 
 def _check_localizer_args(*, top_k: Any, shortlist: Any, min_inliers: Any,
                           ransac_iterations: Any, ratio: Any, reprojection_px: Any, pool: Any,
-                          interp_radius: Any, max_offset: Any) -> None:
+                          interp_radius: Any, max_offset: Any, refine: Any = True,
+                          refine_images: Any = 3) -> None:
     """The :class:`Localizer` arguments' rules (types and ranges), naming the argument."""
+    check_bool(refine, "refine")
+    check_int(refine_images, "refine_images", 1, 64)
     check_int(top_k, "top_k", 1)
     check_int(shortlist, "shortlist", 0)
     check_int(min_inliers, "min_inliers", 4)
@@ -204,6 +216,9 @@ class Localizer:
             degenerate solve on far or repeated structure).
         verify: Geometric verification by PnP (where the map has 3-D keypoints); False =
             interpolation / retrieval only.
+        refine: Dense refinement of the pose (where the map has its images and depth).
+        refine_images: Map images nearest the pose that refinement aligns to.
+        refiner: The refinement's settings (None = :class:`DenseRefiner`'s defaults).
         device: Torch device of the feature extractor.
         threads: SSIM threads (None = all cores).
     """
@@ -213,6 +228,8 @@ class Localizer:
                  ratio: float = 0.85, reprojection_px: float = 2.0,
                  ransac_iterations: int = 1000, pool: float = 5.0,
                  interp_radius: float = 10.0, max_offset: float = 10.0, verify: bool = True,
+                 refine: bool = True, refine_images: int = 3,
+                 refiner: Optional[DenseRefiner] = None,
                  device: Optional[str] = None, threads: Optional[int] = None) -> None:
         if not isinstance(map, Map):
             raise TypeError(f"map: expected a ganloc.localization.Map, got {type(map).__name__}")
@@ -225,7 +242,12 @@ class Localizer:
         _check_localizer_args(top_k=top_k, shortlist=shortlist, min_inliers=min_inliers,
                               ransac_iterations=ransac_iterations, ratio=ratio,
                               reprojection_px=reprojection_px, pool=pool,
-                              interp_radius=interp_radius, max_offset=max_offset)
+                              interp_radius=interp_radius, max_offset=max_offset,
+                              refine=refine, refine_images=refine_images)
+        if refiner is not None and not isinstance(refiner, DenseRefiner):
+            raise TypeError(f"refiner: expected a DenseRefiner, got {type(refiner).__name__}")
+        self.refiner = (refiner or DenseRefiner()) if refine else None
+        self.refine_images = int(refine_images)
         self.top_k = min(int(top_k), len(map))
         self.shortlist = int(shortlist)
         self.min_inliers = int(min_inliers)
@@ -239,14 +261,18 @@ class Localizer:
 
     #: The ``[localize]`` settings that are constructor arguments.
     SETTINGS = ("top_k", "shortlist", "min_inliers", "ratio", "reprojection_px",
-                "ransac_iterations", "pool", "interp_radius", "max_offset")
+                "ransac_iterations", "pool", "interp_radius", "max_offset", "refine",
+                "refine_images")
 
     @classmethod
     def from_settings(cls, map: Map, features: Optional[FusedFeatures],
                       settings: Mapping[str, Any], **kwargs: Any) -> Localizer:
-        """A localizer with the arguments of a ``[localize]`` table (other keys ignored)."""
-        return cls(map, features, **{k: settings[k] for k in cls.SETTINGS if k in settings},
-                   **kwargs)
+        """A localizer with the arguments of a ``[localize]`` table (``kwargs`` win).
+
+        Keys of the table that are not constructor arguments are ignored.
+        """
+        return cls(map, features, **{**{k: settings[k] for k in cls.SETTINGS if k in settings},
+                                     **kwargs})
 
     # ------------------------------------------------------------------ retrieval
     def retrieve(self, fused: np.ndarray, k: Optional[int] = None) -> tuple[np.ndarray,
@@ -378,9 +404,41 @@ class Localizer:
         return average_poses(np.asarray(self.map.poses[idx[keep]], np.float64), w), \
             "interpolated", conf
 
+    def _refine(self, image: np.ndarray, res: Localization) -> Localization:
+        """Dense refinement of a result's pose against the map images nearest it."""
+        m, k_map = self.map, self.map.intrinsics
+        if self.refiner is None or not m.has_dense or k_map is None:
+            return res
+        assert m.dense_gray is not None and m.dense_depth is not None
+        from ganloc.geometry import rotation_error_deg
+
+        near = np.argsort(np.linalg.norm(self._positions - res.pose[:3], axis=1),
+                          kind="stable")[:4 * self.refine_images]
+        facing = [int(i) for i in near
+                  if rotation_error_deg(m.poses[int(i), 3:], res.pose[3:]) <= 30.0]
+        refs = [(np.asarray(m.dense_gray[i]), np.asarray(m.dense_depth[i]),
+                 np.asarray(m.poses[i], np.float64)) for i in facing[:self.refine_images]]
+        if not refs:
+            return res
+        import cv2
+
+        # the map images' own poses are starts too (an interpolated pose can sit between
+        # the right image and its neighbour, farther than the alignment's basin)
+        out = self.refiner.refine(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), refs, k_map,
+                                  res.pose, starts=[p for _, _, p in refs])
+        if out is None or not out.accepted:
+            return res
+        return dataclasses.replace(res, pose=out.pose, refined=True)
+
     def _resolve(self, name: Optional[str], image: np.ndarray, idx: np.ndarray,
                  sc: np.ndarray, place: Optional[int] = None,
                  place_score: Optional[float] = None) -> Localization:
+        """Verify the candidates ``idx`` of one query, choose its pose, refine it."""
+        return self._refine(image, self._choose(name, image, idx, sc, place, place_score))
+
+    def _choose(self, name: Optional[str], image: np.ndarray, idx: np.ndarray,
+                sc: np.ndarray, place: Optional[int] = None,
+                place_score: Optional[float] = None) -> Localization:
         """Verify the candidates ``idx`` of one query and choose its pose."""
         k_map = self.map.intrinsics
         if self._lf is not None and k_map is not None:
@@ -530,8 +588,7 @@ class LocalizationStream:
                            place=place, place_score=float(s[place]))
         if res.method != "pnp":
             conf = 0.5 * float(np.clip(1.0 - step.ratio, 0.0, 1.0))
-            res = Localization(res.name, res.pose, res.method, res.place, res.place_name,
-                               res.score, 0, conf, res.top_k, res.top_k_scores)
+            res = dataclasses.replace(res, inliers=0, confidence=conf)
         return res
 
     def run(self, images: Iterable[Any], names: Optional[Sequence[str]] = None,

@@ -17,6 +17,9 @@ complete or not at all)::
     MAP/kp_uv.npy         (M, 2) float32 keypoint pixels        } only keypoints with depth,
     MAP/kp_desc.npy       (M, dim) uint8 descriptors            } and only for a map whose
     MAP/kp_xyz.npy        (M, 3) float64 world points           } data has depth
+    MAP/dense_gray.npy    (N, H, W) uint8 gray images    } dense pose refinement
+    MAP/dense_depth.npy   (N, H, W) float32 z-depth (m)  } (:mod:`ganloc.localization.refine`;
+                                                           data with depth; optional)
 
 Arrays are opened memory-mapped (``np.load(mmap_mode="r")``), so a map larger than RAM is
 never read whole; :meth:`Map.load` checks every file's size (truncation) and, unless
@@ -162,6 +165,10 @@ class Map:
                                             int(manifest["image_size"][1]))
         lf = manifest.get("local_features")
         self.local_features = None if lf is None else LocalFeatures(**lf)
+        self.dense_gray: Optional[np.ndarray] = None
+        self.dense_depth: Optional[np.ndarray] = None
+        if "dense_gray.npy" in manifest.get("files", {}):
+            self.dense_gray, self.dense_depth = arr("dense_gray"), arr("dense_depth")
         if self.has_keypoints:
             self.kp_offsets = np.asarray(arr("kp_offsets"), np.int64)
             self.kp_uv = arr("kp_uv")
@@ -202,6 +209,11 @@ class Map:
         """The read-out the fused maps were made with."""
         return Readout.from_dict(self.manifest["features"]["readout"], "map readout")
 
+    @property
+    def has_dense(self) -> bool:
+        """Whether the map holds its gray images and depth (dense pose refinement)."""
+        return self.dense_gray is not None
+
     def keypoints(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(uv (m, 2), desc (m, dim), xyz (m, 3))`` of database image ``i``."""
         a, b = int(self.kp_offsets[i]), int(self.kp_offsets[i + 1])
@@ -240,7 +252,8 @@ class Map:
               local_features: Optional[LocalFeatures] = DEFAULT_LOCAL_FEATURES,
               indices: Any = None, sequence_preset: str = "openseqslam",
               chunk: int = 64, overwrite: bool = False, progress: bool = True,
-              source: Optional[Mapping[str, Any]] = None, prepare: bool = True) -> Map:
+              source: Optional[Mapping[str, Any]] = None, prepare: bool = True,
+              dense: bool = True) -> Map:
         """Build a map of one condition of a route.
 
         Args:
@@ -260,6 +273,9 @@ class Map:
             prepare: Also store the fused maps prepared for SSIM (``prepared.npy``, 3.5 x
                 ``fused.npy``): retrieval then skips each candidate's per-map statistics
                 (same scores, ~7 x faster for a shortlist of 16). False = smaller map.
+            dense: Also store the gray images and their depth (``dense_gray.npy``,
+                ``dense_depth.npy``; 5 bytes a pixel) for dense pose refinement (only when
+                the condition has depth and intrinsics).
 
         Returns:
             The map, opened from its folder.
@@ -282,6 +298,7 @@ class Map:
         if hasattr(route, "has_intrinsics") and route.has_intrinsics(condition):
             k = np.asarray(route.intrinsics(condition), np.float64)
         use_kp = local_features is not None and has_depth and k is not None
+        use_dense = bool(dense) and has_depth and k is not None
         if has_depth and k is None:
             logger.warning("map: %s has depth but no intrinsics; PnP is off", condition)
         names = [str(route.images[condition][int(i)].name) for i in idx]
@@ -295,7 +312,7 @@ class Map:
         try:
             m = cls._build_into(target, route, condition, features, idx, poses, has_depth, k,
                                 use_kp, local_features, names, sequence_preset, chunk,
-                                overwrite, progress, source, prepare)
+                                overwrite, progress, source, prepare, use_dense)
         except BaseException:
             if owned:  # a failed build without ``out`` leaves no temporary folder behind
                 shutil.rmtree(target.parent, ignore_errors=True)
@@ -312,7 +329,8 @@ class Map:
                     k: Optional[np.ndarray], use_kp: bool,
                     local_features: Optional[LocalFeatures], names: list[str],
                     sequence_preset: str, chunk: int, overwrite: bool, progress: bool,
-                    source: Optional[Mapping[str, Any]], prepare: bool) -> Map:
+                    source: Optional[Mapping[str, Any]], prepare: bool,
+                    use_dense: bool = False) -> Map:
         """The body of :meth:`build`: write the map folder ``target`` and open it."""
         from ganloc._core import __version__
         from ganloc.data.base import atomic_directory
@@ -354,16 +372,19 @@ class Map:
                 seq = sequence_images(imgs, sequence_preset)
                 seq_shape, seq_dtype = seq.shape[1:], seq.dtype
                 w.add("sequence", seq)
+                depths = [_depth(route, condition, int(i), imgs.shape[1:3])
+                          for i in sel] if use_kp or use_dense else []
+                if use_dense:
+                    import cv2
+
+                    w.add("dense_gray", np.stack([cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
+                                                  for im in imgs]))
+                    w.add("dense_depth", np.stack(depths).astype(np.float32))
                 if use_kp:
                     assert local_features is not None and k is not None
                     uvs, descs, xyzs, counts = [], [], [], []
-                    for j, i in enumerate(sel):
+                    for j, depth in enumerate(depths):
                         uv, desc = local_features.detect(imgs[j])
-                        depth = route.load_depth(condition, int(i), shape=imgs.shape[1:3])
-                        if depth.shape != imgs.shape[1:3]:
-                            raise DatasetError(
-                                f"depth of {route.images[condition][int(i)]} is "
-                                f"{depth.shape}, the image {imgs.shape[1:3]}")
                         xyz = lift_keypoints(uv, depth, k, poses[a + j])
                         ok = np.all(np.isfinite(xyz), axis=1)
                         uvs.append(uv[ok])
@@ -385,6 +406,9 @@ class Map:
             if prepare:
                 w.finish("prepared", prep_shape, np.uint32)
             w.finish("sequence", seq_shape, seq_dtype)
+            if use_dense:
+                w.finish("dense_gray", image_size, np.uint8)
+                w.finish("dense_depth", image_size, np.float32)
             np.save(d / "poses.npy", poses, allow_pickle=False)
             if use_kp:
                 assert local_features is not None
@@ -478,7 +502,8 @@ class Map:
         except (ValueError, OSError, KeyError, TypeError) as e:
             raise MapError(f"map: {p} cannot be opened ({man_path} or its files are not "
                            f"what a ganloc map holds: {e})") from None
-        for name in ("poses", "fused", "coarse", "sequence", "prepared"):
+        for name in ("poses", "fused", "coarse", "sequence", "prepared", "dense_gray",
+                     "dense_depth"):
             if getattr(m, name) is not None and getattr(m, name).shape[0] != n:
                 raise MapError(f"map: {p / (name + '.npy')} has "
                                f"{getattr(m, name).shape[0]} rows, the map {n} images")
@@ -492,6 +517,15 @@ class Map:
         src = self.manifest["source"]
         return (f"Map({len(self)} images of {src.get('route')}/{src.get('condition')}, "
                 f"{'with' if self.has_keypoints else 'without'} 3-D keypoints, {self.path})")
+
+
+def _depth(route: Any, condition: str, i: int, shape: tuple[int, int]) -> np.ndarray:
+    """Image ``i``'s z-depth at the image's size (a clear error when it is not)."""
+    depth: np.ndarray = route.load_depth(condition, i, shape=shape)
+    if depth.shape != tuple(shape):
+        raise DatasetError(f"depth of {route.images[condition][i]} is {depth.shape}, the "
+                           f"image {tuple(shape)}")
+    return depth
 
 
 def _describe_files(d: Path) -> dict[str, Any]:

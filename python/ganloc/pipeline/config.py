@@ -188,6 +188,8 @@ DEFAULTS: dict[str, Any] = {
         "pool": 5.0,              # metres: candidates near the winner join the final solve
         "interp_radius": 10.0,    # metres: interpolation only among candidates this close
         "max_offset": 10.0,       # metres: a PnP pose this far from its map image is rejected
+        "refine": True,           # dense refinement against the nearest map images with depth
+        "refine_images": 3,       # map images the refinement aligns to
         "stream": {"ds": 10, "vmin": 0.8, "vmax": 1.2, "r_window": 10,
                    "contrast_window": 10, "pixel_weight": 0.5},
     },

@@ -444,5 +444,7 @@ def _localize(route: Route, db: str, db_idx: np.ndarray, feats: FusedFeatures,
     if "map" not in maps:
         maps["map"] = _Map.build(route, db, feats, indices=db_idx,
                                  local_features=LocalFeatures.from_settings(s), progress=False)
-    loc = Localizer.from_settings(maps["map"], feats, s, verify=verify)
+    # the interpolation baseline is retrieval alone: no verification, no refinement
+    loc = Localizer.from_settings(maps["map"], feats, s, verify=verify,
+                                  refine=bool(s["refine"]) and verify)
     return loc.localize(route.load_images(condition, indices))
