@@ -61,7 +61,7 @@ def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _level(gray: np.ndarray, level: int, blur: float, sigma: float, floor: float) -> np.ndarray:
-    x = np.asarray(gray, np.float32)
+    x: np.ndarray = np.asarray(gray, np.float32)
     for _ in range(level):
         x = cv2.pyrDown(x)
     if blur > 0:
