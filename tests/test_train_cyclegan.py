@@ -24,6 +24,7 @@ from ganloc.training import (
     ImagePool,
     UnpairedSampler,
 )
+from ganloc.training.losses import feature_consistency_loss, feature_indices
 from ganloc.utils import CheckpointError
 
 torch.set_num_threads(1)
@@ -291,11 +292,11 @@ def test_feature_consistency_loss(domains) -> None:
     """L_feat (beyond the paper): 0 for identical translations, the logged term otherwise."""
     t = CycleGANTrainer(tiny(lambda_feature=3.0, feature_layer="conv2", amp="none"), *domains)
     a, b, _ = t.next_batch()
-    assert t._feature_indices() == [1, 4]  # conv1, conv2 (the conv outputs)
+    assert feature_indices(t.G_A, "conv2") == [1, 4]  # conv1, conv2 (the conv outputs)
     with torch.no_grad():
-        assert t.feature_consistency(a, a, b, b).item() == 0.0
+        assert feature_consistency_loss(t.G_A, a, a, b, b, "conv2").item() == 0.0
         fake_b, fake_a = t.G_A(a), t.G_B(b)
-        expect = t.feature_consistency(a, fake_b, b, fake_a).item()
+        expect = feature_consistency_loss(t.G_A, a, fake_b, b, fake_a, "conv2").item()
         # independent computation: instance-normalised conv outputs of G_A, per layer
         def z(x, upto):
             return F.instance_norm(t.G_A.model[: upto + 1](x))

@@ -62,7 +62,7 @@ class CycleGANConfig:
             0 = off, the paper): G_AB's encoder must give the same instance-normalised
             activations, at every layer from conv1 to ``feature_layer``, for an image and
             for its translation into the other domain
-            (:meth:`ganloc.training.CycleGANTrainer.feature_consistency`).
+            (:func:`ganloc.training.losses.feature_consistency_loss`).
         feature_layer: Deepest encoder layer of that loss (``"conv1"`` .. ``"conv3"`` or
             ``"res<k>"``).
         lambda_place: Weight of the place-contrastive term (beyond the paper; 0 = off, the

@@ -24,6 +24,20 @@ Checkpoints hold only tensors, numbers, strings and containers, so they load wit
 ``torch.load(weights_only=True)``. All randomness of the data pipeline and the image pools
 comes from counter-based streams keyed by (seed, iteration), so a resumed CPU run
 reproduces the loss sequence of an uninterrupted one bit for bit.
+
+Example:
+    >>> import numpy as np
+    >>> from ganloc.training import CycleGANConfig, CycleGANTrainer
+    >>> rng = np.random.default_rng(0)
+    >>> imgs = lambda n: list(rng.integers(0, 255, (n, 40, 40, 3), dtype=np.uint8))
+    >>> cfg = CycleGANConfig.from_preset("tiny", n_iters=2)
+    >>> t = CycleGANTrainer(cfg, {"summer": imgs(3), "fall": imgs(2)}, imgs(3),
+    ...                     run_dir=tmp_dir)                      # doctest: +SKIP
+    >>> run = t.train(progress=False)                             # doctest: +SKIP
+
+The modules: :mod:`.trainer` (the trainer: networks, step, loop), :mod:`.batches` (what
+each iteration trains on), :mod:`.state` (the checkpoint and the loss log),
+:mod:`.preview` (the translation grid, translations).
 """
 
 from ganloc.training.cyclegan.state import LOSS_COLUMNS

@@ -1,10 +1,13 @@
 """Checkpoint and RNG state of a CycleGAN training run: everything a resume restores.
 
-:func:`training_state` is what ``checkpoints/latest.pt`` holds (tensors, numbers, strings
-and containers only, so it loads with ``torch.load(weights_only=True)``);
-:func:`load_training_state` puts it back into a trainer, checking format, digest and
-version first. The loss log (``losses.csv``, :data:`LOSS_COLUMNS`) is cut back to the
-checkpoint's iteration on resume, so a resumed run reproduces an uninterrupted one.
+This module owns the checkpoint: what it holds (:func:`training_state`: tensors, numbers,
+strings and containers only, so it loads with ``torch.load(weights_only=True)``), how it
+is written (:func:`write_checkpoint`, atomically, with a digest; :func:`export_official`
+for the official per-network files) and read back (:func:`read_resume_checkpoint`, then
+:func:`load_training_state`, which checks format, digest and version first). The trainer
+holds the parts (:class:`Checkpointed`) and calls these. The loss log (``losses.csv``,
+:data:`LOSS_COLUMNS`, :class:`LossLog`) is cut back to the checkpoint's iteration on
+resume, so a resumed run reproduces an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -12,34 +15,67 @@ from __future__ import annotations
 import csv
 import io
 import random
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Callable, Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
 from ganloc._logging import logger
-from ganloc.exceptions import CheckpointError
+from ganloc.exceptions import CheckpointError, ParameterError
 from ganloc.models.cyclegan import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+from ganloc.training.config import CycleGANConfig
+from ganloc.training.image_pool import ImagePool
+from ganloc.training.sampling import UnpairedSampler
 from ganloc.utils import ddp
-from ganloc.utils.checkpoint import state_digest
+from ganloc.utils.checkpoint import load_checkpoint, save_checkpoint, state_digest
 from ganloc.utils.files import atomic_text
 
-if TYPE_CHECKING:
-    from ganloc.training.cyclegan.trainer import CycleGANTrainer
-
 __all__ = [
+    "FIXED_ON_RESUME",
     "LOSS_COLUMNS",
+    "Checkpointed",
+    "LossLog",
+    "checkpoint_on_interrupt",
     "cpu_state_dict",
+    "export_official",
     "load_training_state",
     "read_loss_log",
+    "read_resume_checkpoint",
     "rng_state",
     "set_rng_state",
     "training_state",
     "truncate_loss_log",
+    "write_checkpoint",
 ]
+
+#: Config fields a resume may not change (the architecture and the image pools' size).
+FIXED_ON_RESUME = ("ngf", "ndf", "n_blocks", "n_layers_D", "pool_size")
+
+
+class Checkpointed(Protocol):
+    """The parts of a training run a checkpoint holds (what :class:`CycleGANTrainer` has).
+
+    :func:`load_training_state` sets ``iteration`` and restores the others in place.
+    """
+
+    config: CycleGANConfig
+    device: torch.device
+    sampler: UnpairedSampler
+    iteration: int
+    opt_G: torch.optim.Adam
+    opt_D: torch.optim.Adam
+    sched_G: torch.optim.lr_scheduler.LambdaLR
+    sched_D: torch.optim.lr_scheduler.LambdaLR
+    pool_A: ImagePool
+    pool_B: ImagePool
+
+    @property
+    def nets(self) -> dict[str, nn.Module]:
+        """The four networks by their official names."""
+
 
 #: Columns of ``losses.csv`` after ``iteration``: the generator objective of Eq. 3 (``G``),
 #: its parts, the discriminator losses, the learning rate and the step time.
@@ -104,7 +140,7 @@ def cpu_state_dict(net: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
 
 
-def training_state(trainer: CycleGANTrainer) -> dict[str, Any]:
+def training_state(trainer: Checkpointed) -> dict[str, Any]:
     """The full training state of ``trainer`` (weights-only loadable).
 
     Under DDP (a collective: every rank calls it) the state also holds ``world_size`` and
@@ -133,7 +169,7 @@ def training_state(trainer: CycleGANTrainer) -> dict[str, Any]:
     return state
 
 
-def load_training_state(trainer: CycleGANTrainer, state: Mapping[str, Any],
+def load_training_state(trainer: Checkpointed, state: Mapping[str, Any],
                         where: str = "checkpoint") -> None:
     """Restore :func:`training_state` output (networks, optimisers, pools, RNGs, ...).
 
@@ -199,6 +235,100 @@ def _pools_for_rank(state: Mapping[str, Any], where: str) -> Mapping[str, Any]:
                        "the image pools change (every rank starts from rank 0's pools)",
                        where, saved, world)
     return state
+
+
+def write_checkpoint(trainer: Checkpointed, dest: Path) -> Path:
+    """Write ``trainer``'s full state atomically to ``dest``, with its digest.
+
+    Under DDP every rank calls it (the state gathers the ranks' image pools) and rank 0
+    alone writes; the networks are the unwrapped modules, so the file loads into a
+    single-process trainer or :func:`ganloc.models.load_generator`.
+    """
+    state = training_state(trainer)
+    if not ddp.is_main():
+        return dest
+    state["digest"] = state_digest(state)
+    save_checkpoint(dest, state)
+    logger.debug("checkpoint %s (iteration %d)", dest, trainer.iteration)
+    return dest
+
+
+def export_official(nets: Mapping[str, nn.Module], directory: Path,
+                    prefix: str = "latest") -> list[Path]:
+    """Write ``<prefix>_net_<name>.pth`` bare state_dicts (the official layout)."""
+    return [save_checkpoint(directory / f"{prefix}_net_{k}.pth", cpu_state_dict(net))
+            for k, net in nets.items()]
+
+
+def checkpoint_on_interrupt(trainer: Checkpointed, consistent: bool,
+                            save: Callable[[], Path]) -> None:
+    """What a KeyboardInterrupt of the training loop leaves (one warning says which).
+
+    A single process whose state is ``consistent`` (between two iterations) is saved with
+    ``save``; inside an iteration (G stepped, D not: a state that would not resume exactly)
+    and under DDP (a collective save could wait forever for a dead rank) the last periodic
+    checkpoint stays.
+    """
+    if ddp.world_size() > 1:
+        logger.warning("interrupted at iteration %d under DDP; keeping the last periodic "
+                       "checkpoint", trainer.iteration)
+    elif consistent:
+        logger.warning("interrupted at iteration %d; saving a checkpoint", trainer.iteration)
+        save()
+    else:
+        logger.warning("interrupted inside iteration %d; keeping the last periodic checkpoint",
+                       trainer.iteration + 1)
+
+
+def read_resume_checkpoint(path: Path, overrides: Mapping[str, Any]
+                           ) -> tuple[CycleGANConfig, dict[str, Any]]:
+    """The configuration to resume ``path`` with (its own + ``overrides``) and its state.
+
+    Raises:
+        FileNotFoundError: No such file.
+        CheckpointError: Truncated/corrupted/foreign file.
+        ParameterError: ``overrides`` change a field of :data:`FIXED_ON_RESUME`.
+    """
+    state = load_checkpoint(path)
+    if state.get("format") != CHECKPOINT_FORMAT or not isinstance(state.get("config"), Mapping):
+        raise CheckpointError(f"{path}: not a ganloc CycleGAN training checkpoint")
+    bad = [k for k in overrides
+           if k in FIXED_ON_RESUME and overrides[k] != state["config"].get(k)]
+    if bad:
+        raise ParameterError(f"cannot change {bad} when resuming (architecture / pool size)")
+    return CycleGANConfig.from_dict({**state["config"], **overrides}), state
+
+
+class LossLog:
+    """``losses.csv`` opened for appending: one row per iteration (header when new).
+
+    Columns: ``iteration``, :data:`LOSS_COLUMNS`, ``lr``, ``seconds`` and ``condition``
+    (the A conditions of the batch, ``|``-separated). Each row is flushed.
+    """
+
+    def __init__(self, path: Path) -> None:
+        new_file = not path.exists()
+        self._fh = open(path, "a", newline="")
+        self._writer = csv.writer(self._fh)
+        if new_file:
+            self._writer.writerow(("iteration", *LOSS_COLUMNS, "lr", "seconds", "condition"))
+
+    def write(self, iteration: int, losses: Mapping[str, float], lr: float, seconds: float,
+              conditions: Sequence[str]) -> None:
+        """Append the row of ``iteration``."""
+        self._writer.writerow((iteration, *(repr(losses[k]) for k in LOSS_COLUMNS), repr(lr),
+                               f"{seconds:.4f}", "|".join(conditions)))
+        self._fh.flush()
+
+    def close(self) -> None:
+        """Close the file."""
+        self._fh.close()
+
+    def __enter__(self) -> LossLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def truncate_loss_log(path: Path, iteration: int) -> None:
