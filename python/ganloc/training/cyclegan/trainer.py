@@ -3,8 +3,9 @@
 See :mod:`ganloc.training.cyclegan` for the objective and the run directory's layout. The
 trainer holds the networks, optimisers, pools and samplers and runs the step and the loop;
 the checkpoint (what it holds, writing, reading, resuming) and the loss log belong to
-:mod:`ganloc.training.cyclegan.state`, the feature and place terms to
-:mod:`ganloc.training.losses`, the preview grid and translations to
+:mod:`ganloc.training.cyclegan.state`, each iteration's images to
+:mod:`ganloc.training.cyclegan.batches`, the feature and place terms to
+:mod:`ganloc.training.losses`, the figures and translations to
 :mod:`ganloc.training.cyclegan.preview`.
 """
 
