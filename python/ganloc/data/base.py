@@ -25,11 +25,13 @@ or as a dense ``(Q, D)`` boolean matrix.
 Images always come out as RGB ``uint8``: ``load_image`` gives ``(H, W, 3)``, ``load_images``
 ``(N, H, W, 3)`` or ``(N, H, W)`` with ``gray=True``. ``size`` is an int (square) or
 ``(height, width)``.
+
+The checks of the constructor's arguments are :mod:`ganloc.data.route_checks`, the ground
+truth of each mode :mod:`ganloc.data.route_gt`.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
@@ -38,50 +40,36 @@ import cv2
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.data.depth import read_depth, validate_intrinsics
+from ganloc.data.depth import read_depth
 from ganloc.data.images import PathLike, Size, read_rgb, resize_image, size_hw
+from ganloc.data.route_checks import (
+    GT_MODES,
+    as_index_array,
+    bright_frames,
+    checked_depth,
+    checked_explicit,
+    checked_gt_mode,
+    checked_intrinsics,
+    checked_poses,
+    checked_positions,
+    image_index,
+    per_condition,
+    png_hw,
+)
+from ganloc.data.route_gt import (
+    common_places,
+    explicit_positives,
+    place_positives,
+    position_positives,
+    positives_matrix,
+)
 from ganloc.exceptions import DatasetError, GanlocValueError
-from ganloc.geometry import canonical_quat
 from ganloc.utils.files import atomic_directory  # re-exported: it lives with the other writers
 
 if TYPE_CHECKING:  # pragma: no cover
     from ganloc.data.torch_dataset import TorchRouteDataset
 
 __all__ = ["GT_MODES", "Route", "atomic_directory"]
-
-GT_MODES = ("place", "position", "explicit", "none")
-
-
-def _as_index_array(idx: Any, n: int, name: str) -> np.ndarray:
-    if idx is None:
-        return np.arange(n, dtype=np.int64)
-    if isinstance(idx, range):
-        idx = np.arange(idx.start, idx.stop, idx.step, dtype=np.int64)
-    a = np.asarray(idx)
-    if a.dtype == bool:
-        if a.shape != (n,):
-            raise GanlocValueError(f"{name}: boolean mask of shape {a.shape}, expected ({n},)")
-        return np.flatnonzero(a).astype(np.int64)
-    if a.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    if not np.issubdtype(a.dtype, np.integer):
-        raise TypeError(f"{name}: expected integer indices, got dtype {a.dtype}")
-    a = a.astype(np.int64).ravel()
-    if a.min() < -n or a.max() >= n:
-        raise GanlocValueError(f"{name}: index out of range for {n} images")
-    return np.where(a < 0, a + n, a)
-
-
-def _png_hw(path: Path) -> tuple[int, int] | None:
-    """``(height, width)`` from a PNG's header (None for anything that is not a PNG)."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(24)
-    except OSError:
-        return None
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
 
 
 class Route:
@@ -161,93 +149,20 @@ class Route:
                                    f"{cond!r}")
         self.meta: dict[str, Any] = dict(meta or {})
 
-        def per_cond(arg: Mapping[str, np.ndarray] | None, what: str,
-                     tail: tuple[int, ...], dtype: Any) -> dict[str, np.ndarray] | None:
-            if arg is None:
-                return None
-            out = {}
-            for c, a in arg.items():
-                if c not in self.images:
-                    raise DatasetError(f"route {name!r}: {what} for unknown condition {c!r}")
-                arr = np.asarray(a, dtype=dtype)
-                if arr.shape != (n[c],) + tail:
-                    raise DatasetError(f"route {name!r}: {what}[{c!r}] has shape {arr.shape}, "
-                                       f"expected {(n[c],) + tail}")
-                out[c] = arr
-            missing = [c for c in self.conditions if c not in out]
-            if missing:
-                raise DatasetError(f"route {name!r}: {what} missing for conditions {missing}")
-            return out
-
-        self._poses = per_cond(poses, "poses", (7,), np.float64)
-        if self._poses is not None:
-            for c, p in self._poses.items():
-                if not np.all(np.isfinite(p)):
-                    raise DatasetError(f"route {name!r}: poses[{c!r}] contain NaN or Inf")
-                if np.any(np.linalg.norm(p[:, 3:], axis=1) < 1e-9):
-                    raise DatasetError(f"route {name!r}: poses[{c!r}] have a zero quaternion")
-                p[:, 3:] = canonical_quat(p[:, 3:])
-        if self._poses is not None:
-            self._positions: dict[str, np.ndarray] | None = {
-                c: p[:, :3].copy() for c, p in self._poses.items()}
-        else:
-            self._positions = per_cond(positions, "positions", (3,), np.float64)
-        if self._positions is not None:
-            for c, p in self._positions.items():
-                if not np.all(np.isfinite(p)):
-                    raise DatasetError(f"route {name!r}: positions[{c!r}] contain NaN or Inf")
+        self._poses = checked_poses(name, poses, n)
+        self._positions = checked_positions(name, positions, self._poses, n)
         if places is None and index_places and len(set(n.values())) == 1 and explicit_gt is None:
             places = {c: np.arange(n[c]) for c in self.conditions}
-        self._places = per_cond(places, "places", (), np.int64)
-        self._timestamps = per_cond(timestamps, "timestamps", (), np.int64)
-        self._explicit: dict[tuple[str, str], list[np.ndarray]] = {}
-        for key, lists in (explicit_gt or {}).items():
-            qc, dc = key
-            if qc not in self.images or dc not in self.images:
-                raise DatasetError(f"route {name!r}: explicit ground truth for unknown {key}")
-            if len(lists) != n[qc]:
-                raise DatasetError(f"route {name!r}: explicit ground truth {key} has {len(lists)} "
-                                   f"lists for {n[qc]} query images")
-            conv = []
-            for i, lst in enumerate(lists):
-                a = np.unique(np.asarray(lst, dtype=np.int64).ravel())
-                if a.size and (a.min() < 0 or a.max() >= n[dc]):
-                    raise DatasetError(f"route {name!r}: explicit ground truth {key} query {i} "
-                                       f"has a database index outside [0, {n[dc]})")
-                conv.append(a)
-            self._explicit[(qc, dc)] = conv
-        if gt_mode is None:
-            gt_mode = ("explicit" if self._explicit else
-                       "place" if self._places is not None else
-                       "position" if self._positions is not None else "none")
-        if gt_mode not in GT_MODES:
-            raise GanlocValueError(f"gt_mode: expected one of {GT_MODES}, got {gt_mode!r}")
-        if gt_mode == "place" and self._places is None:
-            raise DatasetError(f"route {name!r}: gt_mode='place' but no place ids "
-                               "(conditions have different lengths; pass places=)")
-        if gt_mode == "position" and self._positions is None:
-            raise DatasetError(f"route {name!r}: gt_mode='position' but no positions or poses")
-        self.gt_mode = gt_mode
+        self._places = per_condition(name, places, "places", n, (), np.int64)
+        self._timestamps = per_condition(name, timestamps, "timestamps", n, (), np.int64)
+        self._explicit = checked_explicit(name, explicit_gt, n)
+        self.gt_mode = checked_gt_mode(name, gt_mode, bool(self._explicit),
+                                       self._places is not None, self._positions is not None)
         if not np.isfinite(tolerance) or tolerance < 0:
             raise GanlocValueError(f"tolerance: must be finite and >= 0, got {tolerance}")
         self.tolerance = float(tolerance)
-        self._depth: dict[str, list[Path]] = {}
-        for c, files in (depth or {}).items():
-            if c not in self.images:
-                raise DatasetError(f"route {name!r}: depth for unknown condition {c!r}")
-            if isinstance(files, (str, os.PathLike)):
-                raise DatasetError(f"route {name!r}: depth[{c!r}] must be a list of files, "
-                                   f"got the single path {files!r}")
-            dpaths = [Path(p) for p in files]
-            if len(dpaths) != n[c]:
-                raise DatasetError(f"route {name!r}: depth[{c!r}] has {len(dpaths)} files for "
-                                   f"{n[c]} images")
-            self._depth[c] = dpaths
-        self._intrinsics: dict[str, np.ndarray] = {}
-        for c, k in (intrinsics or {}).items():
-            if c not in self.images:
-                raise DatasetError(f"route {name!r}: intrinsics for unknown condition {c!r}")
-            self._intrinsics[c] = validate_intrinsics(k, f"route {name!r}: intrinsics[{c!r}]")
+        self._depth = checked_depth(name, depth, n)
+        self._intrinsics = checked_intrinsics(name, intrinsics, n)
         self._hw: dict[tuple[str, int], tuple[int, int]] = {}
 
     # ------------------------------------------------------------------ basic queries
@@ -294,7 +209,7 @@ class Route:
             indices: Ints (negative counts from the end), a range or a boolean mask;
                 None = all images.
         """
-        return _as_index_array(indices, self.n_images(condition), "indices")
+        return as_index_array(indices, self.n_images(condition), "indices")
 
     def condition_index(self, condition: str) -> int:
         """Position of ``condition`` in :attr:`conditions` (the torch dataset's label)."""
@@ -306,10 +221,7 @@ class Route:
         Raises:
             DatasetError: If this route has no place ids.
         """
-        self._check(condition)
-        if self._places is None:
-            raise DatasetError(f"route {self.name!r} has no place ids")
-        return self._places[condition]
+        return self._table(self._places, condition, "place ids")
 
     def paired_images(self, conditions: Sequence[str]) -> dict[str, list[Path]]:
         """The images of the places every one of ``conditions`` shows, aligned by place.
@@ -329,20 +241,11 @@ class Route:
                 common places.
         """
         conds = list(dict.fromkeys(conditions))
-        firsts: dict[str, dict[int, int]] = {}
-        for c in conds:
-            ids = self.places(c)
-            first: dict[int, int] = {}
-            for i, pid in enumerate(ids.tolist()):
-                first.setdefault(int(pid), i)
-            firsts[c] = first
-        common = sorted(set.intersection(*(set(f) for f in firsts.values())))
-        if len(common) < 2:
-            raise DatasetError(
-                f"route {self.name!r}: conditions {conds} share {len(common)} place id(s); "
-                f"paired images need at least 2"
-            )
-        return {c: [self.images[c][firsts[c][pid]] for pid in common] for c in conds}
+        pairs = common_places({c: self.places(c) for c in conds})
+        if len(pairs[conds[0]]) < 2:
+            raise DatasetError(f"route {self.name!r}: conditions {conds} share "
+                               f"{len(pairs[conds[0]])} place id(s); paired images need at least 2")
+        return {c: [self.images[c][i] for i in pairs[c]] for c in conds}
 
     def positions(self, condition: str) -> np.ndarray:
         """``(N, 3)`` float64 positions (metres) of ``condition``.
@@ -350,10 +253,7 @@ class Route:
         Raises:
             DatasetError: If this route has neither poses nor positions.
         """
-        self._check(condition)
-        if self._positions is None:
-            raise DatasetError(f"route {self.name!r} has no positions or poses")
-        return self._positions[condition]
+        return self._table(self._positions, condition, "positions or poses")
 
     def poses(self, condition: str) -> np.ndarray:
         """``(N, 7)`` float64 camera-to-world poses ``[x, y, z, qw, qx, qy, qz]``.
@@ -361,10 +261,7 @@ class Route:
         Raises:
             DatasetError: If this route has no poses.
         """
-        self._check(condition)
-        if self._poses is None:
-            raise DatasetError(f"route {self.name!r} has no 6-DoF poses")
-        return self._poses[condition]
+        return self._table(self._poses, condition, "6-DoF poses")
 
     def timestamps(self, condition: str) -> np.ndarray:
         """``(N,)`` int64 timestamps of ``condition``.
@@ -372,10 +269,15 @@ class Route:
         Raises:
             DatasetError: If this route has no timestamps.
         """
+        return self._table(self._timestamps, condition, "timestamps")
+
+    def _table(self, table: dict[str, np.ndarray] | None, condition: str,
+               what: str) -> np.ndarray:
+        """``table[condition]``; a DatasetError naming ``what`` when the route has none."""
         self._check(condition)
-        if self._timestamps is None:
-            raise DatasetError(f"route {self.name!r} has no timestamps")
-        return self._timestamps[condition]
+        if table is None:
+            raise DatasetError(f"route {self.name!r} has no {what}")
+        return table[condition]
 
     # ------------------------------------------------------------------ depth and cameras
     def has_depth(self, condition: str) -> bool:
@@ -412,11 +314,7 @@ class Route:
                 of an unsupported kind or of another size than the image (names the file).
         """
         paths = self.depth_paths(condition)
-        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
-            raise TypeError(f"i: expected int, got {type(i).__name__}")
-        if not -len(paths) <= i < len(paths):
-            raise IndexError(f"i: {i} out of range for {len(paths)} images of {condition!r}")
-        ii = int(i) % len(paths)
+        ii = image_index(i, len(paths), condition)
         path = paths[ii]
         try:
             d = read_depth(path)
@@ -427,7 +325,7 @@ class Route:
             key = (condition, ii)
             if key not in self._hw:
                 img_path = self.images[condition][ii]
-                hw = _png_hw(img_path) if self._reader is read_rgb else None
+                hw = png_hw(img_path) if self._reader is read_rgb else None
                 if hw is None:  # not a PNG, or a custom reader: decode the image
                     hw = self.load_image(condition, ii).shape[:2]
                 self._hw[key] = (int(hw[0]), int(hw[1]))
@@ -460,13 +358,10 @@ class Route:
             DatasetError: If the file is missing or cannot be decoded (names the file).
         """
         paths = self.images[self._check(condition)]
-        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
-            raise TypeError(f"i: expected int, got {type(i).__name__}")
-        if not -len(paths) <= i < len(paths):
-            raise IndexError(f"i: {i} out of range for {len(paths)} images of {condition!r}")
-        img = self._reader(paths[int(i)])
+        path = paths[image_index(i, len(paths), condition)]
+        img = self._reader(path)
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise DatasetError(f"reader returned {img.dtype} {img.shape} for {paths[int(i)]}, "
+            raise DatasetError(f"reader returned {img.dtype} {img.shape} for {path}, "
                                "expected (H, W, 3) uint8")
         return img
 
@@ -489,7 +384,7 @@ class Route:
             DatasetError: If an image is missing/unreadable or sizes disagree with ``size=None``.
         """
         self._check(condition)
-        idx = _as_index_array(indices, self.n_images(condition), "indices")
+        idx = as_index_array(indices, self.n_images(condition), "indices")
         hw = size_hw(size)
         it: Any = idx
         if progress:
@@ -535,8 +430,8 @@ class Route:
         """
         self._check(query_condition)
         self._check(db_condition)
-        qi = _as_index_array(query_indices, self.n_images(query_condition), "query_indices")
-        di = _as_index_array(db_indices, self.n_images(db_condition), "db_indices")
+        qi = as_index_array(query_indices, self.n_images(query_condition), "query_indices")
+        di = as_index_array(db_indices, self.n_images(db_condition), "db_indices")
         tol = self.tolerance if tolerance is None else float(tolerance)
         if not np.isfinite(tol) or tol < 0:
             raise GanlocValueError(f"tolerance: must be finite and >= 0, got {tolerance}")
@@ -552,30 +447,12 @@ class Route:
                 raise DatasetError(f"route {self.name!r}: no ground truth for query "
                                    f"{query_condition!r} vs database {db_condition!r} "
                                    f"(available: {list(self._explicit)})")
-            remap = np.full(self.n_images(db_condition), -1, dtype=np.int64)
-            remap[di] = np.arange(di.size)
-            res = []
-            for i in qi:
-                m = remap[self._explicit[key][i]]
-                res.append(np.sort(m[m >= 0]))
-            return res
+            return explicit_positives(self._explicit[key], qi, di, self.n_images(db_condition))
         if self.gt_mode == "place":
-            pq = self.places(query_condition)[qi]
-            pd = self.places(db_condition)[di]
-            order = np.argsort(pd, kind="stable")
-            sd = pd[order]
-            lo = np.searchsorted(sd, pq - tol, side="left")
-            hi = np.searchsorted(sd, pq + tol, side="right")
-            return [np.sort(order[a:b]).astype(np.int64) for a, b in zip(lo, hi)]
-        xq = self.positions(query_condition)[qi]
-        xd = self.positions(db_condition)[di]
-        res = []
-        chunk = max(1, 2_000_000 // max(1, xd.shape[0]))
-        for s in range(0, xq.shape[0], chunk):
-            d2 = ((xq[s:s + chunk, None, :] - xd[None, :, :]) ** 2).sum(-1)
-            for row in d2:
-                res.append(np.flatnonzero(row <= tol * tol).astype(np.int64))
-        return res
+            return place_positives(self.places(query_condition)[qi],
+                                   self.places(db_condition)[di], tol)
+        return position_positives(self.positions(query_condition)[qi],
+                                  self.positions(db_condition)[di], tol)
 
     def ground_truth_matrix(self, query_condition: str, db_condition: str,
                             tolerance: float | None = None, *, query_indices: Any = None,
@@ -583,11 +460,8 @@ class Route:
         """Dense ``(Q, D)`` boolean version of :meth:`ground_truth` (same arguments)."""
         lists = self.ground_truth(query_condition, db_condition, tolerance,
                                   query_indices=query_indices, db_indices=db_indices)
-        nd = _as_index_array(db_indices, self.n_images(db_condition), "db_indices").size
-        m = np.zeros((len(lists), nd), dtype=bool)
-        for i, lst in enumerate(lists):
-            m[i, lst] = True
-        return m
+        nd = as_index_array(db_indices, self.n_images(db_condition), "db_indices").size
+        return positives_matrix(lists, nd)
 
     # ------------------------------------------------------------------ derived routes
     def _derive(self, keep: Mapping[str, np.ndarray], conditions: Sequence[str] | None = None,
@@ -597,16 +471,8 @@ class Route:
         def sub(d: dict[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:
             return None if d is None else {c: d[c][keep[c]] for c in conds}
 
-        explicit = {}
-        for (qc, dc), lists in self._explicit.items():
-            if qc in conds and dc in conds:
-                remap = np.full(self.n_images(dc), -1, dtype=np.int64)
-                remap[keep[dc]] = np.arange(keep[dc].size)
-                new = []
-                for i in keep[qc]:
-                    m = remap[lists[i]]
-                    new.append(m[m >= 0])
-                explicit[(qc, dc)] = new
+        explicit = {(qc, dc): explicit_positives(lists, keep[qc], keep[dc], self.n_images(dc))
+                    for (qc, dc), lists in self._explicit.items() if qc in conds and dc in conds}
         meta = dict(self.meta)
         meta.update(meta_update or {})
         roles = {r: c for r, c in self.roles.items() if c in conds}
@@ -637,10 +503,10 @@ class Route:
                 condition -> indices.
         """
         if isinstance(indices, Mapping):
-            keep = {c: _as_index_array(indices.get(c), self.n_images(c), f"indices[{c!r}]")
+            keep = {c: as_index_array(indices.get(c), self.n_images(c), f"indices[{c!r}]")
                     for c in self.conditions}
         else:
-            keep = {c: _as_index_array(indices, self.n_images(c), "indices")
+            keep = {c: as_index_array(indices, self.n_images(c), "indices")
                     for c in self.conditions}
         return self._derive(keep)
 
@@ -671,19 +537,7 @@ class Route:
             The filtered route.
         """
         means = {c: self.image_means(c, progress) for c in self.conditions}
-        if self.aligned:
-            dark = np.zeros(self.n_images(self.conditions[0]), dtype=bool)
-            for m in means.values():
-                dark |= m < threshold
-            keep = {c: np.flatnonzero(~dark) for c in self.conditions}
-            removed: dict[str, int] = {c: int(dark.sum()) for c in self.conditions}
-        else:
-            keep = {c: np.flatnonzero(m >= threshold) for c, m in means.items()}
-            removed = {c: int((m < threshold).sum()) for c, m in means.items()}
-        for c in self.conditions:
-            if keep[c].size == 0:
-                raise DatasetError(f"route {self.name!r}: every image of {c!r} is darker than "
-                                   f"{threshold}")
+        keep, removed = bright_frames(self.name, means, self.aligned, threshold)
         logger.info("%s: dark-frame filter (mean < %g) removed %s", self.name, threshold, removed)
         return self._derive(keep, meta_update={"dark_filter": {"threshold": threshold,
                                                                "removed": removed}})
