@@ -170,7 +170,7 @@ def test_huge_ganloc_spec_refused_before_building(tmp_path: Path, field: str,
 def test_ganloc_spec_within_limits_but_other_tensors(tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """A spec (K = 4096) whose tensors the file does not hold: named, nothing built."""
-    import ganloc.models.netvlad_weights as nw
+    import ganloc.models.netvlad_checks as nw  # where every reader builds the model
 
     p = _ganloc_file(tmp_path, clusters=4096)
     built: list[int] = []
