@@ -34,7 +34,7 @@ from ganloc.data import (
     save_folder,
     write_depth_png,
 )
-from ganloc.data.synthetic import raster
+from ganloc.data.synthetic import depth_canvas, raster
 from ganloc.data.synthetic.looks import ALL_CONDITIONS, LOOKS
 from ganloc.data.synthetic.raster import render_frame
 from ganloc.data.synthetic.world import M_WALL, MAX_GROUND_DIST
@@ -95,18 +95,18 @@ def _analytic_ground(pose: np.ndarray, k: np.ndarray, hw: tuple[int, int]) -> np
 
 def _alpha(scene: SyntheticScene, pose: np.ndarray, hw: tuple[int, int] = HW) -> np.ndarray:
     """``(H, W)`` fraction of each pixel's colour that the objects (faces, trees) give."""
-    draw = raster._draw_objects
+    draw = raster.draw_objects
     out = []
     for bg in (0, 255):
         def on_flat(sc: SyntheticScene, canvas: np.ndarray, *args: object, bg: int = bg) -> None:
             canvas[:] = bg
             draw(sc, canvas, *args)  # type: ignore[arg-type]
 
-        raster._draw_objects = on_flat  # type: ignore[assignment]
+        raster.draw_objects = on_flat  # type: ignore[assignment]
         try:
             out.append(_render(scene, pose, hw)[0].astype(np.float64))
         finally:
-            raster._draw_objects = draw
+            raster.draw_objects = draw
     a: np.ndarray = 1.0 - (out[1] - out[0]).mean(-1) / 255.0
     return a
 
@@ -177,7 +177,7 @@ def test_tilted_wall_depth_and_lifted_points(scene: SyntheticScene) -> None:
     z = c / (ray @ n_c)
     # outline pixels whose centre misses the wall keep near the wall's camera-z range
     zc = (wall[0] - pose[:3]) @ r[:, 2]
-    slack = raster._Z_SLACK
+    slack = depth_canvas.Z_SLACK
     np.testing.assert_allclose(d[inner], np.clip(z, zc.min() * (1 - slack),
                                                  zc.max() * (1 + slack)), rtol=1e-5)
     full = alpha >= 0.99

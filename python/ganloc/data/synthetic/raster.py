@@ -17,26 +17,24 @@ ground beyond :data:`~.world.MAX_GROUND_DIST` have no depth (0). Post effects (f
 snow, glow) change appearance only. On the anti-aliased outlines of objects a pixel takes
 the depth of what makes up most of its colour (objects' coverage >= 50 %: an object's
 plane, else the ground / sky), and an outline pixel's depth stays within 10 % of its
-face's depth range (see :class:`_DepthCanvas`). Depth never changes the image.
+face's depth range (see :class:`~.depth_canvas.DepthCanvas`). Depth never changes the image.
+
+The objects are drawn by :mod:`.objects`, the depth canvas is :mod:`.depth_canvas`.
 """
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
+from ganloc.data.synthetic.depth_canvas import DepthCanvas
 from ganloc.data.synthetic.looks import Look
+from ganloc.data.synthetic.objects import draw_objects
 from ganloc.data.synthetic.world import (
-    M_FENCE,
-    M_LAMP,
-    M_ROOF,
-    M_WINDOW,
     MAX_GROUND_DIST,
     ROAD_HALF_WIDTH,
-    VIEW_AHEAD,
     clip_near,
     intrinsics,
     rays,
@@ -47,119 +45,6 @@ if TYPE_CHECKING:
     from ganloc.data.synthetic.scene import SyntheticScene
 
 __all__ = ["render_frame"]
-
-
-#: Relative widening of a face's camera-z range that bounds its outline pixels' depth.
-_Z_SLACK = 0.1
-_NEIGHBOURS = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)])
-
-
-class _DepthCanvas:
-    """The primitive-id canvas drawn alongside the colour canvas, and each id's plane.
-
-    Id 0 is "no depth" (sky); id 1 the ground. ``planes[i]`` is ``n / d`` of primitive
-    ``i``'s camera-frame plane ``n . X = d``; ``[zlo[i], zhi[i]]`` bounds the depth of its
-    pixels: the primitive's camera-z range widened by :data:`_Z_SLACK`. An outline pixel's
-    centre may lie a little outside its primitive; there the plane's depth is still that of
-    the plane just past the outline, except for a plane seen at a grazing angle, whose depth
-    there can be far off (or negative) - the bound keeps it near the primitive.
-
-    Every primitive is drawn twice here: its id with ``LINE_8`` on :attr:`ids`, and 255
-    with ``LINE_AA`` on :attr:`cov`, which so accumulates how much of each pixel's colour
-    comes from objects (as the colour canvas blends them). OpenCV's anti-aliased fills
-    reach about 0.7 px beyond a polygon's outline, ``LINE_8`` about 0.5 px, and thin
-    shapes (far poles, trunks, crowns) can lose whole pixels under ``LINE_8``; so
-    :meth:`depth` gives an object pixel whose colour is mostly background (coverage
-    < 50 %) the ground / sky, and a background pixel whose colour is mostly object the
-    plane of the nearest neighbouring object pixel in front.
-    """
-
-    def __init__(self, ground: np.ndarray, hw: tuple[int, int], ground_plane: np.ndarray) -> None:
-        self._ground = ground.reshape(hw)
-        self.ids = self._ground.astype(np.int32)            # 1 = ground, 0 = no depth
-        self.cov = np.zeros(hw, np.uint8)
-        self._planes: list[np.ndarray] = [np.zeros((1, 3)), ground_plane.reshape(1, 3)]
-        self._zlo: list[np.ndarray] = [np.zeros(1), np.zeros(1)]
-        self._zhi: list[np.ndarray] = [np.zeros(1), np.array([MAX_GROUND_DIST])]
-        self._n = 2
-
-    def add(self, planes: np.ndarray, zlo: np.ndarray, zhi: np.ndarray) -> int:
-        """Register ``(P, 3)`` planes with their z ranges; returns the first one's id."""
-        first = self._n
-        self._planes.append(planes)
-        self._zlo.append(zlo)
-        self._zhi.append(zhi)
-        self._n += planes.shape[0]
-        return first
-
-    # drawing: the same primitive, coordinates and shift as on the colour canvas
-    def fill_convex(self, pts: np.ndarray, id_: int) -> None:
-        """``cv2.fillConvexPoly`` (shift 4)."""
-        cv2.fillConvexPoly(self.ids, pts, id_, cv2.LINE_8, 4)
-        cv2.fillConvexPoly(self.cov, pts, 255, cv2.LINE_AA, 4)
-
-    def fill_poly(self, polys: list[np.ndarray], ids: list[int]) -> None:
-        """``cv2.fillPoly`` of disjoint polygons (shift 4), each with its own id."""
-        for p_, id_ in zip(polys, ids):
-            cv2.fillPoly(self.ids, [p_], id_, cv2.LINE_8, 4)
-        cv2.fillPoly(self.cov, polys, 255, cv2.LINE_AA, 4)
-
-    def circle(self, centre: tuple[int, int], radius: int, id_: int) -> None:
-        """A filled ``cv2.circle`` (shift 4)."""
-        cv2.circle(self.ids, centre, radius, id_, -1, cv2.LINE_8, 4)
-        cv2.circle(self.cov, centre, radius, 255, -1, cv2.LINE_AA, 4)
-
-    def line(self, p0: tuple[int, int], p1: tuple[int, int], id_: int, thickness: int) -> None:
-        """``cv2.line`` (no shift)."""
-        cv2.line(self.ids, p0, p1, id_, thickness, cv2.LINE_8)
-        cv2.line(self.cov, p0, p1, 255, thickness, cv2.LINE_AA)
-
-    def _settle_outlines(self, planes: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
-        """Give outline pixels the surface their colour mostly shows (see the class doc)."""
-        ids = self.ids
-        obj = ids >= 2
-        mostly_obj = self.cov >= 128
-        lost = obj & ~mostly_obj
-        if lost.any():
-            ids[lost] = self._ground[lost]
-        h, w = ids.shape
-        for _ in range(2):  # borrow from a neighbour, up to two pixels away
-            v, u = np.nonzero(mostly_obj & (ids < 2))
-            if v.size == 0:
-                break
-            vv = np.clip(v[None] + _NEIGHBOURS[:, :1], 0, h - 1)      # (8, n)
-            uu = np.clip(u[None] + _NEIGHBOURS[:, 1:], 0, w - 1)
-            cand = ids[vv, uu]
-            pl = planes[cand]                                         # (8, n, 3)
-            inv = pl[..., 0] * x[u] + pl[..., 1] * y[v] + pl[..., 2]
-            inv[cand < 2] = 0.0
-            best = inv.argmax(0)                                      # the nearest surface
-            pick = np.arange(v.size)
-            got = inv[best, pick] > 0
-            ids[v[got], u[got]] = cand[best, pick][got]
-
-    def depth(self, k: np.ndarray) -> np.ndarray:
-        """``(H, W)`` float32 z-depth in metres (0 = none) at the pixel centres."""
-        h, w = self.ids.shape
-        planes = np.concatenate(self._planes)
-        x = (np.arange(w, dtype=np.float64) - k[0, 2]) / k[0, 0]
-        y = (np.arange(h, dtype=np.float64) - k[1, 2]) / k[1, 1]
-        self._settle_outlines(planes, x, y)
-        ids = self.ids
-        pt = np.ascontiguousarray(planes.T)
-        inv = pt[0].take(ids)
-        inv *= x
-        inv += pt[1].take(ids) * y[:, None]
-        inv += pt[2].take(ids)
-        bad = ~(inv > 0)
-        bad |= ids == 0
-        inv[bad] = 1.0
-        z = np.reciprocal(inv, out=inv)
-        np.maximum(z, np.concatenate(self._zlo).take(ids), out=z)
-        np.minimum(z, np.concatenate(self._zhi).take(ids), out=z)
-        z[bad] = 0.0
-        out: np.ndarray = z.astype(np.float32)
-        return out
 
 
 def render_frame(scene: SyntheticScene, pose: np.ndarray, lk: Look, hw: tuple[int, int],
@@ -192,11 +77,11 @@ def render_frame(scene: SyntheticScene, pose: np.ndarray, lk: Look, hw: tuple[in
     t[ground] = np.float32(cam[2]) / -dz[ground]
     ground &= t < MAX_GROUND_DIST
     sky = ~ground
-    dc: _DepthCanvas | None = None
+    dc: DepthCanvas | None = None
     if depth:
         # the ground z = 0 in the camera frame: n = R_wc^T e_z (row 2 of R_wc), d = -height
         gplane = r_wc[2] / -cam[2] if cam[2] > 1e-9 else np.zeros(3)
-        dc = _DepthCanvas(ground, hw, gplane)
+        dc = DepthCanvas(ground, hw, gplane)
     # ---------------- sky (+ distant hills)
     ds = rays_w[sky]
     nrm = np.linalg.norm(ds, axis=1)
@@ -291,7 +176,7 @@ def render_frame(scene: SyntheticScene, pose: np.ndarray, lk: Look, hw: tuple[in
     canvas = np.clip(out * 255.0, 0, 255).astype(np.uint8)
     # ---------------- objects
     glow: list[tuple[float, float, float]] = []
-    _draw_objects(scene, canvas, r_wc, cam, k, lk, sun, glow, dc)
+    draw_objects(scene, canvas, r_wc, cam, k, lk, sun, glow, dc)
     img = canvas.astype(np.float32) / 255.0
     # ---------------- post effects
     if lk.night and glow:
@@ -430,263 +315,3 @@ def _draw_shadows(scene: SyntheticScene, mask: np.ndarray, r_wc: np.ndarray, cam
         else:
             pts = pts_all[j]
         cv2.fillConvexPoly(mask, pts, 255, cv2.LINE_8, 4)
-
-
-_MAT_WINDOW_NIGHT = np.array([0.95, 0.80, 0.45], np.float32)
-
-
-def _crown_colors(tr: dict[str, Any], lk: Look) -> tuple[np.ndarray, np.ndarray] | None:
-    hue = tr["hue"]
-    if tr["conifer"]:
-        base = np.array([0.10, 0.25, 0.12]) * (0.85 + 0.3 * hue)
-        if lk.leaves == "winter":
-            return base * 0.8, np.array([0.92, 0.93, 0.96])
-        if lk.leaves == "spring":
-            return base, base * 1.4 + np.array([0.05, 0.1, 0.0])
-        return base, base * 1.3
-    if lk.leaves == "winter":
-        return None
-    if lk.leaves == "fall":
-        opts = np.array([[0.85, 0.40, 0.08], [0.75, 0.18, 0.08], [0.90, 0.70, 0.15],
-                         [0.55, 0.45, 0.12]])
-        base = opts[int(hue * 3.999)]
-        return base * 0.8, base * 1.1
-    if lk.leaves == "spring":
-        base = np.array([0.45, 0.72, 0.25])
-        return base * 0.85, base * 1.1
-    base = np.array([0.16, 0.38, 0.10]) * (0.85 + 0.3 * hue)
-    return base, base * 1.35
-
-
-def _draw_objects(scene: SyntheticScene, canvas: np.ndarray, r_wc: np.ndarray, cam: np.ndarray,
-                  k: np.ndarray, lk: Look, sun: np.ndarray,
-                  glow: list[tuple[float, float, float]], dc: _DepthCanvas | None = None) -> None:
-    near = 0.25
-    fwd = r_wc[:, 2]
-    fog_c = np.array(lk.fog_color)
-    tint = np.array(lk.tint)
-    fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
-    fxy = np.array([fx, fy])
-    cxy = np.array([cx, cy])
-    items: list[tuple[float, int, int, Any]] = []   # (depth, layer, tie-break, draw-spec)
-    # ----- faces: cull by distance / direction, back faces
-    rel = scene._f_centre - cam
-    sel = (np.einsum("ij,ij->i", rel, rel) < (VIEW_AHEAD + 20) ** 2) & (rel @ fwd > -12)
-    facing = np.einsum("ij,ij->i", scene._f_normal, cam - scene._f_verts[:, 0]) > 0
-    sel &= facing | scene._f_double                   # thin parts (trunks, poles) are 2-sided
-    idx = np.flatnonzero(sel)
-    if idx.size:
-        vc = (scene._f_verts[idx] - cam) @ r_wc                     # (F, 4, 3) camera frame
-        keep = vc[:, :, 2].max(1) > near
-        idx, vc = idx[keep], vc[keep]
-        mat = scene._f_mat[idx]
-        alb = scene._f_albedo[idx].astype(np.float64)
-        if lk.roof_snow:
-            alb[mat == M_ROOF] = (0.92, 0.93, 0.96)
-            fen = mat == M_FENCE
-            alb[fen] = alb[fen] * 0.7 + 0.25
-        win = mat == M_WINDOW
-        alb[win] = alb[win] * 0.55 + np.array(lk.sky_horizon) * 0.12
-        nrm = scene._f_normal[idx]
-        shade = lk.ambient * (0.75 + 0.25 * np.abs(nrm[:, 2])) + lk.sun * np.clip(nrm @ sun, 0,
-                                                                                   None)
-        col = alb * shade[:, None] * tint
-        if lk.night:
-            col[scene._f_lit[idx] & win] = _MAT_WINDOW_NIGHT
-            col[mat == M_LAMP] = (1.0, 0.95, 0.8)
-        depth = np.linalg.norm(scene._f_centre[idx] - cam, axis=1)
-        odepth_a = np.linalg.norm(scene._obj_centre[scene._f_obj[idx]] - cam, axis=1)
-        # details (windows, doors) share their object's fog so a facade's windows batch
-        depth = np.where(scene._f_layer[idx] == 1, odepth_a, depth)
-        fa = 1 - np.exp(-depth / lk.fog_dist)
-        col = col * (1 - fa[:, None]) + fog_c * fa[:, None]
-        col8 = np.round(np.clip(col * 255, 0, 255)).tolist()
-        odepth = odepth_a.tolist()
-        layer = scene._f_layer[idx].tolist()
-        clipped = vc[:, :, 2].min(1) < near
-        zsafe = np.where(vc[:, :, 2:3] < near, near, vc[:, :, 2:3])
-        uv = np.clip(vc[:, :, :2] / zsafe * fxy + cxy, -3e4, 3e4)
-        pts_all = np.round(uv * 16).astype(np.int32)
-        lamp_rows = np.flatnonzero(mat == M_LAMP) if lk.night else np.zeros(0, np.int64)
-        face_id0 = 0
-        if dc is not None:
-            face_id0 = dc.add(*_face_planes(nrm @ r_wc, (scene._f_centre[idx] - cam) @ r_wc,
-                                            vc[:, :, 2], near))
-        for j in range(idx.size):
-            if clipped[j]:
-                pc = clip_near(vc[j], near)
-                if pc is None:
-                    continue
-                uvj = np.clip(pc[:, :2] / pc[:, 2:3] * fxy + cxy, -3e4, 3e4)
-                pts = np.round(uvj * 16).astype(np.int32)
-            else:
-                pts = pts_all[j]
-            items.append((odepth[j], layer[j], j, (0, pts, tuple(col8[j]), face_id0 + j)))
-        for jl in lamp_rows.tolist():
-            cpt = vc[jl].mean(0)
-            if cpt[2] > near:
-                glow.append((fx * cpt[0] / cpt[2] + cx, fy * cpt[1] / cpt[2] + cy,
-                             max(1.5, 0.9 * fx / cpt[2])))
-    # ----- tree crowns (camera-facing billboards)
-    if scene._tree_pos.shape[0]:
-        rel = scene._tree_pos - cam
-        d = np.linalg.norm(rel, axis=1)
-        tsel = np.flatnonzero((d < VIEW_AHEAD + 20) & (rel @ fwd > -8))
-        for i in tsel:
-            tr = scene._trees[i]
-            if tr["conifer"]:
-                cen = tr["pos"] + np.array([0, 0, tr["trunk_h"] * 0.6])
-            else:
-                cen = tr["pos"] + np.array([0, 0, tr["trunk_h"] + tr["r"] * 0.7])
-            cc = (cen - cam) @ r_wc
-            if cc[2] < near + tr["r"]:
-                continue
-            items.append((float(d[i]) - 0.01, 2, -1, (1, tr, cc)))
-    items.sort(key=lambda it: (-it[0], it[1], it[2]))
-    light = lk.ambient + lk.sun * max(0.0, sun[2]) * 0.8
-    batch: list[np.ndarray] = []
-    batch_ids: list[int] = []
-    batch_key: Any = None
-
-    def flush() -> None:
-        cv2.fillPoly(canvas, batch, batch_key[2], cv2.LINE_AA, 4)
-        if dc is not None:  # the batch's polygons are disjoint; each has its own plane
-            dc.fill_poly(batch, batch_ids)
-
-    for depth, lay, _, spec in items:
-        if spec[0] == 0:
-            key = (depth, lay, spec[2])
-            if lay == 1 and key == batch_key:
-                batch.append(spec[1])      # non-overlapping details of one object, one colour
-                batch_ids.append(spec[3])
-                continue
-            if batch:
-                flush()
-                batch, batch_ids, batch_key = [], [], None
-            if lay == 1:
-                batch, batch_ids, batch_key = [spec[1]], [spec[3]], key
-            else:
-                cv2.fillConvexPoly(canvas, spec[1], spec[2], cv2.LINE_AA, 4)
-                if dc is not None:
-                    dc.fill_convex(spec[1], spec[3])
-            continue
-        if batch:
-            flush()
-            batch, batch_ids, batch_key = [], [], None
-        _draw_tree(canvas, spec[1], spec[2], _crown_colors(spec[1], lk), lk, fx, fy, cx, cy,
-                   depth, light, dc)
-    if batch:
-        flush()
-
-
-def _face_planes(n_c: np.ndarray, centre_c: np.ndarray, z_verts: np.ndarray,
-                 near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Planes ``n / d`` (``(F, 3)``) and camera-z ranges of faces, for :class:`_DepthCanvas`.
-
-    Args:
-        n_c: ``(F, 3)`` camera-frame unit normals.
-        centre_c: ``(F, 3)`` camera-frame face centres (on the plane; for the rare slightly
-            non-planar roof quad, the plane through its centre).
-        z_verts: ``(F, V)`` camera z of the vertices.
-        near: The near clipping plane.
-    """
-    d = np.einsum("ij,ij->i", n_c, centre_c)
-    edge_on = np.abs(d) < 1e-9 * np.maximum(np.linalg.norm(centre_c, axis=1), 1.0)
-    planes = n_c / np.where(edge_on, 1.0, d)[:, None]
-    # a face seen edge-on (its plane through the camera centre) is at most a sliver:
-    # give it the depth of its centre
-    planes[edge_on] = np.stack([np.zeros(edge_on.sum()), np.zeros(edge_on.sum()),
-                                1.0 / np.maximum(centre_c[edge_on, 2], near)], 1)
-    zlo = np.maximum(z_verts.min(1), near)
-    zhi = np.maximum(z_verts.max(1), zlo)
-    return planes, zlo * (1 - _Z_SLACK), zhi * (1 + _Z_SLACK)
-
-
-def _fogged(col: Any, lk: Look, depth: float, light: float) -> tuple[float, float, float]:
-    fa = 1 - math.exp(-depth / lk.fog_dist)
-    t, f = lk.tint, lk.fog_color
-    a, b = light * (1 - fa) * 255, fa * 255
-    return (min(255.0, max(0.0, col[0] * t[0] * a + f[0] * b)),
-            min(255.0, max(0.0, col[1] * t[1] * a + f[1] * b)),
-            min(255.0, max(0.0, col[2] * t[2] * a + f[2] * b)))
-
-
-def _draw_tree(canvas: np.ndarray, tr: dict[str, Any], cc: np.ndarray, cols: Any, lk: Look,
-               fx: float, fy: float, cx: float, cy: float, depth: float,
-               light: float, dc: _DepthCanvas | None = None) -> None:
-    z = cc[2]
-    u0, v0 = fx * cc[0] / z + cx, fy * cc[1] / z + cy
-    rpx = fx * tr["r"] / z
-    if rpx < 0.3:
-        return
-    tid = 0
-    if dc is not None:  # a camera-facing billboard: every primitive at the crown's camera z
-        tid = dc.add(np.array([[0.0, 0.0, 1.0 / z]]), np.array([z]), np.array([z]))
-    if tr["conifer"]:
-        hpx = fy * tr["h"] * 0.85 / z
-        base_v = v0 + fy * tr["trunk_h"] * 0.4 / z
-        dark, bright = cols
-        c_dark = _fogged(dark, lk, depth, light)
-        c_bright = _fogged(bright, lk, depth, light)
-        tier = np.arange(3.0)[:, None]
-        tw = rpx * (1.2 - 0.3 * tier)
-        vb = base_v - hpx * 0.28 * tier
-        vt = vb - hpx * 0.5
-        tri = np.stack([np.hstack([u0 - tw, vb]), np.hstack([u0 + tw, vb]),
-                        np.hstack([u0 + 0 * tw, vt])], 1)
-        hil = np.stack([np.hstack([u0 - tw * 0.55, vb - hpx * 0.12]),
-                        np.hstack([u0 + tw * 0.1, vb - hpx * 0.1]),
-                        np.hstack([u0 + 0 * tw, vt + hpx * 0.05])], 1)
-        tri16 = np.round(tri * 16).astype(np.int32)
-        hil16 = np.round(hil * 16).astype(np.int32)
-        for k in range(3):   # bottom tier first; each tier's highlight before the next tier
-            cv2.fillConvexPoly(canvas, tri16[k], c_dark, cv2.LINE_AA, 4)
-            if dc is not None:
-                dc.fill_convex(tri16[k], tid)
-            if rpx >= 1.5:   # highlights are invisible on far trees
-                cv2.fillConvexPoly(canvas, hil16[k], c_bright, cv2.LINE_AA, 4)
-                if dc is not None:
-                    dc.fill_convex(hil16[k], tid)
-        return
-    if cols is None:  # bare deciduous tree (winter): branches
-        trunk_top = np.array([u0, v0 + rpx * 0.7])
-        c = _fogged(np.array([0.25, 0.20, 0.16]), lk, depth, light)
-        th = max(1, int(round(fx * 0.08 / z)))
-        for a in tr["branches"]:
-            end = trunk_top + np.array([a * rpx * 0.9, -rpx * (1.2 - 0.3 * abs(a))])
-            cv2.line(canvas, tuple(int(x) for x in trunk_top), tuple(int(x) for x in end), c, th,
-                     cv2.LINE_AA)
-            mid = (trunk_top + end) / 2
-            end2 = mid + np.array([-a * rpx * 0.4, -rpx * 0.45])
-            cv2.line(canvas, tuple(int(x) for x in mid), tuple(int(x) for x in end2), c,
-                     max(1, th - 1), cv2.LINE_AA)
-            if dc is not None:
-                dc.line((int(trunk_top[0]), int(trunk_top[1])), (int(end[0]), int(end[1])),
-                        tid, th)
-                dc.line((int(mid[0]), int(mid[1])), (int(end2[0]), int(end2[1])), tid,
-                        max(1, th - 1))
-        return
-    dark, bright = cols
-    ang = np.linspace(0, 2 * np.pi, len(tr["profile"]), endpoint=False)
-    pts = np.stack([u0 + rpx * tr["profile"] * np.cos(ang),
-                    v0 - rpx * 0.9 * tr["profile"] * np.sin(ang)], 1)
-    crown = [np.round(pts * 16).astype(np.int32)]
-    cv2.fillPoly(canvas, crown, _fogged(dark, lk, depth, light), cv2.LINE_AA, 4)
-    if dc is not None:
-        dc.fill_poly(crown, [tid])
-    if rpx < 1.5:    # far away: the crown silhouette is all that shows
-        return
-    c_bright = _fogged(bright, lk, depth, light)
-    for sx, sy in tr["spots"][:4]:
-        cpt = (int((u0 + sx * rpx * 0.6) * 16), int((v0 + (sy - 0.3) * rpx * 0.6) * 16))
-        cv2.circle(canvas, cpt, int(rpx * 0.45 * 16), c_bright, -1, cv2.LINE_AA, 4)
-        if dc is not None:
-            dc.circle(cpt, int(rpx * 0.45 * 16), tid)
-    if lk.leaves == "spring" and tr["blossom"]:
-        for sx, sy in tr["spots"]:
-            cpt = (int((u0 + sx * rpx) * 16), int((v0 + sy * rpx * 0.8) * 16))
-            cv2.circle(canvas, cpt, max(16, int(rpx * 0.18 * 16)),
-                       _fogged(np.array([0.98, 0.75, 0.85]), lk, depth, light), -1,
-                       cv2.LINE_AA, 4)
-            if dc is not None:
-                dc.circle(cpt, max(16, int(rpx * 0.18 * 16)), tid)
