@@ -120,7 +120,7 @@ def check_whiten(dim: int, where: str, tensor: str) -> None:
 
 
 def build_model(spec: NetVLADSpec, state: dict[str, torch.Tensor], where: str,
-            clusters: Optional[int], whiten_dim: Optional[int]) -> NetVLADModel:
+                clusters: Optional[int], whiten_dim: Optional[int]) -> NetVLADModel:
     """Check the stated K / output dimension and every tensor's shape, then build and load.
 
     The model is allocated only after every check, and ``state`` is loaded strictly.

@@ -1,4 +1,4 @@
-"""Reading Arandjelović's MATLAB NetVLAD ``*_struct.mat`` exports (scipy, ``ganloc[netvlad]``).
+"""Reading Arandjelović's MATLAB NetVLAD ``*_struct.mat`` exports (scipy: ``ganloc[netvlad]``).
 
 The layout read is described in :mod:`ganloc.models.netvlad_weights` (format
 ``"matlab"``); the checks are those of :mod:`ganloc.models.netvlad_checks`.
@@ -14,17 +14,9 @@ import torch
 
 from ganloc._logging import logger
 from ganloc.exceptions import check_bool
+from ganloc.models import netvlad_checks as chk
 from ganloc.models.netvlad import NetVLADModel
-from ganloc.models.netvlad_checks import (
-    PathLike,
-    build_model,
-    check_clusters,
-    check_whiten,
-    expect_weights,
-    netvlad_spec,
-    vgg16_conv_indices,
-    vgg16_shapes,
-)
+from ganloc.models.netvlad_checks import PathLike
 from ganloc.utils.checkpoint import CheckpointError
 
 __all__ = ["load_matlab"]
@@ -136,9 +128,9 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
     if out0 < 0:
         raise CheckpointError(f"{where}: {names[0]}: expected weights S x S x 3 x OUT, got "
                               f"{[tuple(x.shape) for x in w0]}")
-    io_ch = vgg16_shapes(out0, where, f"{names[0]} filters")
+    io_ch = chk.vgg16_shapes(out0, where, f"{names[0]} filters")
     state: dict[str, torch.Tensor] = {}
-    for (_, ly), name, idx, (cin, cout) in zip(convs, names, vgg16_conv_indices(), io_ch):
+    for (_, ly), name, idx, (cin, cout) in zip(convs, names, chk.vgg16_conv_indices(), io_ch):
         w = _weights(ly)
         if len(w) != 2:
             raise CheckpointError(f"{where}: {name}: expected 2 weight arrays (filters, "
@@ -147,9 +139,10 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
             if hasattr(ly, fld) and not _is_one(getattr(ly, fld)):
                 raise CheckpointError(f"{where}: {name}: {fld} {np.asarray(getattr(ly, fld))}"
                                       f", VGG16 has 1")
-        filt = expect_weights(w[0], (3, 3, cin, cout), where, f"{name} filters (S x S x IN x OUT)")
-        bias = expect_weights(w[1].reshape(-1) if w[1].size == cout else w[1], (cout,), where,
-                       f"{name} biases")
+        filt = chk.expect_weights(w[0], (3, 3, cin, cout), where,
+                                  f"{name} filters (S x S x IN x OUT)")
+        bias = chk.expect_weights(w[1].reshape(-1) if w[1].size == cout else w[1], (cout,),
+                                  where, f"{name} biases")
         state[f"encoder.{idx}.weight"] = torch.from_numpy(
             np.ascontiguousarray(filt.transpose(3, 2, 0, 1)))
         state[f"encoder.{idx}.bias"] = torch.from_numpy(bias)
@@ -157,9 +150,9 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
     vw = _weights(layers[vlad_i])
     vname = _str(layers[vlad_i], "name") or f"layers[{vlad_i}]"
     k = int(vw[0].shape[1])
-    check_clusters(k, where, f"{vname} assignment filters (D x K)")
-    assign = expect_weights(vw[0], (d, k), where, f"{vname} assignment filters (D x K)")
-    neg_c = expect_weights(vw[1], (d, k), where, f"{vname} negated centres (D x K)")
+    chk.check_clusters(k, where, f"{vname} assignment filters (D x K)")
+    assign = chk.expect_weights(vw[0], (d, k), where, f"{vname} assignment filters (D x K)")
+    neg_c = chk.expect_weights(vw[1], (d, k), where, f"{vname} negated centres (D x K)")
     state["pool.conv.weight"] = torch.from_numpy(np.ascontiguousarray(assign.T)[:, :, None, None])
     state["pool.centroids"] = torch.from_numpy(np.ascontiguousarray(-neg_c.T))
 
@@ -182,10 +175,11 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
                                       f"got {full}")
             w2: np.ndarray = ww[0].reshape(full[-2], full[-1])  # drop the 1 x 1 of a conv
             wdim = int(w2.shape[1])
-            check_whiten(wdim, where, f"{wname} whitening matrix (K*D x OUT)")
-            wm = expect_weights(w2, (k * d, wdim), where, f"{wname} whitening matrix (K*D x OUT)")
-            wb = expect_weights(ww[1].reshape(-1) if ww[1].size == wdim else ww[1], (wdim,), where,
-                         f"{wname} whitening bias")
+            chk.check_whiten(wdim, where, f"{wname} whitening matrix (K*D x OUT)")
+            wm = chk.expect_weights(w2, (k * d, wdim), where,
+                                    f"{wname} whitening matrix (K*D x OUT)")
+            wb = chk.expect_weights(ww[1].reshape(-1) if ww[1].size == wdim else ww[1], (wdim,),
+                                    where, f"{wname} whitening bias")
             # MATLAB input index k + K * d -> ganloc's k * D + d
             wt = wm.T.reshape(wdim, d, k).transpose(0, 2, 1).reshape(wdim, k * d)
             state["whiten.weight"] = torch.from_numpy(np.ascontiguousarray(wt))
@@ -211,8 +205,9 @@ def load_matlab(path: PathLike, *, whiten: bool = True, clusters: Optional[int] 
                               f"mean (3,) or (H, W, 3), got shape {avg.shape}")
     if not all(np.isfinite(mean)):
         raise CheckpointError(f"{where}: net.meta.normalization.averageImage is not finite")
-    spec = netvlad_spec(where, backbone="vgg16", width=out0 / 64.0, clusters=k, vlad_bias=False,
-                 whiten_dim=wdim, input_scale=255.0, mean=mean, std=(1.0, 1.0, 1.0))
+    spec = chk.netvlad_spec(where, backbone="vgg16", width=out0 / 64.0, clusters=k,
+                            vlad_bias=False, whiten_dim=wdim, input_scale=255.0, mean=mean,
+                            std=(1.0, 1.0, 1.0))
     logger.info("netvlad: %s: MATLAB VGG16 NetVLAD, K = %d, D = %d, whitening %s", where, k, d,
                 wdim or "none")
-    return build_model(spec, state, where, clusters, whiten_dim)
+    return chk.build_model(spec, state, where, clusters, whiten_dim)

@@ -292,8 +292,8 @@ def load_pytorch(path: PathLike, *, whiten: bool = True, clusters: Optional[int]
         raise CheckpointError(f"{where}: unexpected tensors {extra[:6]}"
                               f"{' ...' if len(extra) > 6 else ''}: not VGG16 cropped at "
                               "conv5_3 + NetVLAD (+ WPCA)")
-    spec = netvlad_spec(where, backbone="vgg16", width=out0 / 64.0, clusters=k, vlad_bias=has_bias,
-                 whiten_dim=wdim)
+    spec = netvlad_spec(where, backbone="vgg16", width=out0 / 64.0, clusters=k,
+                        vlad_bias=has_bias, whiten_dim=wdim)
     logger.info("netvlad: %s: pytorch-NetVlad VGG16, K = %d, D = %d, whitening %s", where, k,
                 d, wdim or "none")
     return build_model(spec, state, where, clusters, whiten_dim)
