@@ -22,12 +22,15 @@ The rule (README "Errors"): a wrong type, dtype or number of dimensions raises t
 
 :func:`check_ndim`, :func:`check_int` and :func:`check_bool` are the one place that decides
 which of these a bad array rank, integer or boolean option raises; every module uses them.
+:func:`check_fields` refuses the unknown keys of a dict a dataclass is rebuilt from.
 
 This module is a leaf (it imports only NumPy and the Rust core's base classes).
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from typing import Any, Union
 
 import numpy as np
@@ -54,6 +57,7 @@ __all__ = [
     "RunDirError",
     "ShapeError",
     "check_bool",
+    "check_fields",
     "check_int",
     "check_ndim",
 ]
@@ -131,3 +135,16 @@ def check_bool(value: Any, name: str) -> bool:
         raise TypeError(f"{name}: expected a bool (True or False), got "
                         f"{type(value).__name__} {value!r}")
     return bool(value)
+
+
+def check_fields(cls: Any, d: Mapping[str, Any]) -> None:
+    """Refuse the keys of ``d`` that are not fields of the dataclass ``cls``.
+
+    The message reads ``"{cls.__name__}: unknown fields [...]"``.
+
+    Raises:
+        ParameterError: ``d`` has keys that are not fields of ``cls``.
+    """
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ParameterError(f"{cls.__name__}: unknown fields {sorted(unknown)}")

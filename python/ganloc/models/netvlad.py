@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, Literal, Mapping, Optional, Union
 
 import numpy as np
@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ganloc.exceptions import ParameterError, ShapeError, check_ndim
+from ganloc.exceptions import ParameterError, ShapeError, check_fields, check_ndim
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -236,10 +236,7 @@ class NetVLADSpec:
         Raises:
             ParameterError: An unknown field or a bad value.
         """
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ParameterError(f"NetVLADSpec: unknown fields {sorted(unknown)}")
+        check_fields(cls, d)
         kw = dict(d)
         for k in ("mean", "std"):
             if k in kw:

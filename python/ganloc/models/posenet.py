@@ -31,7 +31,7 @@ maps or 3 for RGB.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, Literal, Mapping, Optional
 
 import numpy as np
@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ganloc.exceptions import ParameterError, ShapeError, check_ndim
+from ganloc.exceptions import ParameterError, ShapeError, check_fields, check_ndim
 
 __all__ = ["INPUT_NORMS", "Inception", "PoseNet", "PoseNetSpec", "local_normalize"]
 
@@ -183,10 +183,7 @@ class PoseNetSpec:
         Raises:
             ParameterError: A key is not a spec field.
         """
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ParameterError(f"PoseNetSpec: unknown fields {sorted(unknown)}")
+        check_fields(cls, d)
         return cls(**dict(d))
 
 

@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 
 from ganloc import presets as _presets
 from ganloc._logging import logger
-from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
+from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_fields, check_ndim
 from ganloc.models.netvlad import NetVLADModel, NetVLADSpec, as_image_tensor
 from ganloc.models.netvlad_weights import save_netvlad
 from ganloc.utils.checkpoint import (
@@ -179,10 +179,7 @@ class NetVLADTrainConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> NetVLADTrainConfig:
         """Rebuild a config from :meth:`to_dict`; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ParameterError(f"NetVLADTrainConfig: unknown fields {sorted(unknown)}")
+        check_fields(cls, d)
         kw = dict(d)
         if isinstance(kw.get("image_size"), list):
             kw["image_size"] = tuple(kw["image_size"])

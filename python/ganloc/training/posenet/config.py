@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Literal, Mapping, Optional
 
 import ganloc.presets as _presets
-from ganloc.exceptions import ParameterError
+from ganloc.exceptions import ParameterError, check_fields
 from ganloc.models.posenet import PoseNetSpec
 
 __all__ = ["PRESETS", "PoseTrainConfig"]
@@ -122,10 +122,7 @@ class PoseTrainConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PoseTrainConfig:
         """Rebuild a config from :meth:`to_dict`; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ParameterError(f"PoseTrainConfig: unknown fields {sorted(unknown)}")
+        check_fields(cls, d)
         return cls(**dict(d))
 
     @classmethod
