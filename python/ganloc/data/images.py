@@ -1,5 +1,7 @@
 """Image files and sizes: reading RGB images, parsing ``size`` arguments, resizing.
 
+Also :func:`name_list`, the loaders' parsing of condition-name arguments.
+
 A leaf module (OpenCV and NumPy only), shared by :class:`ganloc.data.Route`, its torch view
 (:mod:`ganloc.data.torch_dataset`), the synthetic renderer and the feature extractor's
 image inputs.
@@ -8,6 +10,7 @@ image inputs.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Union
 
@@ -16,7 +19,8 @@ import numpy as np
 
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
 
-__all__ = ["PathLike", "Size", "gray_images", "read_rgb", "resize_image", "size_hw"]
+__all__ = ["PathLike", "Size", "decode_image_file", "gray_images", "name_list", "read_rgb",
+           "resize_image", "size_hw"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 #: An image size argument: an int (square), ``(height, width)``, or None (keep the size).
@@ -38,14 +42,25 @@ def read_rgb(path: PathLike) -> np.ndarray:
         DatasetNotFoundError: If the file does not exist.
         DatasetError: If the file cannot be decoded (unreadable, truncated, not an image).
     """
+    return cv2.cvtColor(decode_image_file(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def decode_image_file(path: PathLike, flags: int) -> np.ndarray:
+    """The image in file ``path`` as OpenCV decodes it with ``flags`` (``cv2.IMREAD_*``).
+
+    Raises:
+        DatasetNotFoundError: If the file does not exist.
+        DatasetError: If the file cannot be decoded (unreadable, truncated, not an image).
+    """
     p = Path(path)
     if not p.is_file():
         raise DatasetNotFoundError(f"image file not found: {p}")
     data = np.fromfile(str(p), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise DatasetError(f"cannot decode image (unreadable or truncated): {p}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    out: np.ndarray = img
+    return out
 
 
 def size_hw(size: Size, name: str = "size") -> tuple[int, int] | None:
@@ -101,4 +116,21 @@ def gray_images(images: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     for i, im in enumerate(images):
         g = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
         out[i] = cv2.resize(g, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) / 255.0
+    return out
+
+
+def name_list(names: Union[str, Sequence[str]], arg: str, item: str) -> list[str]:
+    """A loader's condition-name argument as a non-empty list (one name may be a str).
+
+    Args:
+        names: One name or a sequence of names.
+        arg: The argument's name, for the message (e.g. ``"seasons"``).
+        item: What one name is, for the message (e.g. ``"season"``).
+
+    Raises:
+        GanlocValueError: No name.
+    """
+    out = [names] if isinstance(names, str) else list(names)
+    if not out:
+        raise GanlocValueError(f"{arg}: at least one {item} is needed")
     return out

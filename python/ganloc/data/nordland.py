@@ -32,7 +32,7 @@ from ganloc._logging import logger
 from ganloc.data._safe_npy import read_npy
 from ganloc.data.base import Route
 from ganloc.data.folder import list_images
-from ganloc.data.images import PathLike
+from ganloc.data.images import PathLike, name_list
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
 
 __all__ = ["NORDLAND_SEASONS", "load_nordland", "load_nordland_lists",
@@ -81,11 +81,7 @@ def _roles(seasons: Sequence[str], database: str | None, query: str | None) -> d
 
 
 def _check_seasons(seasons: Sequence[str]) -> list[str]:
-    if isinstance(seasons, str):
-        seasons = [seasons]
-    seasons = list(seasons)
-    if not seasons:
-        raise GanlocValueError("seasons: at least one season is needed")
+    seasons = name_list(seasons, "seasons", "season")
     if len(set(seasons)) != len(seasons):
         raise GanlocValueError(f"seasons: duplicated names in {seasons}")
     return seasons

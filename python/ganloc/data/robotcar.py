@@ -34,7 +34,7 @@ import numpy as np
 
 from ganloc._logging import logger
 from ganloc.data.base import Route
-from ganloc.data.images import PathLike
+from ganloc.data.images import PathLike, decode_image_file
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError, ParameterError
 from ganloc.geometry import interpolate_poses, invert_se3, pose_from_matrix, se3_from_xyzrpy
 
@@ -91,12 +91,7 @@ class BayerReader:
     def __call__(self, path: Path) -> np.ndarray:
         """Read and demosaic ``path`` into ``(H, W, 3)`` uint8 RGB (errors name the file)."""
         p = Path(path)
-        if not p.is_file():
-            raise DatasetNotFoundError(f"image file not found: {p}")
-        data = np.fromfile(str(p), dtype=np.uint8)
-        raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-        if raw is None:
-            raise DatasetError(f"cannot decode image (unreadable or truncated): {p}")
+        raw = decode_image_file(p, cv2.IMREAD_UNCHANGED)
         if raw.ndim != 2:
             raise DatasetError(f"{p}: expected a single-channel raw Bayer image, got shape "
                                f"{raw.shape}")

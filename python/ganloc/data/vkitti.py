@@ -37,7 +37,7 @@ from ganloc._logging import logger
 from ganloc.data.base import Route
 from ganloc.data.depth import validate_intrinsics
 from ganloc.data.folder import list_images
-from ganloc.data.images import PathLike
+from ganloc.data.images import PathLike, name_list
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
 from ganloc.geometry import invert_se3, pose_from_matrix
 
@@ -264,11 +264,7 @@ def load_vkitti(
     """
     if convention not in ("w2c", "c2w"):
         raise GanlocValueError(f"convention: expected 'w2c' or 'c2w', got {convention!r}")
-    if isinstance(variations, str):
-        variations = [variations]
-    variations = list(variations)
-    if not variations:
-        raise GanlocValueError("variations: at least one variation is needed")
+    variations = name_list(variations, "variations", "variation")
     rootp = Path(root)
     if not rootp.is_dir():
         raise DatasetNotFoundError(f"Virtual KITTI root not found: {rootp}")

@@ -17,7 +17,7 @@ from ganloc._logging import logger
 from ganloc.data.base import Route, atomic_directory
 from ganloc.data.depth import write_depth_png
 from ganloc.data.folder import load_folder, write_poses_csv
-from ganloc.data.images import PathLike, Size, size_hw
+from ganloc.data.images import PathLike, Size, name_list, size_hw
 from ganloc.data.synthetic.looks import ALL_CONDITIONS, LOOKS, SYNTHETIC_CONDITIONS
 from ganloc.data.synthetic.scene import SyntheticScene
 from ganloc.data.synthetic.world import CAMERA_HEIGHT, HFOV_DEG, intrinsics
@@ -158,11 +158,7 @@ def generate_synthetic_route(
     assert hw is not None
     if hw[0] < 8 or hw[1] < 8:
         raise GanlocValueError(f"size: at least 8x8 pixels, got {size!r}")
-    if isinstance(conditions, str):
-        conditions = [conditions]
-    conditions = list(conditions)
-    if not conditions:
-        raise GanlocValueError("conditions: at least one condition is needed")
+    conditions = name_list(conditions, "conditions", "condition")
     for c in conditions:
         if c not in LOOKS:
             raise GanlocValueError(f"conditions: unknown {c!r}; choose from {list(ALL_CONDITIONS)}")
