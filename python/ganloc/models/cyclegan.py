@@ -260,6 +260,12 @@ class NLayerDiscriminator(nn.Module):
         check_int(n_layers, "n_layers", 1)
         self.input_nc, self.ndf, self.n_layers = input_nc, ndf, n_layers
         kw, padw = 4, 1
+
+        def block(n_in: int, n_out: int, stride: int) -> list[nn.Module]:
+            """4x4 conv, instance norm, LeakyReLU(0.2): upstream's ``C{n_out}`` block."""
+            return [nn.Conv2d(n_in, n_out, kernel_size=kw, stride=stride, padding=padw, bias=True),
+                    nn.InstanceNorm2d(n_out), nn.LeakyReLU(0.2, True)]
+
         seq: list[nn.Module] = [
             nn.Conv2d(input_nc, ndf, kernel_size=kw, stride=2, padding=padw),
             nn.LeakyReLU(0.2, True),
@@ -267,22 +273,10 @@ class NLayerDiscriminator(nn.Module):
         nf_mult = 1
         for n in range(1, n_layers):
             nf_prev, nf_mult = nf_mult, min(2**n, 8)
-            seq += [
-                nn.Conv2d(
-                    ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=2, padding=padw, bias=True
-                ),
-                nn.InstanceNorm2d(ndf * nf_mult),
-                nn.LeakyReLU(0.2, True),
-            ]
+            seq += block(ndf * nf_prev, ndf * nf_mult, 2)
         nf_prev, nf_mult = nf_mult, min(2**n_layers, 8)
-        seq += [
-            nn.Conv2d(
-                ndf * nf_prev, ndf * nf_mult, kernel_size=kw, stride=1, padding=padw, bias=True
-            ),
-            nn.InstanceNorm2d(ndf * nf_mult),
-            nn.LeakyReLU(0.2, True),
-            nn.Conv2d(ndf * nf_mult, 1, kernel_size=kw, stride=1, padding=padw),
-        ]
+        seq += block(ndf * nf_prev, ndf * nf_mult, 1)
+        seq.append(nn.Conv2d(ndf * nf_mult, 1, kernel_size=kw, stride=1, padding=padw))
         self.model = nn.Sequential(*seq)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
