@@ -51,10 +51,10 @@ from ganloc._logging import logger
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_fields, check_ndim
 from ganloc.models.netvlad import NetVLADModel, NetVLADSpec, as_image_tensor
 from ganloc.models.netvlad_weights import save_netvlad
+from ganloc.training.run_files import open_run
 from ganloc.utils.checkpoint import (
     CheckpointError,
     check_finite_tensors,
-    load_checkpoint,
     save_checkpoint,
     state_digest,
     verify_digest,
@@ -422,14 +422,8 @@ def train_netvlad(images: Any, positive: np.ndarray, negative: np.ndarray,
     # loss / violated-fraction sums of the steps since the last log row (checkpointed, so a
     # run resumed between two log rows writes the rows an uninterrupted one would)
     acc: dict[str, float] = {"loss": 0.0, "active": 0.0, "k": 0}
-    rd = Path(run_dir) if run_dir is not None else None
-    ckpt_path = rd / "last.pt" if rd is not None else None
-    log_path = rd / "loss_log.csv" if rd is not None else None
-    if ckpt_path is not None and ckpt_path.exists():
-        if not resume:
-            raise FileExistsError(f"run_dir: {rd} already holds a checkpoint; pass resume=True "
-                                  "to continue it or choose a new directory")
-        ck = load_checkpoint(ckpt_path)
+    rd, ckpt_path, log_path, ck = open_run(run_dir, resume)
+    if ck is not None:
         if ck.get("kind") != _CKPT_KIND:
             raise CheckpointError(f"{ckpt_path}: not a NetVLAD training checkpoint")
         verify_digest(ck, str(ckpt_path))

@@ -22,6 +22,7 @@ from ganloc.exceptions import CheckpointError, NonFiniteError, ParameterError, S
 from ganloc.models.posenet import PoseNet, PoseNetSpec
 from ganloc.training.posenet.config import PoseTrainConfig
 from ganloc.training.posenet.data import align_quaternions, as_network_input, pose_statistics
+from ganloc.training.run_files import open_run
 from ganloc.utils import ddp
 from ganloc.utils.budget import POSENET_PAPER_CPU_SECONDS, estimate_seconds, warn_cpu_duration
 from ganloc.utils.checkpoint import (
@@ -324,14 +325,8 @@ def train_posenet(inputs: Any, poses: Any, config: Optional[PoseTrainConfig] = N
     perm = torch.randperm(n, generator=gen)
     cursor = 0
     log: list[dict[str, float]] = []
-    rd = Path(run_dir) if run_dir is not None else None
-    ckpt_path = rd / "last.pt" if rd is not None else None
-    log_path = rd / "loss_log.csv" if rd is not None else None
-    if ckpt_path is not None and ckpt_path.exists():
-        if not resume:
-            raise FileExistsError(f"run_dir: {rd} already holds a checkpoint; pass resume=True "
-                                  f"to continue it or choose a new directory")
-        ck = load_checkpoint(ckpt_path)
+    rd, ckpt_path, log_path, ck = open_run(run_dir, resume)
+    if ck is not None:
         if ck.get("kind") != _CKPT_KIND or "optimizer" not in ck:
             raise CheckpointError(f"{ckpt_path}: not a PoseNet training checkpoint")
         verify_digest(ck, str(ckpt_path), required=False)
