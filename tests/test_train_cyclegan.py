@@ -39,6 +39,19 @@ def images(rng: np.random.Generator, n: int, size: int = 40) -> list[np.ndarray]
     return out
 
 
+def image_files(rng: np.random.Generator, root, conditions, size: int) -> dict[str, list]:
+    """Two :func:`images` per condition written as ``root/<condition>/<i>.png``."""
+    paths: dict[str, list] = {}
+    for cond in conditions:
+        paths[cond] = []
+        for i, im in enumerate(images(rng, 2, size)):
+            p = root / cond / f"{i}.png"
+            p.parent.mkdir(exist_ok=True)
+            cv2.imwrite(str(p), im)
+            paths[cond].append(p)
+    return paths
+
+
 @pytest.fixture
 def domains(rng: np.random.Generator) -> tuple[dict[str, list[np.ndarray]], list[np.ndarray]]:
     return {"summer": images(rng, 3), "fall": images(rng, 2), "winter": images(rng, 1)}, images(
@@ -428,14 +441,7 @@ def test_bad_checkpoints(domains, tmp_path) -> None:
 
 
 def test_train_from_image_paths(rng: np.random.Generator, tmp_path) -> None:
-    paths = {}
-    for cond in ("day", "night", "spring"):
-        paths[cond] = []
-        for i, im in enumerate(images(rng, 2, 48)):
-            p = tmp_path / cond / f"{i}.png"
-            p.parent.mkdir(exist_ok=True)
-            cv2.imwrite(str(p), im)
-            paths[cond].append(p)
+    paths = image_files(rng, tmp_path, ("day", "night", "spring"), 48)
     b = paths.pop("spring")
     t = CycleGANTrainer(tiny(n_iters=2, checkpoint_every=0), paths, b, run_dir=tmp_path / "run")
     t.train(progress=False)
@@ -471,14 +477,7 @@ def test_cuda_training_step(domains) -> None:
 
 def test_from_route_uses_paths_and_reader(rng: np.random.Generator, tmp_path) -> None:
     data = pytest.importorskip("ganloc.data")
-    paths = {}
-    for cond in ("summer", "fall", "spring"):
-        paths[cond] = []
-        for i, im in enumerate(images(rng, 2, 40)):
-            p = tmp_path / cond / f"{i}.png"
-            p.parent.mkdir(exist_ok=True)
-            cv2.imwrite(str(p), im)
-            paths[cond].append(p)
+    paths = image_files(rng, tmp_path, ("summer", "fall", "spring"), 40)
     calls = []
 
     def reader(path):
