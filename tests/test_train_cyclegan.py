@@ -24,6 +24,7 @@ from ganloc.training import (
     ImagePool,
     UnpairedSampler,
 )
+from ganloc.training.losses import feature_consistency_loss, feature_indices
 from ganloc.utils import CheckpointError
 
 torch.set_num_threads(1)
@@ -36,6 +37,19 @@ def images(rng: np.random.Generator, n: int, size: int = 40) -> list[np.ndarray]
         im = rng.integers(0, 256, (size // 4, size // 4, 3), dtype=np.uint8)
         out.append(cv2.resize(im, (size, size), interpolation=cv2.INTER_LINEAR))
     return out
+
+
+def image_files(rng: np.random.Generator, root, conditions, size: int) -> dict[str, list]:
+    """Two :func:`images` per condition written as ``root/<condition>/<i>.png``."""
+    paths: dict[str, list] = {}
+    for cond in conditions:
+        paths[cond] = []
+        for i, im in enumerate(images(rng, 2, size)):
+            p = root / cond / f"{i}.png"
+            p.parent.mkdir(exist_ok=True)
+            cv2.imwrite(str(p), im)
+            paths[cond].append(p)
+    return paths
 
 
 @pytest.fixture
@@ -291,11 +305,11 @@ def test_feature_consistency_loss(domains) -> None:
     """L_feat (beyond the paper): 0 for identical translations, the logged term otherwise."""
     t = CycleGANTrainer(tiny(lambda_feature=3.0, feature_layer="conv2", amp="none"), *domains)
     a, b, _ = t.next_batch()
-    assert t._feature_indices() == [1, 4]  # conv1, conv2 (the conv outputs)
+    assert feature_indices(t.G_A, "conv2") == [1, 4]  # conv1, conv2 (the conv outputs)
     with torch.no_grad():
-        assert t.feature_consistency(a, a, b, b).item() == 0.0
+        assert feature_consistency_loss(t.G_A, a, a, b, b, "conv2").item() == 0.0
         fake_b, fake_a = t.G_A(a), t.G_B(b)
-        expect = t.feature_consistency(a, fake_b, b, fake_a).item()
+        expect = feature_consistency_loss(t.G_A, a, fake_b, b, fake_a, "conv2").item()
         # independent computation: instance-normalised conv outputs of G_A, per layer
         def z(x, upto):
             return F.instance_norm(t.G_A.model[: upto + 1](x))
@@ -427,14 +441,7 @@ def test_bad_checkpoints(domains, tmp_path) -> None:
 
 
 def test_train_from_image_paths(rng: np.random.Generator, tmp_path) -> None:
-    paths = {}
-    for cond in ("day", "night", "spring"):
-        paths[cond] = []
-        for i, im in enumerate(images(rng, 2, 48)):
-            p = tmp_path / cond / f"{i}.png"
-            p.parent.mkdir(exist_ok=True)
-            cv2.imwrite(str(p), im)
-            paths[cond].append(p)
+    paths = image_files(rng, tmp_path, ("day", "night", "spring"), 48)
     b = paths.pop("spring")
     t = CycleGANTrainer(tiny(n_iters=2, checkpoint_every=0), paths, b, run_dir=tmp_path / "run")
     t.train(progress=False)
@@ -470,14 +477,7 @@ def test_cuda_training_step(domains) -> None:
 
 def test_from_route_uses_paths_and_reader(rng: np.random.Generator, tmp_path) -> None:
     data = pytest.importorskip("ganloc.data")
-    paths = {}
-    for cond in ("summer", "fall", "spring"):
-        paths[cond] = []
-        for i, im in enumerate(images(rng, 2, 40)):
-            p = tmp_path / cond / f"{i}.png"
-            p.parent.mkdir(exist_ok=True)
-            cv2.imwrite(str(p), im)
-            paths[cond].append(p)
+    paths = image_files(rng, tmp_path, ("summer", "fall", "spring"), 40)
     calls = []
 
     def reader(path):
