@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -45,25 +44,15 @@ from typing import Any, Callable
 import ganloc
 import numpy as np
 import torch
+from _common import median_seconds
 from ganloc.evaluation.pose import PoseErrors, plot_trajectories, pose_table
 from ganloc.models.posenet import PoseNet
-from ganloc.pipeline.stages.pose import compare_on_route
 from ganloc.training.posenet import (
     FeatureCache,
     PoseTrainConfig,
     fused_feature_fn,
 )
-
-
-def _median_time(fn: Callable[[], Any], reps: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from ganloc.training.posenet.compare import compare_on_route
 
 
 def _train_step_fn(net: PoseNet, x: torch.Tensor) -> Callable[[], None]:
@@ -97,11 +86,11 @@ def cmd_speed(args: argparse.Namespace) -> int:
         for cin in (1, 3):
             net = PoseNet(in_channels=cin, **spec)  # type: ignore[arg-type]
             x = torch.rand(batch, cin, size, size)
-            t_train = _median_time(_train_step_fn(net, x), reps)
+            t_train = median_seconds(_train_step_fn(net, x), reps)
             net.eval()
             xi = x[: min(batch, 32)]
             with torch.no_grad():
-                t_inf = _median_time(lambda net=net, xi=xi: net(xi), reps)
+                t_inf = median_seconds(lambda net=net, xi=xi: net(xi), reps)
             rows.append({"network": name, "input": "fused (1 ch)" if cin == 1 else "RGB (3 ch)",
                          "params": net.num_parameters(), "batch": batch,
                          "train_it_per_s": 1.0 / t_train,
@@ -121,7 +110,7 @@ def cmd_speed(args: argparse.Namespace) -> int:
         fx = FeatureExtractor(g, layers=("conv3",), image_size=isize, out_size=64, device="cpu",
                               batch_size=16)
         imgs = np.random.default_rng(0).integers(0, 255, (16, isize, isize, 3), dtype=np.uint8)
-        t = _median_time(lambda fx=fx, imgs=imgs: fx.extract(imgs), max(2, args.demo_reps // 4))
+        t = median_seconds(lambda fx=fx, imgs=imgs: fx.extract(imgs), max(2, args.demo_reps // 4))
         fx_rows.append({"extractor": gname, "img_per_s": 16 / t})
         print(f"conv3 feature extraction, {gname:36s} {16 / t:8.1f} img/s", flush=True)
     out = Path(args.out)

@@ -12,7 +12,6 @@ import torch
 from ganloc.evaluation.pose import evaluate_poses, pose_table, rotation_errors
 from ganloc.exceptions import GanlocValueError, NonFiniteError, ParameterError, ShapeError
 from ganloc.models.posenet import PoseNet, PoseNetSpec
-from ganloc.pipeline.stages.pose import compare_on_route
 from ganloc.training.posenet import (
     FeatureCache,
     PoseLoss,
@@ -26,6 +25,7 @@ from ganloc.training.posenet import (
     save_posenet,
     train_posenet,
 )
+from ganloc.training.posenet.compare import compare_on_route
 from ganloc.utils import CheckpointError
 
 TINY = dict(width=0.0625, aux_heads=False, norm="lrn", input_size=None, batch_size=8,

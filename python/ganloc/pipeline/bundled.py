@@ -43,7 +43,7 @@ def gan_identity(cfg: Mapping[str, Any]) -> dict[str, Any]:
     rendering); here the synth table stands for it, so the identity is the same on every
     machine and in every run directory. ``gan.weights`` itself is left out.
     """
-    from ganloc.pipeline.config import place_input
+    from ganloc.pipeline.components import place_input
     from ganloc.pipeline.dataset import data_identity
 
     d = cfg["data"]

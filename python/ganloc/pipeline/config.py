@@ -27,6 +27,11 @@ A configuration has one table per stage::
 
     [features]  ...  [experiment]  ...  [netvlad]  ...  [pose]  ...
 
+Each table's defaults live with the module that owns it (the stage it configures, or
+:mod:`ganloc.pipeline.dataset` for ``[data]``; the run-level keys and ``[localize]`` here:
+the rule in :mod:`ganloc.pipeline.stages`); :data:`DEFAULTS` is assembled from them
+(:data:`OWNERS`).
+
 Layers, in order: :data:`DEFAULTS` (the ``"cpu-demo"`` run), the named pipeline preset
 (:data:`ganloc.presets.PIPELINE`), the file, then ``--set`` overrides. Ordinary keys of a
 later layer replace earlier values; every key is checked (an unknown table or key, or a
@@ -52,14 +57,15 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Union
+from types import ModuleType
+from typing import Any, Mapping, Union
 
 import ganloc.presets as _presets
 from ganloc.exceptions import ParameterError
-
-if TYPE_CHECKING:
-    from ganloc.training import CycleGANConfig
-    from ganloc.training.posenet import PoseTrainConfig
+from ganloc.pipeline import dataset
+from ganloc.pipeline.components import gan_config, place_input
+from ganloc.pipeline.stages import extract, match, netvlad, pose, select_layer, synth, train_gan
+from ganloc.pipeline.stages.pose import pose_config
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -68,7 +74,10 @@ else:  # pragma: no cover
 
 __all__ = [
     "DEFAULTS",
+    "LOCALIZE_DEFAULTS",
+    "OWNERS",
     "PRESETS",
+    "RUN_DEFAULTS",
     "config_hash",
     "dump_toml",
     "gan_config",
@@ -78,103 +87,18 @@ __all__ = [
     "pose_config",
 ]
 
-#: Every table and key, with the defaults of the "cpu-demo" preset.
-DEFAULTS: dict[str, Any] = {
+#: The run-level keys (no table; owned here).
+RUN_DEFAULTS: dict[str, Any] = {
     "preset": "cpu-demo",
     "seed": 0,
     "device": "auto",
-    "data": {
-        "kind": "synthetic",
-        "root": "",
-        "options": {},            # keyword arguments of the loader (ganloc.data.load_route)
-        "conditions": [],
-        "max_frames": 0,
-        "dark_threshold": 5.0,
-        "tolerance": -1.0,  # < 0: the dataset's own tolerance
-        # Fractions [start, stop) of the (aligned) route used to train the networks
-        # (CycleGAN, layer selection, PoseNet) and to evaluate; disjoint ranges keep the
-        # evaluation places unseen (e.g. train [0, 0.5], eval [0.5, 1]).
-        "train_range": [0.0, 1.0],
-        "eval_range": [0.0, 1.0],
-    },
-    "synth": {
-        "n_frames": 200,
-        "size": 128,
-        "conditions": ["summer", "fall", "winter", "spring", "rain", "fog", "night"],
-        "jitter": 1.0,
-    },
-    "gan": {
-        "preset": "cpu-demo",     # ganloc.presets.CYCLEGAN
-        "domain_a": ["summer", "fall", "winter"],
-        "domain_b": "spring",
-        "overrides": {},          # CycleGANConfig fields on top of the preset
-        # "" = train; a path = G_AB from that file (a ganloc CycleGAN checkpoint or a
-        # latest_net_G_A.pth), nothing trained; "bundled" = the generator that ships with
-        # ganloc (ganloc.pipeline.bundled), only for the configuration it was trained with
-        "weights": "",
-    },
-    "features": {
-        "layer": "auto",          # "auto" = select by F1 on the paired set below
-        "tap": "conv",            # ganloc.features.DEFAULT_TAP: before instance norm
-        "out_size": 64,
-        "image_size": 128,
-        "select_database": "summer",
-        "select_query": "winter",
-        # "sum": the paper's channel sum (Eq. 4); "fitted": channel weights fitted on the
-        # select_* pairs, n_maps candidate maps per image (ganloc.features.weights)
-        # (cpu-demo default: "fitted", a measured deviation from the paper - README;
-        # the "paper" preset keeps "sum")
-        "fusion": "fitted",
-        "n_maps": [1, 2, 4],
-        "combine": 3,             # "fitted": average the scores of this many best layers
-    },
-    "experiment": {
-        "database": "summer",
-        "queries": ["rain", "fog", "night"],
-        # ganloc.pipeline.stages.match.METHOD_LABELS; *_seqslam: SeqSLAM's search on 1 - S
-        "methods": ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam",
-                    "netvlad"],
-        "pairs": [],              # explicit [["db", "query"], ...] pairs instead
-        "raw_size": [32, 64],     # (h, w) of raw-pixel SSIM, SeqSLAM and HOG inputs
-        "seqslam_preset": "openseqslam",
-        "flow_fan_out": 5,
-        "ks": [1, 5],
-    },
-    "netvlad": {                  # the "netvlad" method (ganloc.pipeline.stages.netvlad)
-        # NetVLAD weights: a MATLAB *_struct.mat, a pytorch-NetVlad .pth(.tar) or a ganloc
-        # model.pt; "" = train NetVLAD on data.train_range (the preset below)
-        "weights": "",
-        "format": "auto",         # auto | matlab | pytorch | ganloc
-        "name": "",               # label "NetVLAD (<name> weights)"; "" = the file name
-        "whiten": True,           # use the file's PCA whitening layer when it has one
-        "image_size": 0,          # weights only: network input, int or [h, w] (0 = as loaded)
-        "batch_size": 32,         # images per forward pass when describing
-        "amp": "none",            # "bf16": bfloat16 autocast of the backbone
-        "preset": "cpu-demo",     # ganloc.presets.NETVLAD (route-trained variant)
-        "train_conditions": [],   # [] = gan.domain_a + gan.domain_b
-        "overrides": {},          # NetVLADTrainConfig fields on top of the preset
-    },
-    "pose": {
-        "enabled": True,
-        "train_conditions": ["summer", "fall", "winter"],
-        "test_conditions": ["rain", "night"],
-        # conditions "Ours" is trained on; [] = the first training condition (the paper's
-        # "train on one condition, test on another")
-        "ours_conditions": [],
-        "preset": "cpu-demo",     # ganloc.presets.POSENET
-        "image_size": 64,
-        "methods": ["PoseNet", "PoseNet++", "Ours"],
-        # baselines without training (ganloc.pipeline.stages.pose.BASELINES)
-        "baselines": ["Mean pose", "Retrieval (ours)", "Retrieval (raw SSIM)", "Ours + PnP",
-                      "Retrieval (ours) + interpolation"],
-        "holdout_every": 5,       # every 5th place of the first training condition: a test row
-        "augment": 0,             # photometric copies of each training image (all regressors)
-        # a torchvision GoogLeNet state_dict on disk (e.g. ImageNet weights): the regressors
-        # start from it (full-width network with batch norm); "" = Gaussian init (the paper)
-        "pretrained": "",
-        "overrides": {},          # PoseTrainConfig fields on top of the preset
-    },
-    "localize": {                 # ganloc map build / ganloc localize (ganloc.localization)
+}
+
+#: The tables no stage owns besides ``[data]`` (:data:`ganloc.pipeline.dataset.DEFAULTS`):
+#: ``[localize]``, read by ``ganloc map build`` / ``ganloc localize``
+#: (:mod:`ganloc.localization`) and by the pose stage's localizer baselines.
+LOCALIZE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "localize": {
         "top_k": 5,               # candidates verified by PnP per query
         "shortlist": 16,          # pooled-map shortlist rescored by exact SSIM (0 = all)
         "local_features": "sift",  # sift | orb
@@ -193,6 +117,26 @@ DEFAULTS: dict[str, Any] = {
     },
 }
 
+#: The owners of the configuration, in the order of its tables (``ganloc config show``):
+#: each declares ``DEFAULTS`` (its tables) and, optionally, ``SIZE_KEYS`` (the rule:
+#: :mod:`ganloc.pipeline.stages`).
+OWNERS: tuple[ModuleType, ...] = (dataset, synth, train_gan, select_layer, extract, match,
+                                  netvlad, pose)
+
+
+def _assemble() -> dict[str, Any]:
+    out: dict[str, Any] = copy.deepcopy(RUN_DEFAULTS)
+    for tables in (*(m.DEFAULTS for m in OWNERS), LOCALIZE_DEFAULTS):
+        for name, table in tables.items():
+            if name in out:  # (a programming error: the test suite catches it)
+                raise RuntimeError(f"config: table {name!r} is declared twice")
+            out[name] = copy.deepcopy(table)
+    return out
+
+
+#: Every table and key, with the defaults of the "cpu-demo" preset: the owners' tables.
+DEFAULTS: dict[str, Any] = _assemble()
+
 #: Named pipeline presets (differences from :data:`DEFAULTS`): :data:`ganloc.presets.PIPELINE`.
 PRESETS = _presets.PIPELINE
 
@@ -200,10 +144,12 @@ PRESETS = _presets.PIPELINE
 #: Tables whose keys are passed through to another API (checked there, not here).
 _FREE_TABLES = {"overrides", "options"}
 
+#: Free table -> the key of its table that names the component it configures.
+_NAMED_BY = {"overrides": "preset", "options": "kind"}
 #: Table -> (the key naming its component, its free table): a layer that sets the first
 #: replaces the free table of earlier layers (module docstring).
-_OWNERS = {"gan": ("preset", "overrides"), "pose": ("preset", "overrides"),
-           "netvlad": ("preset", "overrides"), "data": ("kind", "options")}
+_OWNERS = {name: (_NAMED_BY[free], free) for name, table in DEFAULTS.items()
+           if isinstance(table, dict) for free in _FREE_TABLES if free in table}
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bool) -> None:
@@ -241,8 +187,7 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], where: str, strict: bo
 
 
 #: Keys that take an int (square) or [height, width].
-_SIZE_KEYS = {"synth.size", "features.image_size", "features.out_size", "pose.image_size",
-              "netvlad.image_size"}
+_SIZE_KEYS = {k for m in OWNERS for k in getattr(m, "SIZE_KEYS", ())}
 
 
 def _flatten(d: Mapping[str, Any], where: str = "") -> dict[str, Any]:
@@ -394,66 +339,3 @@ def dump_toml(cfg: Mapping[str, Any]) -> str:
 
     table(cfg, "")
     return "\n".join(lines).lstrip("\n") + "\n"
-
-
-def _component(build: Any, table: str, preset: str, fields: Mapping[str, Any]) -> Any:
-    try:
-        return build(preset, **fields)
-    except (TypeError, ParameterError) as e:
-        raise ParameterError(f"config: {table}: {e}") from None
-
-
-def gan_config(cfg: Mapping[str, Any], device: str | None = None) -> CycleGANConfig:
-    """The :class:`~ganloc.training.CycleGANConfig` a resolved configuration trains.
-
-    ``CycleGANConfig.from_preset(gan.preset, seed=seed, device=device, **gan.overrides)``.
-
-    Raises:
-        ParameterError: An unknown preset or field, or a bad value, naming ``gan.overrides``.
-    """
-    from ganloc.training import CycleGANConfig
-
-    g = cfg["gan"]
-    fields = {"seed": cfg["seed"], "device": device, **place_input(cfg), **g["overrides"]}
-    return _component(CycleGANConfig.from_preset, "gan.overrides", g["preset"], fields)  # type: ignore[no-any-return]
-
-
-def place_input(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """``{"place_size": [H, W]}``: the place term sees what the feature extractor is fed.
-
-    Only when the CycleGAN preset or ``gan.overrides`` turns the place term on
-    (``lambda_place > 0``) and neither gives a ``place_size``; ``features.image_size`` (an
-    int, ``[H, W]`` or none) is the size. Empty otherwise, so configurations without the
-    term train exactly as before.
-    """
-    g = cfg["gan"]
-    try:
-        fields = {**_presets.get("cyclegan", g["preset"]), **g["overrides"]}
-    except ParameterError:
-        return {}  # an unknown preset is reported by gan_config
-    lam = fields.get("lambda_place", 0)
-    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or lam <= 0 \
-            or "place_size" in fields:
-        return {}
-    size = cfg["features"].get("image_size")
-    if size is None:
-        return {}
-    return {"place_size": [int(size), int(size)] if isinstance(size, int) else
-            [int(v) for v in size]}
-
-
-def pose_config(cfg: Mapping[str, Any], device: str | None = None) -> PoseTrainConfig:
-    """The :class:`~ganloc.training.posenet.PoseTrainConfig` of the pose stage.
-
-    Raises:
-        ParameterError: An unknown preset or field, or a bad value, naming ``pose.overrides``.
-    """
-    from ganloc.training.posenet import PoseTrainConfig
-
-    p = cfg["pose"]
-    # pretrained weights fix the architecture (full GoogLeNet, batch norm) unless the
-    # overrides say otherwise (then PoseTrainConfig names the conflict)
-    arch = {"width": 1.0, "norm": "batch", "pretrained": p["pretrained"]} if p["pretrained"] \
-        else {}
-    fields = {"seed": cfg["seed"], "device": device, **arch, **p["overrides"]}
-    return _component(PoseTrainConfig.from_preset, "pose.overrides", p["preset"], fields)  # type: ignore[no-any-return]

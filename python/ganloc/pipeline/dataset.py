@@ -17,8 +17,26 @@ from ganloc.data.base import Route
 from ganloc.data.images import gray_images
 from ganloc.exceptions import ParameterError
 
-__all__ = ["check", "check_conditions", "check_data", "condition_uses", "data_identity",
+__all__ = ["DEFAULTS", "check", "check_conditions", "check_data", "data_identity",
            "fingerprint", "gray", "load_dataset", "needed_conditions", "pairs", "split"]
+
+#: The ``[data]`` table: the dataset (no stage owns it; every stage reads it).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "data": {
+        "kind": "synthetic",
+        "root": "",
+        "options": {},            # keyword arguments of the loader (ganloc.data.load_route)
+        "conditions": [],
+        "max_frames": 0,
+        "dark_threshold": 5.0,
+        "tolerance": -1.0,  # < 0: the dataset's own tolerance
+        # Fractions [start, stop) of the (aligned) route used to train the networks
+        # (CycleGAN, layer selection, PoseNet) and to evaluate; disjoint ranges keep the
+        # evaluation places unseen (e.g. train [0, 0.5], eval [0.5, 1]).
+        "train_range": [0.0, 1.0],
+        "eval_range": [0.0, 1.0],
+    },
+}
 
 
 def data_identity(cfg: Mapping[str, Any]) -> dict[str, Any]:
@@ -112,19 +130,6 @@ def needed_conditions(cfg: Mapping[str, Any]) -> list[str]:
     return sorted({c for p in pairs(cfg) for c in p})
 
 
-def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
-    """Every place the configuration names conditions: (setting, names)."""
-    g, f, p = cfg["gan"], cfg["features"], cfg["pose"]
-    uses = [("gan.domain_a / gan.domain_b", [*g["domain_a"], g["domain_b"]]),
-            ("features.select_database / select_query", [f["select_database"],
-                                                          f["select_query"]]),
-            ("experiment pairs", needed_conditions(cfg))]
-    if p["enabled"]:
-        uses.append(("pose.train_conditions / test_conditions / ours_conditions",
-                     [*p["train_conditions"], *p["test_conditions"], *p["ours_conditions"]]))
-    return uses
-
-
 def check(cfg: Mapping[str, Any]) -> None:
     """Validate the ``[data]`` settings (values only: no file is read).
 
@@ -167,25 +172,31 @@ def check(cfg: Mapping[str, Any]) -> None:
                                  f"<= 1, got {rng!r}")
 
 
-def check_data(cfg: Mapping[str, Any]) -> None:
+def check_data(cfg: Mapping[str, Any], uses: Sequence[tuple[str, Sequence[str]]],
+               rendered: Sequence[str]) -> None:
     """Validate the dataset part of a configuration without reading any image.
 
     (The settings' values are checked by :func:`check`, when the configuration is loaded.)
     Real datasets are listed (their loaders read only file names and pose files);
-    synthetic ones are checked against ``synth.conditions``. Every condition the
-    configuration names must exist.
+    synthetic ones are checked against the conditions the synth stage renders. Every
+    condition the configuration names must exist.
+
+    Args:
+        cfg: A resolved configuration.
+        uses: Every place the configuration names conditions: (setting, names) (the
+            stages' ``condition_uses``).
+        rendered: The conditions of a synthetic route (``synth.conditions``).
 
     Raises:
         ParameterError, FileNotFoundError: The first problem, naming the setting.
     """
     d = cfg["data"]
     if d["kind"] == "synthetic":
-        s = cfg["synth"]
-        have = list(d["conditions"] or s["conditions"])
-        check_conditions(s["conditions"], have, "data.conditions")
+        have = list(d["conditions"] or rendered)
+        check_conditions(rendered, have, "data.conditions")
     else:
         have = list(_open(cfg, None).conditions)  # lists files, reads no image
-    for what, names in condition_uses(cfg):
+    for what, names in uses:
         check_conditions(have, names, what)
 
 

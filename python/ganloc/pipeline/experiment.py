@@ -14,10 +14,18 @@ from typing import Any, Mapping, Optional
 
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import checks, dataset
-from ganloc.pipeline.dataset import check_data
 from ganloc.pipeline.rundir import RunLock, claim_run_dir
 from ganloc.pipeline.runner import StageRunner, write_json
-from ganloc.pipeline.stages import STAGE_NAMES, STAGES, Context, run_stages
+from ganloc.pipeline.stages import (
+    STAGE_NAMES,
+    STAGES,
+    Context,
+    netvlad,
+    pose,
+    run_stages,
+    synth,
+    train_gan,
+)
 from ganloc.pipeline.stages.match import METHOD_LABELS
 
 __all__ = ["METHOD_LABELS", "STAGE_NAMES", "check_config", "check_inputs", "run_pipeline",
@@ -27,34 +35,42 @@ __all__ = ["METHOD_LABELS", "STAGE_NAMES", "check_config", "check_inputs", "run_
 def check_config(cfg: Mapping[str, Any]) -> None:
     """Validate every setting of a resolved configuration (values only; nothing is read).
 
-    The top-level keys here, ``[data]`` by :func:`ganloc.pipeline.dataset.check`, and every
-    other table by the ``check(cfg)`` of the stage module that owns it
-    (:data:`ganloc.pipeline.stages.STAGES`, in run order): types, ranges, finiteness, known
-    names and the component configurations (CycleGAN / PoseNet / NetVLAD fields).
+    One loop over the owners of the settings: the run-level keys here, ``[data]`` by
+    :func:`ganloc.pipeline.dataset.check`, every stage's tables by the ``check(cfg)`` of
+    its module (:data:`ganloc.pipeline.stages.STAGES`, in run order), ``[localize]`` by
+    the localizer's rules: types, ranges, finiteness, known names and the component
+    configurations (CycleGAN / PoseNet / NetVLAD fields).
 
     Raises:
         ParameterError: The first problem, naming the setting.
     """
+    for check in (_check_run, dataset.check,
+                  *(s.check for s in STAGES if hasattr(s, "check")), _check_localize):
+        check(cfg)
+
+
+def _check_run(cfg: Mapping[str, Any]) -> None:
+    """The run-level keys (``seed``, ``device``)."""
     seed = cfg["seed"]
     if not 0 <= seed < 2**32:
         raise ParameterError(f"config: 'seed' must be in [0, 2**32), got {seed}")
     checks.device_name(cfg["device"], "device")
-    dataset.check(cfg)
-    for stage in STAGES:
-        stage.check(cfg)
+
+
+def _check_localize(cfg: Mapping[str, Any]) -> None:
+    """The ``[localize]`` table (ganloc map build / localize and the pose stage read it)."""
     from ganloc.localization.localizer import check_settings
 
-    check_settings(cfg["localize"])  # ganloc map build / localize read it
+    check_settings(cfg["localize"])
 
 
 def validate(cfg: Mapping[str, Any]) -> None:
     """Check a whole configuration before anything is created.
 
-    Every setting (:func:`check_config`: each stage module's
-    ``check``), the device, the dataset (root, kind, loader options, every condition the
-    configuration names; file listings only) and the files the stages read
-    (``check_inputs`` of the stage modules that have one: weights loaded strictly,
-    nothing written).
+    Every setting (:func:`check_config`: each stage module's ``check``), the device, the
+    dataset (root, kind, loader options, every condition the stages' ``condition_uses``
+    name; file listings only) and the files the stages read (``check_inputs`` of the stage
+    modules that have one: weights loaded strictly, nothing written).
 
     Raises:
         ParameterError, FileNotFoundError: The first problem, naming the setting.
@@ -63,7 +79,8 @@ def validate(cfg: Mapping[str, Any]) -> None:
 
     check_config(cfg)
     resolve_device(cfg["device"])
-    check_data(cfg)
+    uses = [u for s in STAGES if hasattr(s, "condition_uses") for u in s.condition_uses(cfg)]
+    dataset.check_data(cfg, uses, synth.rendered_conditions(cfg))
     check_inputs(cfg)
 
 
@@ -134,9 +151,10 @@ def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> di
     results = run_stages(ctx, stop_after)
     summary["dataset"] = ctx.full.describe()
     summary.update(results)
-    if "train-gan" in ctx.results:
-        g, gc = ctx.generator, ctx.results["train-gan"].get("config") or {}
-        given = ctx.results["train-gan"].get("weights")  # not trained in this run
+    if ctx.has_result(train_gan.NAME):
+        gan = ctx.input(train_gan.NAME)
+        g, gc = ctx.generator, gan.get("config") or {}
+        given = gan.get("weights")  # not trained in this run
         label = "CycleGAN generator G_AB" + (
             "" if not given else " (bundled)" if given["source"] == "bundled"
             else f" (pretrained {given['named']})" if given.get("named") else " (gan.weights)")
@@ -146,11 +164,11 @@ def _run(cfg: Mapping[str, Any], run_dir: Path, stop_after: Optional[str]) -> di
             "architecture": f"ngf {g.ngf}, {g.n_blocks} residual blocks",
             "input": f"{size} x {size} crops" if size else "-",
             "iterations": gc.get("n_iters") or "-"}}
-    nv = ctx.results.get("netvlad") or {}
+    nv = ctx.input(netvlad.NAME) if ctx.has_result(netvlad.NAME) else {}
     if nv.get("network"):  # the route-trained NetVLAD
         summary.setdefault("networks", {})[nv["label"]] = nv["network"]
     if stop_after is None:
-        summary.setdefault("pose", None)
+        summary.setdefault(pose.SUMMARY, None)
     summary["stage_seconds"] = runner.timings
     summary["reused_stages"] = runner.skipped
     summary["resumed_stages"] = runner.resumed

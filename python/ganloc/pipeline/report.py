@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence, Union
 
+from ganloc.pipeline.stages import match, pose, select_layer, train_gan
 from ganloc.pipeline.stages.match import METHOD_LABELS
 
 __all__ = ["f1_table", "gan_objective", "write_report"]
@@ -20,7 +21,7 @@ Block = tuple[Any, ...]
 
 def f1_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Table 2's layout: one row per (query, database) pair, one F1 column per method."""
-    pr = summary.get("place_recognition") or {"pairs": []}
+    pr = summary.get(match.SUMMARY) or {"pairs": []}
     methods: list[str] = []
     for p in pr["pairs"]:
         methods += [m for m in p["results"] if m not in methods]
@@ -39,7 +40,7 @@ def f1_table(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
 
 
 def _metric_rows(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
-    pr = summary.get("place_recognition") or {"pairs": []}
+    pr = summary.get(match.SUMMARY) or {"pairs": []}
     ks = sorted({k for p in pr["pairs"] for r in p["results"].values() for k in r["recall_at_k"]},
                 key=int)
     header = ["pair", "method", "max F1", "AUC-PR", "R@100P", *[f"R@{k}" for k in ks]]
@@ -58,8 +59,8 @@ def _metric_rows(summary: Mapping[str, Any]) -> tuple[list[str], list[list[str]]
 def _network_rows(summary: Mapping[str, Any]) -> list[list[str]]:
     """One row per trained network: parameters, preset, input size, iterations, device."""
     nets = dict(summary.get("networks") or {})
-    pose = summary.get("pose") or {}
-    nets.update({f"PoseNet regressor ({m})": v for m, v in (pose.get("networks") or {}).items()})
+    poses = summary.get(pose.SUMMARY) or {}
+    nets.update({f"PoseNet regressor ({m})": v for m, v in (poses.get("networks") or {}).items()})
     dev = str(summary.get("device", ""))
     return [[name, f"{v['parameters']:,}", str(v.get("preset")), str(v.get("input")),
              f"{v['iterations']:,}" if isinstance(v.get("iterations"), int) else "",
@@ -101,7 +102,7 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
     if nets:
         b.append(("table", ["network", "parameters", "preset", "input", "iterations",
                             "device"], nets))
-    gan = summary.get("gan")
+    gan = summary.get(train_gan.SUMMARY)
     if gan:
         b.append(("h2", "1. Multi-condition CycleGAN"))
         w = gan.get("weights")
@@ -126,7 +127,7 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
         gd = Path(gan["run_dir"])
         b.append(("img", gd / "loss_curve.png", "Training losses (cf. Fig. 4)"))
         b.append(("img", gd / "translations.png", "G_AB / G_BA translations (cf. Fig. 3)"))
-    layer = summary.get("layer")
+    layer = summary.get(select_layer.SUMMARY)
     if layer:
         b.append(("h2", "2. Layer selection"))
         if layer.get("selected"):
@@ -146,7 +147,7 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
                            f"`{layer['readout']}` (layers {', '.join(ly)})."))
         else:
             b.append(("p", f"Layer fixed by the configuration: **{layer['best_layer']}**."))
-    pr = summary.get("place_recognition")
+    pr = summary.get(match.SUMMARY)
     if pr:
         tol, unit = pr["tolerance"]
         b.append(("h2", "3. Place recognition"))
@@ -158,23 +159,23 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
         for p in pr["pairs"]:
             b.append(("img", Path(p["figure"]),
                       f"PR curves, query {p['query']} vs database {p['database']} (cf. Fig. 6)"))
-    pose = summary.get("pose")
-    if pose:
+    res = summary.get(pose.SUMMARY)
+    if res:
         b.append(("h2", "4. 6-DoF pose regression"))
-        trained = ", ".join(f"{m}: {'+'.join(c)}" for m, c in pose["train_conditions"].items())
+        trained = ", ".join(f"{m}: {'+'.join(c)}" for m, c in res["train_conditions"].items())
         extra = ""
-        if pose.get("augment"):
-            extra += f" Each training image also enters as {pose['augment']} photometric copies."
-        if pose.get("init"):
-            extra += f" Initialisation: {pose['init']}."
+        if res.get("augment"):
+            extra += f" Each training image also enters as {res['augment']} photometric copies."
+        if res.get("init"):
+            extra += f" Initialisation: {res['init']}."
         b.append(("p", "Mean translation (m) and rotation (°) error on held-out conditions "
                        f"(Table 3's layout). Trained on {trained}.{extra}"))
-        b.append(("md", pose["table"]))
-        if pose.get("table_median"):
+        b.append(("md", res["table"]))
+        if res.get("table_median"):
             b.append(("p", "Median translation (m) and rotation (°) error, the statistic "
                            "localization benchmarks report:"))
-            b.append(("md", pose["table_median"]))
-        how = pose.get("localizer_methods") or {}
+            b.append(("md", res["table_median"]))
+        how = res.get("localizer_methods") or {}
         if how:
             b.append(("p", "Ours + PnP and Retrieval (ours) + interpolation are ganloc's "
                            "localizer (ganloc.localization) on a map of the database frames: "
@@ -184,7 +185,7 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
                      str(c.get("retrieval", 0))]
                     for t, per in how.items() for m, c in per.items()]
             b.append(("table", ["test", "method", "pnp", "interpolated", "retrieval"], rows))
-        for t, fig in pose["figures"].items():
+        for t, fig in res["figures"].items():
             b.append(("img", Path(fig), f"Top-down trajectories, test on {t} (cf. Fig. 8)"))
     if summary.get("stage_seconds"):
         b.append(("h2", "Stage timings"))

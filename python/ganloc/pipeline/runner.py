@@ -3,7 +3,7 @@
 Each stage writes its files under ``run_dir/<stage>/`` and records, in
 ``run_dir/<stage>/stage.json``, the hash of its key (everything its result depends on:
 its own settings, the identity of its data and the *tokens* of the upstream stages whose
-outputs it reads), its status and its result:
+outputs it reads, which :meth:`StageRunner.run` adds itself), its status and its result:
 
 * finished with the same key -> the stored result is reused;
 * interrupted (status ``"running"``) with the same key -> the stage runs again **in the
@@ -34,9 +34,10 @@ import shutil
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from ganloc._logging import logger
+from ganloc.exceptions import ParameterError
 from ganloc.pipeline.config import config_hash
 from ganloc.utils import ddp
 from ganloc.utils.files import atomic_file, file_sha256
@@ -84,22 +85,28 @@ class StageRunner:
         self.tokens: dict[str, str] = {}
         self._last_result: dict[str, Any] = {}
 
-    def run(self, name: str, params: Any, fn: StageFn, collective: bool = False
-            ) -> dict[str, Any]:
+    def run(self, name: str, params: Any, fn: StageFn, collective: bool = False,
+            upstream: Mapping[str, str] | None = None) -> dict[str, Any]:
         """Run stage ``name`` (or reuse / resume it).
 
         Args:
             name: Stage name, also its folder name.
-            params: Everything the stage's result depends on (JSON-serialisable),
-                including upstream tokens.
+            params: Everything else the stage's result depends on (JSON-serialisable).
             fn: ``fn(stage_dir, resume) -> result dict``; ``resume`` is True when an
                 interrupted attempt with the same key left files in ``stage_dir``.
             collective: Under DDP, run ``fn`` on every rank (it trains with DDP) instead
                 of on rank 0 alone.
+            upstream: ``key -> upstream stage``: the key is ``params`` (a dict) plus each
+                upstream stage's current token under its key.
 
         Returns:
             The stage's result dict.
+
+        Raises:
+            ParameterError: An upstream stage with no token in this run, or a key that
+                ``params`` already holds.
         """
+        params = self._with_tokens(name, params, upstream or {})
         if not ddp.is_distributed():
             return dict(self._run(name, params, fn))
         main = ddp.is_main()
@@ -148,6 +155,18 @@ class StageRunner:
         self.timings[name] = time.perf_counter() - t0
         self.tokens[name] = str(shared[1])
         return dict(shared[2])
+
+    def _with_tokens(self, name: str, params: Any, upstream: Mapping[str, str]) -> Any:
+        """``params`` with the tokens of ``upstream`` added (``params`` itself without)."""
+        if not upstream:
+            return params
+        clash = sorted(k for k in upstream if k in params)
+        missing = sorted(s for s in upstream.values() if s not in self.tokens)
+        if clash or missing:
+            raise ParameterError(f"stage {name}: cannot add the upstream tokens {dict(upstream)}"
+                                 f" to its key: " + (f"it already has {clash}" if clash else
+                                                    f"no token of {missing} in this run"))
+        return {**params, **{k: self.tokens[s] for k, s in upstream.items()}}
 
     def _run(self, name: str, params: Any, fn: StageFn, prepare_only: bool = False) -> Any:
         """The single-process :meth:`run`; ``prepare_only``: stop before ``fn``, return the mode."""

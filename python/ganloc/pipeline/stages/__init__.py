@@ -2,17 +2,45 @@
 
 Every stage module defines:
 
-* ``NAME``: its folder and stage name; ``SUMMARY``: its key in ``summary.json`` (or None);
-  optionally ``COLLECTIVE = True``: under DDP every rank runs it (its trainers use DDP;
-  rank 0 alone writes), else rank 0 runs it while the others wait;
+* ``NAME``: its folder and stage name (the one place it is spelled: everything else uses
+  the constant); ``SUMMARY``: its key in ``summary.json`` (or None); optionally
+  ``COLLECTIVE = True``: under DDP every rank runs it (its trainers use DDP; rank 0 alone
+  writes), else rank 0 runs it while the others wait;
+* ``REQUIRES``: the upstream stage modules whose results it reads. They are data: the
+  runner adds the token of each one that ran to the stage's key (under the upstream's
+  ``TOKEN_KEY``), and :meth:`Context.input` - the one way a stage reads another's result,
+  also behind :attr:`Context.generator`, :attr:`Context.features` and the other
+  properties - refuses a stage that is not in it. A required stage that does not apply
+  to the configuration (netvlad without the ``"netvlad"`` method) adds nothing;
+* ``TOKEN_KEY``: the key under which its own token enters downstream keys (None: no
+  stage reads its result). ``synth`` is the data source: its token enters every key
+  through :meth:`Context.data_key`, its route is read through :attr:`Context.full`;
+* ``DEFAULTS``: ``{table: defaults}`` of the configuration tables it owns (see below),
+  optionally ``SIZE_KEYS`` (its settings that take an int or ``[height, width]``), and
+  ``READS``: the tables owned elsewhere that it reads (the run-level ``preset``, ``seed``
+  and ``device`` aside);
 * ``applies(ctx) -> bool``: whether the configuration runs it;
-* ``key(ctx) -> dict``: exactly what its result depends on - its own settings, the identity
-  of the data it reads (:meth:`Context.data_key`) and the tokens of the upstream stages
-  whose outputs it reads (:meth:`Context.token`); nothing else, so an evaluation-only
-  change never retrains a network and a training change recomputes everything downstream;
+* ``key(ctx) -> dict``: exactly what its result depends on besides its upstream tokens -
+  its own settings and the identity of the data it reads (:meth:`Context.data_key`);
+  nothing else, so an evaluation-only change never retrains a network and a training
+  change recomputes everything downstream;
 * ``run(ctx, stage_dir, resume) -> dict``: computes the JSON result, with every input
   taken from ``ctx`` explicitly; ``resume`` means an interrupted attempt with the same key
-  left its files (checkpoints) in ``stage_dir``.
+  left its files (checkpoints) in ``stage_dir``;
+* optionally ``check(cfg)`` (its tables' values, nothing read), ``check_inputs(cfg)`` (the
+  files its settings name, loaded strictly, nothing written) and ``condition_uses(cfg)``
+  (the conditions its settings name, checked against the dataset): the loops of
+  :mod:`ganloc.pipeline.experiment` call them in run order.
+
+**Who owns a setting.** Every configuration table has exactly one owner, the module that
+declares its defaults and validates it: the stage the table configures (``synth`` ->
+``[synth]``, ``train-gan`` -> ``[gan]``, ``select-layer`` -> ``[features]``, ``netvlad`` ->
+``[netvlad]``, ``match`` -> ``[experiment]``, ``pose`` -> ``[pose]``), or, for what no stage
+owns, :mod:`ganloc.pipeline.dataset` (``[data]``) and :mod:`ganloc.pipeline.config` (the
+run-level keys and ``[localize]``, which ``ganloc map build`` / ``localize`` read too).
+Other modules may read an owner's settings (extract and pose key on the read-out in
+``[features]``) - each stage names those tables in ``READS`` - but never declare or check
+them. :data:`ganloc.pipeline.config.DEFAULTS` is assembled from the owners' tables.
 
 :func:`run_stages` drives them for ``experiment``, ``demo``, ``train-gan``,
 ``select-layer`` and ``--resume``.
@@ -20,6 +48,8 @@ Every stage module defines:
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property, partial
 from types import ModuleType
@@ -29,7 +59,6 @@ import numpy as np
 
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import dataset
-from ganloc.pipeline.runner import StageRunner
 from ganloc.pipeline.stages import (
     extract,
     match,
@@ -45,8 +74,9 @@ if TYPE_CHECKING:
     from ganloc.features import FeatureExtractor
     from ganloc.localization import FusedFeatures
     from ganloc.models.cyclegan import ResnetGenerator
+    from ganloc.pipeline.runner import StageRunner
 
-__all__ = ["STAGES", "STAGE_NAMES", "Context", "run_stages"]
+__all__ = ["STAGES", "STAGE_NAMES", "Context", "run_stages", "upstream_tokens"]
 
 #: The stages in run order.
 STAGES: tuple[ModuleType, ...] = (synth, train_gan, select_layer, extract, netvlad, match,
@@ -65,19 +95,55 @@ class Context:
 
     Attributes:
         results: Stage name -> its result dict (once it has run or been reused).
+        stage: The stage module whose key or run is being computed (None between stages):
+            :meth:`input` allows it its ``REQUIRES`` only.
     """
 
     cfg: Mapping[str, Any]
     runner: StageRunner
     device: str
     results: dict[str, dict[str, Any]] = field(default_factory=dict)
+    stage: Optional[ModuleType] = None
+
+    # ------------------------------------------------------------------ upstream results
+    def input(self, name: str) -> dict[str, Any]:
+        """The result of upstream stage ``name``, for the stage being computed.
+
+        Between stages (the summary) any stage that ran may be read.
+
+        Raises:
+            ParameterError: ``name`` is not in the current stage's ``REQUIRES``, or has
+                no result in this run (it did not apply, or has not run yet).
+        """
+        if self.stage is not None:
+            allowed = [m.NAME for m in self.stage.REQUIRES]
+            if name not in allowed:
+                raise ParameterError(f"stage {self.stage.NAME}: reads the result of stage "
+                                     f"{name!r}, which is not in its REQUIRES {allowed}")
+        if name not in self.results:
+            raise ParameterError(f"stage {name!r} has no result in this run (it does not "
+                                 f"apply to this configuration, or has not run yet)")
+        return self.results[name]
+
+    def has_result(self, name: str) -> bool:
+        """Whether stage ``name`` has run (or been reused) in this run."""
+        return name in self.results
+
+    @contextmanager
+    def computing(self, stage: ModuleType) -> Iterator[None]:
+        """Within: ``stage``'s key or run is being computed (:attr:`stage`)."""
+        outer, self.stage = self.stage, stage
+        try:
+            yield
+        finally:
+            self.stage = outer
 
     # ------------------------------------------------------------------ data
     @cached_property
     def full(self) -> Route:
         """The whole route (after the synth stage when the data is synthetic)."""
         root = None
-        if self.cfg["data"]["kind"] == "synthetic":
+        if self.cfg["data"]["kind"] == "synthetic":  # the data source (not an input)
             root = self.runner.path(self.results[synth.NAME]["root"])
         return dataset.load_dataset(self.cfg, root)
 
@@ -94,7 +160,7 @@ class Context:
     @cached_property
     def _source(self) -> str:
         if self.cfg["data"]["kind"] == "synthetic":
-            return f"synth:{self.token(synth.NAME)}"
+            return f"synth:{self.runner.tokens[synth.NAME]}"
         return f"files:{dataset.fingerprint(self.full)}"
 
     def data_key(self, part: str) -> dict[str, Any]:
@@ -104,44 +170,49 @@ class Context:
             key["range"] = list(self.cfg["data"][f"{part}_range"])
         return key
 
-    def token(self, stage: str) -> str:
-        """The token of an upstream stage's current result (see ``runner``)."""
-        return self.runner.tokens[stage]
-
     # ------------------------------------------------------------------ networks
-    @cached_property
+    @property
     def generator(self) -> ResnetGenerator:
-        """G_AB of the train-gan stage."""
-        from ganloc.models.cyclegan import load_generator
+        """G_AB of the train-gan stage, loaded once (:func:`train_gan.generator`)."""
+        self.input(train_gan.NAME)  # the stage asking must require it
+        return self._generator
 
-        return load_generator(self.runner.path(self.results[train_gan.NAME]["checkpoint"]))
+    @cached_property
+    def _generator(self) -> ResnetGenerator:
+        return train_gan.generator(self.runner.path(self.input(train_gan.NAME)["checkpoint"]))
 
     @property
     def layer(self) -> str:
         """The fused-feature layer chosen by the select-layer stage."""
-        return str(self.results[select_layer.NAME]["best_layer"])
+        return str(self.input(select_layer.NAME)["best_layer"])
 
     @property
     def feature_layers(self) -> list[str]:
         """The layers the features read: the best one, or the ``features.combine`` best."""
-        sel = self.results[select_layer.NAME]
+        sel = self.input(select_layer.NAME)
         return list(sel.get("layers") or {}) or [self.layer]
 
     @property
     def feature_groups(self) -> Optional[list[int]]:
         """Maps per combined layer (fitted fusion), None for one (N, h, w) map per image."""
-        sel = self.results[select_layer.NAME]
+        sel = self.input(select_layer.NAME)
         if sel.get("fusion") != "fitted":
             return None
         return [int(sel["layers"][ly]["n_maps"]) for ly in self.feature_layers]
 
-    @cached_property
+    @property
     def extractor(self) -> FeatureExtractor:
-        """The fused-feature extractor of :attr:`feature_layers`."""
+        """The fused-feature extractor of :attr:`feature_layers` (built once)."""
+        self.input(train_gan.NAME)  # the stage asking must require both
+        self.input(select_layer.NAME)
+        return self._extractor
+
+    @cached_property
+    def _extractor(self) -> FeatureExtractor:
         from ganloc.features import FeatureExtractor
 
         f = self.cfg["features"]
-        sel = self.results[select_layer.NAME]
+        sel = self.input(select_layer.NAME)
         weights = None
         if sel.get("fusion") == "fitted":
             weights = {ly: np.asarray(sel["layers"][ly]["weights"], dtype=np.float32)
@@ -150,14 +221,20 @@ class Context:
                                 tap=f["tap"], out_size=f["out_size"],
                                 image_size=f["image_size"], device=self.device, weights=weights)
 
-    @cached_property
+    @property
     def fused_features(self) -> FusedFeatures:
         """The generator and read-out as :mod:`ganloc.localization` uses them (by digest)."""
+        self.input(train_gan.NAME)  # the stage asking must require both
+        self.input(select_layer.NAME)
+        return self._fused_features
+
+    @cached_property
+    def _fused_features(self) -> FusedFeatures:
         from ganloc.localization import FusedFeatures, Readout
         from ganloc.utils.files import file_sha256
 
-        ckpt = self.runner.path(self.results[train_gan.NAME]["checkpoint"])
-        readout = Readout.from_selection(self.results[select_layer.NAME], self.cfg["features"])
+        ckpt = self.runner.path(self.input(train_gan.NAME)["checkpoint"])
+        readout = Readout.from_selection(self.input(select_layer.NAME), self.cfg["features"])
         return FusedFeatures(self.generator, readout, generator_sha256=file_sha256(ckpt),
                              source=str(self.runner.run_dir), device=self.device)
 
@@ -189,11 +266,22 @@ def run_stages(ctx: Context, stop_after: Optional[str] = None) -> dict[str, Any]
     out: dict[str, Any] = {}
     for stage in STAGES:
         if stage.applies(ctx):
-            res = ctx.runner.run(stage.NAME, stage.key(ctx), partial(stage.run, ctx),
-                                 collective=getattr(stage, "COLLECTIVE", False))
+            with ctx.computing(stage):
+                res = ctx.runner.run(stage.NAME, stage.key(ctx), partial(stage.run, ctx),
+                                     collective=getattr(stage, "COLLECTIVE", False),
+                                     upstream=upstream_tokens(ctx, stage))
             ctx.results[stage.NAME] = res
             if stage.SUMMARY:
                 out[stage.SUMMARY] = res
         if stage.NAME == stop_after:
             break
     return out
+
+
+def upstream_tokens(ctx: Context, stage: ModuleType) -> dict[str, str]:
+    """``TOKEN_KEY -> stage name`` of the stages in ``stage.REQUIRES`` that ran in this run.
+
+    What :meth:`~ganloc.pipeline.runner.StageRunner.run` adds to the stage's key (their
+    tokens); a required stage that does not apply to the configuration adds nothing.
+    """
+    return {up.TOKEN_KEY: up.NAME for up in stage.REQUIRES if ctx.has_result(up.NAME)}

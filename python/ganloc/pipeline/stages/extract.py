@@ -3,16 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Mapping, Optional
 
 from ganloc.pipeline import dataset
+from ganloc.pipeline.stages import select_layer, train_gan
 from ganloc.utils.files import atomic_npy
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
 
 NAME = "extract"
-SUMMARY = None
+SUMMARY: Optional[str] = None
+#: Fused maps need G_AB and the selected read-out (:meth:`Context.features`).
+REQUIRES: tuple[ModuleType, ...] = (train_gan, select_layer)
+#: Its token enters the keys of the stages that read the maps as ``"features"``.
+TOKEN_KEY = "features"
+#: Other stages' tables this one reads: the read-out and the evaluated condition pairs.
+READS: tuple[str, ...] = ("features", "experiment", "data")
+#: No settings of its own.
+DEFAULTS: dict[str, dict[str, Any]] = {}
 
 
 def applies(ctx: Context) -> bool:
@@ -24,15 +34,12 @@ def check(cfg: Mapping[str, Any]) -> None:
     """No settings of its own: the read-out (``features``) is checked by select-layer."""
 
 
-def _feature_settings(ctx: Context) -> dict[str, Any]:
-    f = ctx.cfg["features"]
-    return {"tap": f["tap"], "out_size": f["out_size"], "image_size": f["image_size"]}
-
-
 def key(ctx: Context) -> dict[str, Any]:
-    """Generator, layer, read-out settings, and the evaluation images of the needed conditions."""
-    return {"gan": ctx.token("train-gan"), "layer": ctx.token("select-layer"),
-            "features": _feature_settings(ctx), "data": ctx.data_key("eval"),
+    """Read-out settings and the evaluation images of the needed conditions.
+
+    (The tokens of the generator and the selected layer: REQUIRES.)
+    """
+    return {"features": select_layer.readout_settings(ctx.cfg), "data": ctx.data_key("eval"),
             "conditions": dataset.needed_conditions(ctx.cfg)}
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import numpy as np
@@ -16,12 +17,20 @@ import numpy as np
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import checks, dataset
+from ganloc.pipeline.stages import extract, netvlad
 
 if TYPE_CHECKING:
     from ganloc.pipeline.stages import Context
 
 NAME = "match"
 SUMMARY = "place_recognition"
+#: The fused maps, and the NetVLAD descriptors when that method is used (a stage that does
+#: not apply adds no token to the key).
+REQUIRES: tuple[ModuleType, ...] = (extract, netvlad)
+#: No stage reads its result.
+TOKEN_KEY = None
+#: Other stages' tables this one reads: the tolerance.
+READS: tuple[str, ...] = ("data",)
 
 #: Display names of the place-recognition methods (keys of ``summary.json``).
 METHOD_LABELS = {
@@ -33,7 +42,23 @@ METHOD_LABELS = {
     "ssim_seqslam": "Raw SSIM + SeqSLAM search",
     # cosine scores of NetVLAD descriptors (stage netvlad); the report names the variant:
     # "NetVLAD (trained on route)" or "NetVLAD (<name> weights)" (method_label)
-    "netvlad": "NetVLAD",
+    netvlad.METHOD: "NetVLAD",
+}
+
+#: The ``[experiment]`` table: place recognition.
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "experiment": {
+        "database": "summer",
+        "queries": ["rain", "fog", "night"],
+        # METHOD_LABELS; *_seqslam: SeqSLAM's search on 1 - S
+        "methods": ["ours", "ssim", "seqslam", "flow", "ours_seqslam", "ssim_seqslam",
+                    netvlad.METHOD],
+        "pairs": [],              # explicit [["db", "query"], ...] pairs instead
+        "raw_size": [32, 64],     # (h, w) of raw-pixel SSIM, SeqSLAM and HOG inputs
+        "seqslam_preset": "openseqslam",
+        "flow_fan_out": 5,
+        "ks": [1, 5],
+    },
 }
 
 
@@ -43,18 +68,23 @@ def applies(ctx: Context) -> bool:
 
 
 def key(ctx: Context) -> dict[str, Any]:
-    """The fused maps (and NetVLAD descriptors), experiment table, tolerance, evaluation images."""
-    k = {"features": ctx.token("extract"), "experiment": ctx.cfg["experiment"],
-         "tolerance": ctx.cfg["data"]["tolerance"], "data": ctx.data_key("eval")}
-    if "netvlad" in ctx.cfg["experiment"]["methods"]:
-        k["netvlad"] = ctx.token("netvlad")
-    return k
+    """Experiment table, tolerance, evaluation images.
+
+    (The tokens of the fused maps and the NetVLAD descriptors: REQUIRES.)
+    """
+    return {"experiment": ctx.cfg["experiment"], "tolerance": ctx.cfg["data"]["tolerance"],
+            "data": ctx.data_key("eval")}
+
+
+def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """The conditions the ``[experiment]`` table names (every evaluated pair)."""
+    return [("experiment pairs", dataset.needed_conditions(cfg))]
 
 
 def method_label(ctx: Context, method: str) -> str:
     """The display name of ``method`` in this run (NetVLAD: which network)."""
-    if method == "netvlad" and "netvlad" in ctx.results:
-        return str(ctx.results["netvlad"]["label"])
+    if method == netvlad.METHOD and ctx.has_result(netvlad.NAME):
+        return str(ctx.input(netvlad.NAME)["label"])
     return METHOD_LABELS.get(method, method)
 
 
@@ -158,7 +188,8 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
     from ganloc.features import fused_score_matrix
 
     e = ctx.cfg["experiment"]
-    feats = ctx.results["extract"]["files"]
+    maps = ctx.input(extract.NAME)
+    feats = maps["files"]
     ks = tuple(int(k) for k in e["ks"])
     scores: dict[str, np.ndarray] = {}
 
@@ -166,7 +197,7 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
         if "ours" not in scores:
             scores["ours"] = fused_score_matrix(np.load(ctx.runner.path(feats[qc])),
                                                 np.load(ctx.runner.path(feats[dbc])),
-                                                groups=ctx.results["extract"].get("groups"))
+                                                groups=maps.get("groups"))
         return scores["ours"]
 
     def ssim() -> np.ndarray:
@@ -174,10 +205,10 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
             scores["ssim"] = score_matrix(gray(qc), gray(dbc))
         return scores["ssim"]
 
-    def netvlad() -> np.ndarray:  # cosine similarities of the NetVLAD descriptors
+    def descriptors() -> np.ndarray:  # cosine similarities of the NetVLAD descriptors
         from ganloc.evaluation.retrieval import cosine_scores
 
-        files = ctx.results["netvlad"]["files"]
+        files = ctx.input(netvlad.NAME)["files"]
         return cosine_scores(np.load(ctx.runner.path(files[qc])),
                              np.load(ctx.runner.path(files[dbc])))
 
@@ -191,7 +222,7 @@ def evaluate_pair(ctx: Context, qc: str, dbc: str, gt: Any,
             1.0 - ours(), e["seqslam_preset"], overwrite=True).evaluate(gt),
         "ssim_seqslam": lambda: seqslam_on_difference(
             1.0 - ssim(), e["seqslam_preset"], overwrite=True).evaluate(gt),
-        "netvlad": lambda: metrics.evaluate(netvlad(), gt, ks=ks),
+        netvlad.METHOD: lambda: metrics.evaluate(descriptors(), gt, ks=ks),
     }
     res: dict[str, Any] = {}
     for m in e["methods"]:

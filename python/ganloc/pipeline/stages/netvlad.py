@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import time
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, Mapping, Optional
 
 import numpy as np
@@ -21,6 +22,7 @@ import numpy as np
 from ganloc._logging import logger
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import dataset
+from ganloc.pipeline.components import build
 from ganloc.utils.files import atomic_file, file_sha256
 
 if TYPE_CHECKING:
@@ -30,13 +32,47 @@ if TYPE_CHECKING:
 
 NAME = "netvlad"
 SUMMARY = "netvlad"
+#: Reads the images only (its network is loaded or trained here).
+REQUIRES: tuple[ModuleType, ...] = ()
+#: Its token enters the keys of the stages that read the descriptors as ``"netvlad"``.
+TOKEN_KEY = "netvlad"
+#: Other stages' tables this one reads: the methods (``experiment.methods``: whether it
+#: runs) and pairs, the CycleGAN's domains (the default training conditions), the tolerance.
+READS: tuple[str, ...] = ("experiment", "gan", "data")
+#: The place-recognition method this stage computes (``experiment.methods``).
+METHOD = "netvlad"
+
+#: The ``[netvlad]`` table: the NetVLAD baseline of the ``"netvlad"`` method.
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "netvlad": {
+        # NetVLAD weights: a MATLAB *_struct.mat, a pytorch-NetVlad .pth(.tar) or a ganloc
+        # model.pt; "" = train NetVLAD on data.train_range (the preset below)
+        "weights": "",
+        "format": "auto",         # auto | matlab | pytorch | ganloc
+        "name": "",               # label "NetVLAD (<name> weights)"; "" = the file name
+        "whiten": True,           # use the file's PCA whitening layer when it has one
+        "image_size": 0,          # weights only: network input, int or [h, w] (0 = as loaded)
+        "batch_size": 32,         # images per forward pass when describing
+        "amp": "none",            # "bf16": bfloat16 autocast of the backbone
+        "preset": "cpu-demo",     # ganloc.presets.NETVLAD (route-trained variant)
+        "train_conditions": [],   # [] = gan.domain_a + gan.domain_b
+        "overrides": {},          # NetVLADTrainConfig fields on top of the preset
+    },
+}
+#: Settings that take an int (square) or [height, width].
+SIZE_KEYS = ("netvlad.image_size",)
 
 TRAINED_LABEL = "NetVLAD (trained on route)"
 
 
+def used(cfg: Mapping[str, Any]) -> bool:
+    """Whether ``experiment.methods`` includes :data:`METHOD`."""
+    return METHOD in cfg["experiment"]["methods"]
+
+
 def applies(ctx: Context) -> bool:
     """When ``experiment.methods`` includes ``"netvlad"``."""
-    return "netvlad" in ctx.cfg["experiment"]["methods"]
+    return used(ctx.cfg)
 
 
 def _weights_path(cfg: Mapping[str, Any]) -> Optional[Path]:
@@ -57,10 +93,7 @@ def train_config(cfg: Mapping[str, Any], device: Optional[str] = None) -> NetVLA
 
     n = cfg["netvlad"]
     fields = {"seed": cfg["seed"], "device": device, **n["overrides"]}
-    try:
-        return NetVLADTrainConfig.from_preset(n["preset"], **fields)
-    except (TypeError, ParameterError) as e:
-        raise ParameterError(f"config: netvlad.overrides: {e}") from None
+    return build(NetVLADTrainConfig.from_preset, "netvlad.overrides", n["preset"], fields)  # type: ignore[no-any-return]
 
 
 def train_conditions(cfg: Mapping[str, Any]) -> list[str]:
@@ -119,7 +152,7 @@ def check(cfg: Mapping[str, Any]) -> None:
     checks.size(n["image_size"], "netvlad.image_size", zero=True)
     checks.choice(n["amp"], "netvlad.amp", ("none", "bf16"))
     checks.names(n["train_conditions"], "netvlad.train_conditions")
-    if "netvlad" not in cfg["experiment"]["methods"] or n["weights"]:
+    if not used(cfg) or n["weights"]:
         return
     conf = train_config(cfg)
     checks.device_name(conf.device, "netvlad.overrides.device")
@@ -137,7 +170,7 @@ def check_inputs(cfg: Mapping[str, Any]) -> None:
         FileNotFoundError, CheckpointError: The weights file.
         ParameterError: An image size the network cannot describe.
     """
-    if "netvlad" not in cfg["experiment"]["methods"] or not cfg["netvlad"]["weights"]:
+    if not used(cfg) or not cfg["netvlad"]["weights"]:
         return
     model = load_weights(cfg)
     size = _image_size(cfg)

@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import checks
+from ganloc.pipeline.stages import train_gan
 from ganloc.utils.files import atomic_file
 
 if TYPE_CHECKING:
@@ -18,6 +20,34 @@ if TYPE_CHECKING:
 
 NAME = "select-layer"
 SUMMARY = "layer"
+#: Ranks the layers of G_AB (:attr:`Context.generator`).
+REQUIRES: tuple[ModuleType, ...] = (train_gan,)
+#: Its token enters the keys of the stages that read the selection as ``"layer"``.
+TOKEN_KEY = "layer"
+#: Other stages' tables this one reads: ``gan.weights`` (a shipped read-out) and the
+#: generator's block count.
+READS: tuple[str, ...] = ("gan",)
+
+#: The ``[features]`` table: the fused-feature read-out (also read by extract and pose).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "features": {
+        "layer": "auto",          # "auto" = select by F1 on the paired set below
+        "tap": "conv",            # ganloc.features.DEFAULT_TAP: before instance norm
+        "out_size": 64,
+        "image_size": 128,
+        "select_database": "summer",
+        "select_query": "winter",
+        # "sum": the paper's channel sum (Eq. 4); "fitted": channel weights fitted on the
+        # select_* pairs, n_maps candidate maps per image (ganloc.features.weights)
+        # (cpu-demo default: "fitted", a measured deviation from the paper - README;
+        # the "paper" preset keeps "sum")
+        "fusion": "fitted",
+        "n_maps": [1, 2, 4],
+        "combine": 3,             # "fitted": average the scores of this many best layers
+    },
+}
+#: Settings that take an int (square) or [height, width].
+SIZE_KEYS = ("features.image_size", "features.out_size")
 
 
 def applies(ctx: Context) -> bool:
@@ -39,7 +69,7 @@ def check(cfg: Mapping[str, Any]) -> None:
         ParameterError: The first bad setting, naming it.
     """
     from ganloc.features import TAPS
-    from ganloc.pipeline.config import gan_config
+    from ganloc.pipeline.components import gan_config
 
     f = cfg["features"]
     layer = f["layer"]
@@ -88,10 +118,8 @@ def _shipped_readout(cfg: Mapping[str, Any]) -> Any:
     """
     from ganloc.localization import MapError, Readout
     from ganloc.models.bundle import READOUT, weights_dir
-    from ganloc.pipeline.stages.train_gan import shipped_name
-
     w = cfg["gan"]["weights"]
-    if not shipped_name(w):
+    if not train_gan.shipped_name(w):
         raise ParameterError(f"features.layer = 'shipped': takes the read-out shipped with "
                              f"gan.weights, which must name a pretrained set that ships with "
                              f"ganloc (e.g. 'nordland-64x32'), got gan.weights = {w!r}")
@@ -134,10 +162,22 @@ def check_inputs(cfg: Mapping[str, Any]) -> None:
         _shipped_readout(cfg)
 
 
+def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """The conditions the ``[features]`` table names (the paired selection set)."""
+    f = cfg["features"]
+    return [("features.select_database / select_query", [f["select_database"],
+                                                          f["select_query"]])]
+
+
+def readout_settings(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The read-out's ``tap``, ``out_size`` and ``image_size`` (what extract and pose key on)."""
+    f = cfg["features"]
+    return {"tap": f["tap"], "out_size": f["out_size"], "image_size": f["image_size"]}
+
+
 def key(ctx: Context) -> dict[str, Any]:
-    """The trained generator, the features table and the training images."""
-    return {"gan": ctx.token("train-gan"), "features": ctx.cfg["features"],
-            "data": ctx.data_key("train")}
+    """The features table and the training images (and the generator's token: REQUIRES)."""
+    return {"features": ctx.cfg["features"], "data": ctx.data_key("train")}
 
 
 def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:

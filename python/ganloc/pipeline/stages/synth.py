@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, Mapping, Optional
 
 from ganloc.pipeline import checks
@@ -13,6 +14,24 @@ if TYPE_CHECKING:
 
 NAME = "synth"
 SUMMARY: Optional[str] = None
+#: The data source: no stage reads its result through ``ctx.input``; its token enters the
+#: keys of the stages that read images through :meth:`Context.data_key` (``"source"``).
+REQUIRES: tuple[ModuleType, ...] = ()
+TOKEN_KEY: Optional[str] = None
+#: Other stages' tables this one reads (besides the run's ``seed``).
+READS: tuple[str, ...] = ("data",)
+
+#: The ``[synth]`` table (``data.kind = "synthetic"`` only).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "synth": {
+        "n_frames": 200,
+        "size": 128,
+        "conditions": ["summer", "fall", "winter", "spring", "rain", "fog", "night"],
+        "jitter": 1.0,
+    },
+}
+#: Settings that take an int (square) or [height, width].
+SIZE_KEYS = ("synth.size",)
 
 
 def applies(ctx: Context) -> bool:
@@ -31,6 +50,11 @@ def check(cfg: Mapping[str, Any]) -> None:
     checks.size(s["size"], "synth.size", 16)
     checks.names(s["conditions"], "synth.conditions", nonempty=True)
     checks.number(s["jitter"], "synth.jitter", 0.0, 100.0)
+
+
+def rendered_conditions(cfg: Mapping[str, Any]) -> list[str]:
+    """The conditions a synthetic route has (``synth.conditions``)."""
+    return list(cfg["synth"]["conditions"])
 
 
 def key(ctx: Context) -> dict[str, Any]:

@@ -10,18 +10,41 @@ into the stage folder so the run directory stays self-contained.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Mapping, Optional
 
 from ganloc.exceptions import CheckpointError, ParameterError
-from ganloc.utils.files import copy_atomic
+from ganloc.utils.files import copy_atomic, file_sha256
 
 if TYPE_CHECKING:
+    from ganloc.models.cyclegan import ResnetGenerator
     from ganloc.pipeline.stages import Context
 
 NAME = "train-gan"
 SUMMARY = "gan"
 #: Under DDP every rank trains (:class:`ganloc.training.CycleGANTrainer` uses DDP).
 COLLECTIVE = True
+#: Reads the training images only (:meth:`Context.train_route`).
+REQUIRES: tuple[ModuleType, ...] = ()
+#: Its token enters the keys of the stages that read G_AB as ``"gan"``.
+TOKEN_KEY = "gan"
+#: Other stages' tables this one reads (besides the run's ``seed``): the place term's
+#: input size (``features.image_size``, :func:`ganloc.pipeline.components.place_input`).
+READS: tuple[str, ...] = ("data", "features")
+
+#: The ``[gan]`` table: the multi-condition CycleGAN (:class:`ganloc.training.CycleGANConfig`).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "gan": {
+        "preset": "cpu-demo",     # ganloc.presets.CYCLEGAN
+        "domain_a": ["summer", "fall", "winter"],
+        "domain_b": "spring",
+        "overrides": {},          # CycleGANConfig fields on top of the preset
+        # "" = train; a path = G_AB from that file (a ganloc CycleGAN checkpoint or a
+        # latest_net_G_A.pth), nothing trained; "bundled" = the generator that ships with
+        # ganloc (ganloc.pipeline.bundled), only for the configuration it was trained with
+        "weights": "",
+    },
+}
 
 
 def applies(ctx: Context) -> bool:
@@ -34,7 +57,7 @@ def key(ctx: Context) -> dict[str, Any]:
 
     With the place term on, also the network input size it takes from ``features``.
     """
-    from ganloc.pipeline.config import place_input
+    from ganloc.pipeline.components import place_input
 
     w = ctx.cfg["gan"]["weights"]
     if w:  # by content: a moved file is the same generator, a changed one is not
@@ -65,8 +88,6 @@ def _weights_file(cfg: Mapping[str, Any]) -> Path:
 
 
 def _sha256(cfg: Mapping[str, Any]) -> str:
-    from ganloc.utils.files import file_sha256
-
     path = _weights_file(cfg)
     try:
         return file_sha256(path)
@@ -85,7 +106,7 @@ def check(cfg: Mapping[str, Any]) -> None:
         ParameterError: The first bad setting, naming it.
     """
     from ganloc.pipeline import checks
-    from ganloc.pipeline.config import gan_config
+    from ganloc.pipeline.components import gan_config
 
     g = cfg["gan"]
     a = checks.names(g["domain_a"], "gan.domain_a", nonempty=True)
@@ -112,7 +133,6 @@ def check_inputs(cfg: Mapping[str, Any]) -> None:
     Raises:
         ParameterError: The first problem, naming ``gan.weights``.
     """
-    from ganloc.models.cyclegan import load_generator
     from ganloc.pipeline import bundled
 
     w = cfg["gan"]["weights"]
@@ -138,15 +158,50 @@ def check_inputs(cfg: Mapping[str, Any]) -> None:
     if not path.is_file():
         raise ParameterError(f"gan.weights: no such file: {path}")
     try:
-        load_generator(path)
+        generator(path)  # kept: the run's Context.generator takes this very load
     except (CheckpointError, ValueError, KeyError, RuntimeError) as e:
         raise ParameterError(f"gan.weights: {path} holds no loadable CycleGAN generator: "
                              f"{e}") from None
 
 
+#: The generator loaded last: (SHA-256 of its file, the generator).
+_LOADED: Optional[tuple[str, ResnetGenerator]] = None
+
+
+def generator(path: Path) -> ResnetGenerator:
+    """G_AB of the checkpoint ``path``, loaded once per process and file content.
+
+    Keyed by the file's SHA-256, not its name: the validation of ``gan.weights``
+    (:func:`check_inputs`) and the run (:attr:`Context.generator`, which reads the copy in
+    the stage folder) share one load. Callers treat it as read-only (the feature
+    extractors work on copies).
+
+    Raises:
+        OSError: The file cannot be read.
+        CheckpointError: It holds no loadable generator
+            (:func:`ganloc.models.cyclegan.load_generator`).
+    """
+    from ganloc.models.cyclegan import load_generator
+
+    global _LOADED
+    try:
+        digest = file_sha256(path)
+    except OSError:
+        return load_generator(path)  # it says what is wrong with the file
+    if _LOADED is None or _LOADED[0] != digest:
+        _LOADED = (digest, load_generator(path))
+    return _LOADED[1]
+
+
+def condition_uses(cfg: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """The conditions the ``[gan]`` table names (the two domains)."""
+    g = cfg["gan"]
+    return [("gan.domain_a / gan.domain_b", [*g["domain_a"], g["domain_b"]])]
+
+
 def run(ctx: Context, stage: Path, resume: bool) -> dict[str, Any]:
     """Train in ``stage/cyclegan``, continuing from its checkpoint after an interruption."""
-    from ganloc.pipeline.config import gan_config
+    from ganloc.pipeline.components import gan_config
     from ganloc.training import train_cyclegan
 
     g = ctx.cfg["gan"]
