@@ -9,11 +9,9 @@ from typing import Any, Literal, Optional, Union
 import numpy as np
 import numpy.typing as npt
 
-import ganloc._core as _core
 from ganloc.evaluation.metrics.curves import (
     PRCurve,
     Protocol,
-    _as_scores,
     _check_protocol,
     pr_curve,
     pr_from_matches,
@@ -21,6 +19,7 @@ from ganloc.evaluation.metrics.curves import (
 from ganloc.evaluation.metrics.ground_truth import GroundTruth, _resolve_gt
 from ganloc.evaluation.metrics.scalars import (
     _check_ks,
+    _ranked,
     _recall_from_ranks,
     auc_pr,
     average_precision,
@@ -28,7 +27,7 @@ from ganloc.evaluation.metrics.scalars import (
     max_f1,
     recall_at_100_precision,
 )
-from ganloc.exceptions import GanlocValueError, ParameterError, check_bool
+from ganloc.exceptions import GanlocValueError, ParameterError
 
 __all__ = ["EvalResult", "evaluate", "evaluate_matches"]
 
@@ -141,11 +140,7 @@ def evaluate(
     """
     protocol = _check_protocol(protocol)  # type: ignore[assignment]
     k = _check_ks(ks)
-    s = _as_scores(scores, "scores", 2)
-    g = _resolve_gt(gt, soft, s.shape)
-    higher_is_better = check_bool(higher_is_better, "higher_is_better")
-    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=higher_is_better,
-                              threads=threads)
+    s, g, higher_is_better, scan = _ranked(scores, gt, soft, higher_is_better, threads)
     idx, val, rank = scan.best_index, scan.best_score, scan.rank
     if protocol == "multi":
         curve = pr_curve(s, g, protocol="multi", higher_is_better=higher_is_better,

@@ -102,6 +102,25 @@ def _recall_from_ranks(rank: _I64, ks: tuple[int, ...]) -> dict[int, float]:
     return {k: float(np.count_nonzero(r < k)) / n for k in ks}
 
 
+def _ranked(scores: npt.ArrayLike, gt: Union[GroundTruth, npt.ArrayLike],
+            soft: Optional[Union[GroundTruth, npt.ArrayLike]], higher_is_better: Any,
+            threads: Optional[int]) -> tuple[Any, GroundTruth, bool, Any]:
+    """The checked scores, ground truth and direction, and the core's row scan of them.
+
+    Shared by :func:`recall_at_k` and :func:`ganloc.evaluation.metrics.evaluate`.
+
+    Returns:
+        ``(scores, gt, higher_is_better, scan)``; the scan has each row's ``best_index``,
+        ``best_score`` and the ``rank`` of its first hard match.
+    """
+    s = _as_scores(scores, "scores", 2)
+    g = _resolve_gt(gt, soft, s.shape)
+    higher_is_better = check_bool(higher_is_better, "higher_is_better")
+    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=higher_is_better,
+                              threads=threads)
+    return s, g, higher_is_better, scan
+
+
 def recall_at_k(
     scores: npt.ArrayLike,
     gt: Union[GroundTruth, npt.ArrayLike],
@@ -132,9 +151,5 @@ def recall_at_k(
         As :func:`pr_curve`; ParameterError for a bad K.
     """
     k = _check_ks(ks)
-    s = _as_scores(scores, "scores", 2)
-    g = _resolve_gt(gt, soft, s.shape)
-    higher_is_better = check_bool(higher_is_better, "higher_is_better")
-    scan = _core.pr_scan_rows(s, g._core_args(), higher_is_better=higher_is_better,
-                              threads=threads)
+    scan = _ranked(scores, gt, soft, higher_is_better, threads)[3]
     return _recall_from_ranks(scan.rank, k)
