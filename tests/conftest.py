@@ -1,8 +1,10 @@
-"""Shared fixtures: the real Nordland frames (skipped cleanly when absent) and RNGs."""
+"""Shared fixtures: the real Nordland frames (skipped cleanly when absent), RNGs, CLI runs."""
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,18 @@ NORDLAND_64X32 = Path(
     os.environ.get("GANLOC_NORDLAND_64X32",
                    _HERE.parent.parent / "shared" / "data" / "nordland-64x32")
 )
+
+
+def ganloc(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    """``python -m ganloc ARGS`` in a subprocess, its output captured as text."""
+    return subprocess.run([sys.executable, "-m", "ganloc", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def last_dir(r: subprocess.CompletedProcess[str]) -> Path:
+    """The run directory a ``ganloc`` pipeline command printed last (it must have succeeded)."""
+    assert r.returncode == 0, r.stderr[-3000:]
+    return Path(r.stdout.strip().splitlines()[-1])
 
 
 @pytest.fixture

@@ -3,27 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import ganloc, last_dir
 from ganloc.evaluation import metrics
 from ganloc.models.netvlad import NetVLADModel, NetVLADSpec
 from ganloc.models.netvlad_weights import load_netvlad, save_netvlad
-
-
-def ganloc(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ganloc", *args], capture_output=True,
-                          text=True, timeout=timeout)
-
-
-def last_dir(r: subprocess.CompletedProcess) -> Path:
-    assert r.returncode == 0, r.stderr[-3000:]
-    return Path(r.stdout.strip().splitlines()[-1])
-
 
 BASE = ("--preset", "tiny", "--set", "pose.enabled=false",
         "--set", 'experiment.methods=["ssim", "netvlad"]')

@@ -15,17 +15,8 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import ganloc, last_dir
 from ganloc.pipeline import STAGE_NAMES, StageRunner
-
-
-def ganloc(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ganloc", *args], capture_output=True,
-                          text=True, timeout=timeout)
-
-
-def last_dir(r: subprocess.CompletedProcess) -> Path:
-    assert r.returncode == 0, r.stderr[-3000:]
-    return Path(r.stdout.strip().splitlines()[-1])
 
 
 def summary(run_dir: Path) -> dict:

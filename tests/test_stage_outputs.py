@@ -5,23 +5,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import ganloc, last_dir
 from ganloc.pipeline import StageRunner
 from ganloc.utils.files import file_sha256
-
-
-def ganloc(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ganloc", *args], capture_output=True,
-                          text=True, timeout=timeout)
-
-
-def last_dir(r: subprocess.CompletedProcess) -> Path:
-    assert r.returncode == 0, r.stderr[-3000:]
-    return Path(r.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.parametrize("damage", ["delete", "replace", "delete-in-folder"])
