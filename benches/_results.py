@@ -10,19 +10,42 @@ other's tables.
 
 from __future__ import annotations
 
+import argparse
 import fcntl
 import json
 import os
 import statistics
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 HERE = Path(__file__).resolve().parent
 RESULTS_DIR = HERE / "results"
 README = HERE / "README.md"
 
-__all__ = ["README", "RESULTS_DIR", "load_rows", "mean_sd", "merged_rows", "save_rows",
-           "write_block"]
+__all__ = ["README", "RESULTS_DIR", "add_study_args", "load_rows", "mean_sd", "merged_rows",
+           "put_row", "save_rows", "write_block"]
+
+
+def add_study_args(ap: argparse.ArgumentParser, work: str, results: Path,
+                   results_help: Optional[str] = None) -> None:
+    """The options every study takes: ``--seeds``, ``--work``, ``--results``, ``--report-only``.
+
+    Args:
+        ap: The study's parser.
+        work: Default folder of its runs.
+        results: Default results file of this run.
+        results_help: Help text of ``--results``.
+    """
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--work", type=Path, default=Path(work))
+    ap.add_argument("--results", type=Path, default=results, help=results_help)
+    ap.add_argument("--report-only", action="store_true")
+
+
+def put_row(rows: list[dict[str, Any]], row: dict[str, Any]) -> list[dict[str, Any]]:
+    """``rows`` with ``row`` in place of the earlier one of its (variant, seed), at the end."""
+    key = (row["variant"], row["seed"])
+    return [r for r in rows if (r["variant"], r["seed"]) != key] + [row]
 
 
 def mean_sd(xs: list[float], digits: int = 3) -> str:

@@ -25,7 +25,15 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
+from _results import (
+    add_study_args,
+    load_rows,
+    mean_sd,
+    merged_rows,
+    put_row,
+    save_rows,
+    write_block,
+)
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "demo_seeds.json"
@@ -162,18 +170,14 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--work", type=Path, default=Path("runs/bench_demo_seeds"))
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--results", type=Path, default=RESULTS)
-    ap.add_argument("--report-only", action="store_true")
+    add_study_args(ap, "runs/bench_demo_seeds", RESULTS)
     args = ap.parse_args()
     if not args.report_only:
         rows = load_rows(args.results)
         for seed in args.seeds:
             for row in run_seed(args.work, seed, args.variants):
-                rows = [r for r in rows if (r["variant"], r["seed"]) != (row["variant"], seed)]
-                rows.append(row)
+                rows = put_row(rows, row)
             save_rows(rows, args.results)
             write_block("demo-seeds", "Synthetic-route study (issue 12)",
                         markdown(merged_rows("demo_seeds")))

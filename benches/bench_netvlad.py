@@ -18,24 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import numpy as np
 import torch
+from _common import median_seconds
 from ganloc.evaluation.retrieval import cosine_scores, top_k
 from ganloc.models.netvlad import NetVLADModel, NetVLADSpec
 from ganloc.training.netvlad import NetVLADTrainConfig
-
-
-def _median_s(fn, reps: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def main() -> None:
@@ -56,7 +45,7 @@ def main() -> None:
                 x = torch.rand(n, 3, side, side)
                 row = {"network": name, "size": side, "batch": n}
                 for amp in (False, True):
-                    s = _median_s(lambda m=m, x=x, amp=amp: m(x, amp=amp), args.reps)
+                    s = median_seconds(lambda m=m, x=x, amp=amp: m(x, amp=amp), args.reps)
                     row["bf16" if amp else "fp32"] = n / s
                 d32, d16 = m(x), m(x, amp=True)
                 row["bf16_cosine_min"] = float((d32 * d16).sum(1).min())
@@ -70,8 +59,8 @@ def main() -> None:
         db = rng.standard_normal((2000, dim)).astype(np.float32)
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         db /= np.linalg.norm(db, axis=1, keepdims=True)
-        s_full = _median_s(lambda q=q, db=db: cosine_scores(q, db), args.reps)
-        s_topk = _median_s(lambda q=q, db=db: top_k(q, db, 10), args.reps)
+        s_full = median_seconds(lambda q=q, db=db: cosine_scores(q, db), args.reps)
+        s_topk = median_seconds(lambda q=q, db=db: top_k(q, db, 10), args.reps)
         res["match"].append({"dim": dim, "cosine_scores_s": s_full, "top10_s": s_topk})
         print(f"2000 x 2000, {dim}-D: cosine score matrix {s_full * 1e3:.0f} ms, "
               f"top-10 {s_topk * 1e3:.0f} ms", flush=True)

@@ -29,7 +29,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
+from _results import (
+    add_study_args,
+    load_rows,
+    mean_sd,
+    merged_rows,
+    put_row,
+    save_rows,
+    write_block,
+)
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "pose.json"
@@ -204,11 +212,8 @@ def write_readme(rows: list[dict[str, Any]]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--base", type=Path, default=None, help="a finished demo run directory")
-    ap.add_argument("--work", type=Path, default=Path("runs/bench_pose"))
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--results", type=Path, default=RESULTS)
-    ap.add_argument("--report-only", action="store_true")
+    add_study_args(ap, "runs/bench_pose", RESULTS)
     args = ap.parse_args()
     if not args.report_only:
         base = base_run(args)
@@ -216,8 +221,7 @@ def main() -> None:
         for seed in args.seeds:
             for v in args.variants:
                 row = run_variant(base, args.work, v, seed)
-                rows = [r for r in rows if not (r["variant"] == v and r["seed"] == seed)]
-                rows.append(row)
+                rows = put_row(rows, row)
                 save_rows(rows, args.results)
                 write_readme(merged_rows("pose"))
                 print(v, seed, {t: {m: round(e["t"], 1) for m, e in per.items()}

@@ -46,7 +46,15 @@ from typing import Any, Callable
 import bench_invariance as inv
 import numpy as np
 import torch
-from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
+from _results import (
+    add_study_args,
+    load_rows,
+    mean_sd,
+    merged_rows,
+    put_row,
+    save_rows,
+    write_block,
+)
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import (
@@ -233,16 +241,13 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--variants", nargs="+", default=VARIANTS, choices=list(inv.VARIANTS))
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--work", type=Path, default=Path("runs/bench_protocol"))
+    add_study_args(ap, "runs/bench_protocol", RESULTS,
+                   "results file of this run (results/protocol*.json are merged for the "
+                   "table; give parallel runs their own)")
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--train-stretch", default="train", choices=["train", "test"],
                     help="test: train on the test stretch itself (the in-domain reference; "
                          "rows are named VARIANT@test)")
-    ap.add_argument("--results", type=Path, default=RESULTS,
-                    help="results file of this run (results/protocol*.json are merged for the "
-                         "table; give parallel runs their own)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -262,8 +267,7 @@ def main() -> None:
                        **{k: data[k] for k in ("n", "n_train", "n_select", "n_test")},
                        "baselines": base, "methods": methods,
                        "seconds": time.perf_counter() - t0}
-                rows = [r for r in rows if not (r["variant"] == name and r["seed"] == seed)]
-                rows.append(row)
+                rows = put_row(rows, row)
                 save_rows(rows, args.results)
                 write_block("protocol", "Three-stretch protocol (Nordland)",
                             markdown(merged_rows("protocol")))

@@ -18,23 +18,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 
 import ganloc
 import numpy as np
 import torch
 import torch.nn.functional as F
-
-
-def timeit(fn, repeat: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _common import median_seconds
 
 
 def gaussian_1d(sigma: float = 1.5, radius: int = 5) -> torch.Tensor:
@@ -133,19 +122,19 @@ def main() -> None:
     print(f"ganloc {ganloc.__version__}, kernel {ganloc._core.simd_kernel()}, "
           f"{ganloc._core.default_threads()} threads; torch {torch.__version__} "
           f"({torch.get_num_threads()} threads)")
-    ours = timeit(lambda: ganloc.score_matrix(q, db), rep)
-    ours1 = timeit(lambda: ganloc.score_matrix(q, db, threads=1), max(1, rep // 2))
+    ours = median_seconds(lambda: ganloc.score_matrix(q, db), rep)
+    ours1 = median_seconds(lambda: ganloc.score_matrix(q, db, threads=1), max(1, rep // 2))
     peers = {}
     for mode in ("gemm", "matmul", "conv"):
         peer = TorchSSIM(64, 64, mode)
         sub = slice(0, 80)
         got = peer(q[sub], db)
         err = np.abs(got - ganloc.score_matrix(q[sub], db)).max()
-        peers[mode] = (timeit(lambda p=peer: p(q, db), max(1, rep // 2)), err)
+        peers[mode] = (median_seconds(lambda p=peer: p(q, db), max(1, rep // 2)), err)
     best_mode = min(peers, key=lambda m: peers[m][0])
     t_peer = peers[best_mode][0]
     n_sk = 40
-    t_sk = timeit(lambda: skimage_matrix(q[:2], db[:n_sk // 2]), 1) * (400 * 400) / n_sk
+    t_sk = median_seconds(lambda: skimage_matrix(q[:2], db[:n_sk // 2]), 1) * (400 * 400) / n_sk
 
     print("\n400 x 400 maps of 64 x 64, gaussian window (median wall time)")
     print(f"  ganloc (all cores)        {ours:8.3f} s")
@@ -161,7 +150,7 @@ def main() -> None:
 
     if not args.quick:
         big = rng.random((2000, 64, 64), dtype=np.float32)
-        t_big = timeit(lambda: ganloc.score_matrix(big, big), 1)
+        t_big = median_seconds(lambda: ganloc.score_matrix(big, big), 1)
         per_pair = t_big / 2000**2
         print("\n2000 x 2000: "
               f"{t_big:.2f} s ({per_pair * 1e9:.0f} ns per pair); "

@@ -25,28 +25,12 @@ import argparse
 import json
 import os
 import platform
-import statistics
-import time
-from collections.abc import Callable
 from typing import Any
 
 import ganloc
 import numpy as np
 import torch
-
-
-def timeit(fn: Callable[[], Any], repeat: int, sync: bool = False) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeat):
-        if sync:
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if sync:
-            torch.cuda.synchronize()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _common import median_seconds
 
 
 def maps(n: int, size: int, seed: int) -> np.ndarray:
@@ -90,7 +74,7 @@ def main() -> None:
     rust: dict[int, float] = {}
     ref = ganloc.score_matrix(q, db, threads=a.threads)
     for t in thread_counts:
-        rust[t] = timeit(lambda t=t: ganloc.score_matrix(q, db, threads=t), a.repeat)
+        rust[t] = median_seconds(lambda t=t: ganloc.score_matrix(q, db, threads=t), a.repeat)
         row(f"rust, threads={t}", pairs, rust[t])
 
     # torch on the CPU, a subset (extrapolated linearly in the number of pairs), with one
@@ -98,13 +82,13 @@ def main() -> None:
     old = torch.get_num_threads()
     qs, ds = q[:a.cpu_nq], db[:a.cpu_nd]
     sub = qs.shape[0] * ds.shape[0]
-    t_rust_sub = timeit(lambda: ganloc.score_matrix(qs, ds, threads=a.threads), a.repeat)
+    t_rust_sub = median_seconds(lambda: ganloc.score_matrix(qs, ds, threads=a.threads), a.repeat)
     row(f"rust, threads={a.threads} ({qs.shape[0]} x {ds.shape[0]})", sub, t_rust_sub)
     t_cpu: dict[int, float] = {}
     diff_cpu = 0.0
     for t in sorted({1, a.threads}):
         torch.set_num_threads(t)
-        t_cpu[t] = timeit(lambda: ganloc.score_matrix(qs, ds, device="cpu"),
+        t_cpu[t] = median_seconds(lambda: ganloc.score_matrix(qs, ds, device="cpu"),
                           max(1, a.repeat // 2))
         got = ganloc.score_matrix(qs, ds, device="cpu")
         diff_cpu = max(diff_cpu, float(np.abs(got - ref[:a.cpu_nq, :a.cpu_nd]).max()))
@@ -132,7 +116,8 @@ def main() -> None:
                      f"{t_rust_sub / s:.3f}x (max abs diff {diff_cpu:.1e}) |")
     if cuda:
         torch.cuda.reset_peak_memory_stats()
-        t_gpu = timeit(lambda: ganloc.score_matrix(q, db, device="cuda"), a.repeat, sync=True)
+        t_gpu = median_seconds(lambda: ganloc.score_matrix(q, db, device="cuda"), a.repeat,
+                               sync=True)
         peak = torch.cuda.max_memory_allocated() / 2**20
         diff = float(np.abs(ganloc.score_matrix(q, db, device="cuda") - ref).max())
         row("torch cuda", pairs, t_gpu, peak_mib=round(peak), max_abs_diff_vs_rust=f"{diff:.1e}")
@@ -144,7 +129,7 @@ def main() -> None:
         if nq2 and nd2:
             q2, d2 = maps(nq2, a.size, 2), maps(nd2, a.size, 3)
             torch.cuda.reset_peak_memory_stats()
-            t2 = timeit(lambda: ganloc.score_matrix(q2, d2, device="cuda"), 2, sync=True)
+            t2 = median_seconds(lambda: ganloc.score_matrix(q2, d2, device="cuda"), 2, sync=True)
             peak2 = torch.cuda.max_memory_allocated() / 2**20
             row(f"torch cuda ({nq2} x {nd2})", nq2 * nd2, t2, peak_mib=round(peak2))
             lines.append(f"| torch CUDA, {nq2} x {nd2} | {t2:.2f} s | "
