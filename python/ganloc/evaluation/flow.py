@@ -29,6 +29,7 @@ import numpy.typing as npt
 
 import ganloc._core as _core
 from ganloc._logging import logger
+from ganloc.evaluation.images import image_stack
 from ganloc.evaluation.metrics import EvalResult, GroundTruth, evaluate_matches
 from ganloc.exceptions import NonFiniteError, ParameterError, ShapeError, check_ndim
 
@@ -165,11 +166,7 @@ def hog_descriptors(images: npt.ArrayLike, *, cell: int = 8, block: int = 2, nbi
             raise ParameterError(f"{name}: must be an integer >= 1, got {v!r}")
     if backend not in ("numpy", "opencv"):
         raise ParameterError(f"backend: must be 'numpy' or 'opencv', got {backend!r}")
-    a = np.asarray(images)
-    if a.dtype != np.uint8 and a.dtype.kind != "f":
-        raise TypeError(f"images: expected dtype uint8 or float, got {a.dtype}")
-    if a.ndim == 2:
-        a = a[None]
+    a = image_stack(images, "images")
     check_ndim(a, "images", 3, "(N, H, W) grayscale")
     if a.dtype.kind == "f":
         if a.size and (not np.isfinite(a).all() or a.min() < 0 or a.max() > 1):
