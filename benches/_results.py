@@ -22,11 +22,11 @@ HERE = Path(__file__).resolve().parent
 RESULTS_DIR = HERE / "results"
 README = HERE / "README.md"
 
-__all__ = ["README", "RESULTS_DIR", "add_study_args", "load_rows", "mean_sd", "merged_rows",
+__all__ = ["README", "RESULTS_DIR", "study_args", "load_rows", "mean_sd", "merged_rows",
            "put_row", "save_rows", "write_block"]
 
 
-def add_study_args(ap: argparse.ArgumentParser, work: str, results: Path,
+def study_args(ap: argparse.ArgumentParser, work: str, results: Path,
                    results_help: Optional[str] = None) -> None:
     """The options every study takes: ``--seeds``, ``--work``, ``--results``, ``--report-only``.
 

@@ -25,15 +25,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from _results import (
-    add_study_args,
-    load_rows,
-    mean_sd,
-    merged_rows,
-    put_row,
-    save_rows,
-    write_block,
-)
+from _results import load_rows, mean_sd, merged_rows, put_row, save_rows, study_args, write_block
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "demo_seeds.json"
@@ -171,7 +163,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    add_study_args(ap, "runs/bench_demo_seeds", RESULTS)
+    study_args(ap, "runs/bench_demo_seeds", RESULTS)
     args = ap.parse_args()
     if not args.report_only:
         rows = load_rows(args.results)

@@ -29,15 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _results import (
-    add_study_args,
-    load_rows,
-    mean_sd,
-    merged_rows,
-    put_row,
-    save_rows,
-    write_block,
-)
+from _results import load_rows, mean_sd, merged_rows, put_row, save_rows, study_args, write_block
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "pose.json"
@@ -213,7 +205,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--base", type=Path, default=None, help="a finished demo run directory")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    add_study_args(ap, "runs/bench_pose", RESULTS)
+    study_args(ap, "runs/bench_pose", RESULTS)
     args = ap.parse_args()
     if not args.report_only:
         base = base_run(args)

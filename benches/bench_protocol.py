@@ -46,15 +46,7 @@ from typing import Any, Callable
 import bench_invariance as inv
 import numpy as np
 import torch
-from _results import (
-    add_study_args,
-    load_rows,
-    mean_sd,
-    merged_rows,
-    put_row,
-    save_rows,
-    write_block,
-)
+from _results import load_rows, mean_sd, merged_rows, put_row, save_rows, study_args, write_block
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import (
@@ -241,7 +233,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--variants", nargs="+", default=VARIANTS, choices=list(inv.VARIANTS))
-    add_study_args(ap, "runs/bench_protocol", RESULTS,
+    study_args(ap, "runs/bench_protocol", RESULTS,
                    "results file of this run (results/protocol*.json are merged for the "
                    "table; give parallel runs their own)")
     ap.add_argument("--threads", type=int, default=None)
