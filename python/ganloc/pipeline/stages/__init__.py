@@ -125,6 +125,14 @@ class Context:
                                  f"apply to this configuration, or has not run yet)")
         return self.results[name]
 
+    def _require(self, *names: str) -> None:
+        """Raise (as :meth:`input`) unless the stage being computed may read ``names``.
+
+        For the properties that hold on to what they build from upstream results.
+        """
+        for name in names:
+            self.input(name)
+
     def has_result(self, name: str) -> bool:
         """Whether stage ``name`` has run (or been reused) in this run."""
         return name in self.results
@@ -174,7 +182,7 @@ class Context:
     @property
     def generator(self) -> ResnetGenerator:
         """G_AB of the train-gan stage, loaded once (:func:`train_gan.generator`)."""
-        self.input(train_gan.NAME)  # the stage asking must require it
+        self._require(train_gan.NAME)
         return self._generator
 
     @cached_property
@@ -203,8 +211,7 @@ class Context:
     @property
     def extractor(self) -> FeatureExtractor:
         """The fused-feature extractor of :attr:`feature_layers` (built once)."""
-        self.input(train_gan.NAME)  # the stage asking must require both
-        self.input(select_layer.NAME)
+        self._require(train_gan.NAME, select_layer.NAME)
         return self._extractor
 
     @cached_property
@@ -224,8 +231,7 @@ class Context:
     @property
     def fused_features(self) -> FusedFeatures:
         """The generator and read-out as :mod:`ganloc.localization` uses them (by digest)."""
-        self.input(train_gan.NAME)  # the stage asking must require both
-        self.input(select_layer.NAME)
+        self._require(train_gan.NAME, select_layer.NAME)
         return self._fused_features
 
     @cached_property
