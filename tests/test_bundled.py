@@ -139,17 +139,19 @@ def test_bad_weights_are_refused_before_anything_is_created(tmp_path: Path, bad:
 
 
 def test_demo_uses_the_bundle_only_for_its_own_configuration() -> None:
-    from ganloc.cli import _demo_generator
+    from ganloc.pipeline.bundled import choose_demo_weights
 
     cfg = load_config(preset="cpu-demo")
-    _demo_generator(cfg, train=False)
+    note = choose_demo_weights(cfg, train=False)
     assert cfg["gan"]["weights"] == "bundled"
+    assert note is not None and note.startswith("using the CycleGAN generator bundled")
     cfg = load_config(preset="cpu-demo")
-    _demo_generator(cfg, train=True)  # ganloc demo --train
+    assert choose_demo_weights(cfg, train=True) is None  # ganloc demo --train
     assert cfg["gan"]["weights"] == ""
     cfg = load_config(preset="cpu-demo", overrides=({"seed": 3},))
-    _demo_generator(cfg, train=False)  # another training: trained, not the bundle
+    note = choose_demo_weights(cfg, train=False)  # another training: trained, not the bundle
     assert cfg["gan"]["weights"] == ""
+    assert note is not None and note.endswith("this one differs in 'seed')")
 
 
 def test_a_trained_stage_key_has_no_weights_entry(trained: Path) -> None:
@@ -159,7 +161,7 @@ def test_a_trained_stage_key_has_no_weights_entry(trained: Path) -> None:
 
 
 def test_a_resumed_demo_keeps_the_generator_it_started_with(tmp_path: Path) -> None:
-    from ganloc.cli import _demo_generator
+    from ganloc.pipeline.bundled import choose_demo_weights
 
     for started in ("", "bundled"):
         run = tmp_path / f"run-{started or 'trained'}"
@@ -168,7 +170,7 @@ def test_a_resumed_demo_keeps_the_generator_it_started_with(tmp_path: Path) -> N
         cfg["gan"]["weights"] = started
         (run / "config.json").write_text(json.dumps(cfg))
         resumed = load_config(preset="cpu-demo")
-        _demo_generator(resumed, train=False, resume=run)
+        assert choose_demo_weights(resumed, train=False, resume=run) is None
         assert resumed["gan"]["weights"] == started
     old = tmp_path / "before-weights"  # a run from before gan.weights existed: it trained
     old.mkdir()
@@ -176,5 +178,5 @@ def test_a_resumed_demo_keeps_the_generator_it_started_with(tmp_path: Path) -> N
     del cfg["gan"]["weights"]
     (old / "config.json").write_text(json.dumps(cfg))
     resumed = load_config(preset="cpu-demo")
-    _demo_generator(resumed, train=False, resume=old)
+    assert choose_demo_weights(resumed, train=False, resume=old) is None
     assert resumed["gan"]["weights"] == ""

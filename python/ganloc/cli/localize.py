@@ -1,8 +1,11 @@
-"""``ganloc map build`` and ``ganloc localize``: a map once, then poses of new images.
+"""``ganloc map build``, ``localize`` and ``eval-pose``: a map, poses of new images, errors.
 
-Settings come from the ``[localize]`` table of the configuration (``--config`` /
-``--preset`` / ``--set localize.top_k=10``), as for the pipeline commands; the most used
-ones also have their own flags.
+A map is built once; ``localize`` finds the poses of new images against it, ``eval-pose``
+the errors of a ``poses.csv`` against the ground truth.
+
+The settings of ``map build`` and ``localize`` come from the ``[localize]`` table of the
+configuration (``--config`` / ``--preset`` / ``--set localize.top_k=10``), as for the
+pipeline commands; the most used ones also have their own flags.
 """
 
 from __future__ import annotations
@@ -12,11 +15,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["add_commands"]
+from ganloc.cli._common import FMT, config_args, resolve
+
+__all__ = ["register"]
 
 
 def _settings(args: argparse.Namespace) -> dict[str, Any]:
-    cfg = args.resolve(args)  # the pipeline commands' --config / --preset / --set
+    cfg = resolve(args)  # the pipeline commands' --config / --preset / --set
     loc = dict(cfg["localize"])
     if getattr(args, "top_k", None) is not None:
         loc["top_k"] = args.top_k
@@ -122,20 +127,40 @@ def _natural(name: str) -> list[Any]:
     return _natural_key(name)
 
 
-def add_commands(sub: Any, formatter: Any, config_args: Any, resolve: Any) -> None:
-    """Register ``map`` (``map build``) and ``localize`` on the ``ganloc`` subparsers.
+def _cmd_eval_pose(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ganloc.data.folder import read_poses_csv
+    from ganloc.evaluation.pose import evaluate_poses
+    from ganloc.exceptions import DatasetError
+
+    pred = read_poses_csv(args.predicted)
+    gt = read_poses_csv(args.ground_truth)
+    for path, poses in ((args.predicted, pred), (args.ground_truth, gt)):
+        if not poses:
+            raise DatasetError(f"{path}: no poses (only the header "
+                               "name,x,y,z,qw,qx,qy,qz)")
+    missing = sorted(set(gt) - set(pred))
+    if missing:
+        raise ValueError(f"{args.predicted}: no pose for {len(missing)} ground-truth images, "
+                         f"e.g. {missing[0]!r}")
+    names = sorted(gt)
+    err = evaluate_poses(np.stack([pred[n] for n in names]), np.stack([gt[n] for n in names]))
+    print(err)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``map`` (``map build``), ``localize`` and ``eval-pose`` to the ``ganloc`` subparsers.
 
     Args:
-        sub: The subparsers.
-        formatter: The help formatter class.
-        config_args: Adds ``--config`` / ``--preset`` / ``--set`` to a parser.
-        resolve: Parsed arguments -> the resolved, checked configuration.
+        sub: The top-level parser's subparsers.
     """
     sp = sub.add_parser("map", help="build a localization map of one traversal",
-                        formatter_class=formatter)
+                        formatter_class=FMT)
     msub = sp.add_subparsers(dest="map_command", required=True, metavar="ACTION")
     b = msub.add_parser("build", help="fused maps, poses and 3-D keypoints (where the data "
-                        "has depth) of one condition of a dataset", formatter_class=formatter)
+                        "has depth) of one condition of a dataset", formatter_class=FMT)
     b.add_argument("data", type=Path, metavar="DATA",
                    help="dataset root (a `ganloc synth` folder works as is)")
     b.add_argument("--condition", required=True, help="the traversal to map")
@@ -151,10 +176,10 @@ def add_commands(sub: Any, formatter: Any, config_args: Any, resolve: Any) -> No
                         "nordland-64x32")
     b.add_argument("--device", default=None, help="auto, cpu, cuda")
     config_args(b, None)
-    b.set_defaults(func=_cmd_map_build, resolve=resolve)
+    b.set_defaults(func=_cmd_map_build)
 
     sp = sub.add_parser("localize", help="6-DoF poses of query images against a map",
-                        formatter_class=formatter)
+                        formatter_class=FMT)
     sp.add_argument("map", type=Path, metavar="MAP", help="map folder (ganloc map build)")
     sp.add_argument("queries", type=Path, nargs="+", metavar="QUERY",
                     help="image files or folders (with --stream: in time order)")
@@ -168,6 +193,12 @@ def add_commands(sub: Any, formatter: Any, config_args: Any, resolve: Any) -> No
                     help="candidates verified per query (default: localize.top_k)")
     sp.add_argument("--device", default=None, help="auto, cpu, cuda")
     config_args(sp, None)
-    sp.set_defaults(func=_cmd_localize, resolve=resolve)
+    sp.set_defaults(func=_cmd_localize)
+
+    sp = sub.add_parser("eval-pose", help="translation/rotation errors of a poses.csv",
+                        formatter_class=FMT)
+    sp.add_argument("predicted", type=Path, help="poses.csv: name,x,y,z,qw,qx,qy,qz")
+    sp.add_argument("ground_truth", type=Path, help="poses.csv of the same images")
+    sp.set_defaults(func=_cmd_eval_pose)
 
 

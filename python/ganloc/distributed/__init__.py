@@ -10,6 +10,9 @@ single-machine ones exactly::
     >>> client = Client("tcp://scheduler:8786")                 # doctest: +SKIP
     >>> S = gd.score_matrix(q, db, client=client, out="S.zarr")  # doctest: +SKIP
     >>> idx, scores = gd.top_k(q, db, 10, client=client)        # doctest: +SKIP
+
+:func:`dask_client` opens and closes a client: a local cluster of worker processes or a
+running scheduler's (what ``ganloc match --scheduler`` uses).
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ except ImportError as e:  # pragma: no cover - exercised without the extra insta
         'pip install "ganloc[distributed]"'
     ) from e
 
+from ganloc.distributed.cluster import dask_client
 from ganloc.distributed.extract import extract_features
 from ganloc.distributed.scoring import DEFAULT_BLOCK, score_matrix, top_k
 
-__all__ = ["DEFAULT_BLOCK", "extract_features", "score_matrix", "top_k"]
+__all__ = ["DEFAULT_BLOCK", "dask_client", "extract_features", "score_matrix", "top_k"]

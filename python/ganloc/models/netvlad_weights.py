@@ -87,6 +87,7 @@ from ganloc.utils.checkpoint import (
     state_digest,
     verify_digest,
 )
+from ganloc.utils.files import read_head
 
 __all__ = [
     "FORMATS",
@@ -161,10 +162,7 @@ def detect_format(path: PathLike) -> str:
         CheckpointError: An empty file or one of no known format.
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"netvlad weights: file not found: {p}")
-    with open(p, "rb") as f:
-        head = f.read(128)
+    head = read_head(p, 128, "netvlad weights")
     if not head:
         raise CheckpointError(f"{p}: empty file (0 bytes), not NetVLAD weights")
     if head.startswith(b"MATLAB"):

@@ -1,7 +1,8 @@
 """The CycleGAN generator that ships with ganloc, so ``ganloc demo`` need not train one.
 
 ``ganloc demo`` uses it when its configuration is the one the generator was trained for
-(``gan.weights = "bundled"``); ``ganloc demo --train`` trains from scratch instead. The
+(``gan.weights = "bundled"``, :func:`choose_demo_weights`); ``ganloc demo --train`` trains
+from scratch instead. The
 bundle is the output of ganloc's own ``train-gan`` stage, exported by::
 
     python -m ganloc.pipeline.bundled "$(ganloc train-gan --preset cpu-demo | tail -n 1)"
@@ -29,8 +30,8 @@ from ganloc.exceptions import CheckpointError, ParameterError
 from ganloc.models.bundle import BUNDLE_DIR, FILES, verify_bundle
 from ganloc.utils.files import atomic_file, copy_atomic, file_sha256
 
-__all__ = ["BUNDLE_DIR", "FILES", "export_bundle", "gan_identity", "load_manifest",
-           "mismatch"]
+__all__ = ["BUNDLE_DIR", "FILES", "choose_demo_weights", "export_bundle", "gan_identity",
+           "load_manifest", "mismatch"]
 
 _COMMAND = ('python -m ganloc.pipeline.bundled '
             '"$(ganloc train-gan --preset cpu-demo | tail -n 1)"')
@@ -83,6 +84,46 @@ def mismatch(cfg: Mapping[str, Any], bundle: Optional[Path] = None) -> Optional[
     """None when ``cfg`` trains what the bundle holds, else the first differing setting."""
     man = load_manifest(bundle)
     return _first_difference(gan_identity(cfg), man["identity"])
+
+
+def choose_demo_weights(cfg: dict[str, Any], train: bool = False,
+                        resume: Optional[Path] = None) -> Optional[str]:
+    """``ganloc demo``'s generator: the bundled one when it was trained with ``cfg``.
+
+    Sets ``gan.weights = "bundled"`` unless ``train`` is set, ``gan.weights`` is already
+    set, or the configuration differs from the bundle's (then the demo trains). A resumed
+    demo (``resume`` without ``train``) keeps the choice its run directory was started
+    with, so it never swaps a generator it trained for the bundled one.
+
+    Args:
+        cfg: The resolved configuration; its ``gan.weights`` is set in place.
+        train: Train the CycleGAN from scratch (``ganloc demo --train``).
+        resume: The run directory a resumed demo continues (``--resume RUN_DIR``).
+
+    Returns:
+        For the user, which generator the demo uses and why; None when there was nothing
+        to choose (``train``, ``gan.weights`` given, or a resumed run's choice kept).
+    """
+    if train or cfg["gan"]["weights"]:
+        return None
+    if resume is not None:
+        try:
+            started = json.loads((Path(resume) / "config.json").read_text())["gan"]
+        except (OSError, ValueError, KeyError, TypeError):
+            started = None
+        if isinstance(started, dict):
+            cfg["gan"]["weights"] = str(started.get("weights", ""))
+            return None
+    try:
+        diff = mismatch(cfg)
+    except ParameterError as e:
+        return f"training the CycleGAN ({e})"
+    if diff is None:
+        cfg["gan"]["weights"] = "bundled"
+        return ("using the CycleGAN generator bundled with ganloc (trained with this "
+                "configuration; --train trains it from scratch)")
+    return (f"training the CycleGAN (the bundled generator was trained with the default "
+            f"demo configuration; this one differs in {diff!r})")
 
 
 def export_bundle(run_dir: Path, out: Optional[Path] = None, command: str = _COMMAND,
