@@ -11,7 +11,14 @@ import textwrap
 
 import numpy as np
 import pytest
-from ganloc.utils.files import atomic_directory, atomic_file, atomic_json, atomic_npy, atomic_text
+from ganloc.utils.files import (
+    atomic_directory,
+    atomic_file,
+    atomic_json,
+    atomic_npy,
+    atomic_path,
+    atomic_text,
+)
 
 
 def test_writers_round_trip_and_leave_no_temporary_file(tmp_path):
@@ -39,6 +46,24 @@ def test_a_failing_write_keeps_the_old_file(tmp_path):
             (d / "x").write_text("1")
             raise RuntimeError("stop")
     assert not (tmp_path / "d").exists() and [p.name for p in tmp_path.iterdir()] == ["f"]
+
+
+def test_atomic_path_for_a_memmap_and_its_failure(tmp_path):
+    ref = np.arange(12, dtype=np.float32).reshape(3, 4)
+    with atomic_path(tmp_path / "m.npy") as tmp:
+        assert tmp.parent == tmp_path and tmp.name.startswith(".m.npy.") and tmp.is_file()
+        m = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(3, 4))
+        m[:] = ref
+        m.flush()
+        del m
+        assert not (tmp_path / "m.npy").exists()          # only once the block has ended
+    np.testing.assert_array_equal(np.load(tmp_path / "m.npy"), ref)
+    with pytest.raises(RuntimeError):
+        with atomic_path(tmp_path / "m.npy") as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("stop")
+    np.testing.assert_array_equal(np.load(tmp_path / "m.npy"), ref)   # the old file kept
+    assert [p.name for p in tmp_path.iterdir()] == ["m.npy"]
 
 
 _WRITER = textwrap.dedent("""

@@ -11,26 +11,19 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from ganloc.cli import main
+from cli_helpers import run_cli, tiny_netvlad_weights
 from ganloc.data.images import read_rgb
 from ganloc.features import FeatureExtractor
 from ganloc.models import define_G, load_generator
-from ganloc.models.netvlad_weights import load_netvlad, vgg16_conv_indices
+from ganloc.models.netvlad_weights import load_netvlad
 
 torch.set_num_threads(1)
 
 SIZES = [(32, 32), (40, 48), (32, 32), (24, 36)]  # (H, W) of images 000 .. 003
-CH = [4, 4, 8, 8, 16, 16, 16, 32, 32, 32, 32, 32, 32]
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, list[str]]:
-    try:
-        rc = main(list(args))
-    except SystemExit as e:
-        rc = int(e.code or 0)
-    cap = capsys.readouterr()
-    return rc, cap.out, [ln for ln in cap.err.splitlines()
-                         if ln.strip() and not ln.startswith(("features:", "netvlad:", "["))]
+    return run_cli(capsys, *args, ignore=("features:", "netvlad:", "["))
 
 
 @pytest.fixture(autouse=True)
@@ -94,21 +87,8 @@ def test_extract_fused_folder(tmp_path: Path, capsys: Any, sizes: list[tuple[int
         np.testing.assert_allclose(got[i], fx.extract(read_rgb(f))["conv3"][0], atol=1e-5)
 
 
-def _netvlad_weights(path: Path) -> Path:
-    g = torch.Generator().manual_seed(0)
-    sd, cin = {}, 3
-    for i, cout in zip(vgg16_conv_indices(), CH):
-        sd[f"encoder.{i}.weight"] = torch.randn(cout, cin, 3, 3, generator=g) * 0.3
-        sd[f"encoder.{i}.bias"] = torch.zeros(cout)
-        cin = cout
-    sd["pool.conv.weight"] = torch.randn(3, 32, 1, 1, generator=g)
-    sd["pool.centroids"] = torch.rand(3, 32, generator=g)
-    torch.save({"state_dict": sd}, path)
-    return path
-
-
 def test_extract_netvlad_mixed_sizes(folder: Path, tmp_path: Path, capsys: Any) -> None:
-    w = _netvlad_weights(tmp_path / "Tiny.pth")
+    w = tiny_netvlad_weights(tmp_path / "Tiny.pth")
     out = tmp_path / "d.npy"
     rc, stdout, err = _run(capsys, "extract", "--method", "netvlad", "--checkpoint", str(w),
                            "--images", str(folder), "--out", str(out), "--image-size", "32",
@@ -126,7 +106,7 @@ def test_extract_folder_without_images(tmp_path: Path, capsys: Any) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "poses.csv").write_text("name,x,y,z,qw,qx,qy,qz\n")
-    w = _netvlad_weights(tmp_path / "Tiny.pth")
+    w = tiny_netvlad_weights(tmp_path / "Tiny.pth")
     rc, _, err = _run(capsys, "extract", "--method", "netvlad", "--checkpoint", str(w),
                       "--images", str(empty), "--out", str(tmp_path / "d.npy"))
     assert rc == 2 and len(err) == 1 and "no image files" in err[0] and str(empty) in err[0], err
@@ -142,7 +122,7 @@ def test_extract_stride0_weights_one_line(tmp_path: Path, capsys: Any, method: s
         torch.save({"model.1.weight": torch.zeros(1).expand(100000, 3, 7, 7),
                     "model.17.weight": torch.zeros(1).expand(3, 100000, 7, 7)}, w)
     else:
-        sd = torch.load(_netvlad_weights(tmp_path / "Tiny.pth"))["state_dict"]
+        sd = torch.load(tiny_netvlad_weights(tmp_path / "Tiny.pth"))["state_dict"]
         sd["pool.centroids"] = torch.zeros(1).expand(2_000_000, 32)
         sd["pool.conv.weight"] = torch.zeros(1).expand(2_000_000, 32, 1, 1)
         torch.save({"state_dict": sd}, w)

@@ -3,6 +3,8 @@ errors (exit 2) for every malformed input file or argument. In-process via ganlo
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -10,21 +12,15 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from ganloc.cli import main
+from cli_helpers import run_cli
 from ganloc.models import define_G
 
 torch.set_num_threads(1)
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, list[str]]:
-    try:
-        rc = main(list(args))
-    except SystemExit as e:  # argparse
-        rc = int(e.code or 0)
-    cap = capsys.readouterr()
     # extract's tqdm progress bar ("features: ...") is not an error line
-    return rc, cap.out, [ln for ln in cap.err.splitlines()
-                         if ln.strip() and not ln.startswith("features:")]
+    return run_cli(capsys, *args, ignore=("features:",))
 
 
 def _one_line_error(rc: int, err: list[str], fragment: str) -> None:
@@ -173,15 +169,24 @@ def _bad_file(path: Path, kind: str) -> None:
         raise AssertionError(kind)
 
 
-@pytest.mark.parametrize(("kind", "fragment"), [
+#: Files that are no float array, whatever their shape, and the one-line error's words: the
+#: same for every command (one loader, ganloc.utils.files.load_npy, reads them all).
+_NOT_FLOAT_NPY = [
     ("int32", "holds int32 values; expected float32 or float64"),
+    ("int", "holds int64 values; expected float32 or float64"),
+    ("bool", "holds bool values"),
     ("float16", "holds float16 values"),
     ("complex", "holds complex64 values"),
-    ("1-D", "has shape (1536,); expected ("),
-    ("4-D", "has shape (1, 6, 16, 16); expected ("),
     ("zero-byte", "is empty (0 bytes)"),
     ("npz", "is a .npz archive"),
     ("truncated", "is not a readable NumPy .npy file"),
+]
+
+
+@pytest.mark.parametrize(("kind", "fragment"), [
+    *_NOT_FLOAT_NPY,
+    ("1-D", "has shape (1536,); expected ("),
+    ("4-D", "has shape (1, 6, 16, 16); expected ("),
 ])
 def test_match_bad_inputs_are_one_line(maps: Path, capsys: Any, kind: str,
                                        fragment: str) -> None:
@@ -221,6 +226,20 @@ def test_type_error_from_the_core_is_one_line(maps: Path, capsys: Any,
     _one_line_error(rc, err, "q: expected a 2-D or 3-D array")
 
 
+def test_match_through_dask_without_dask_is_one_line(maps: Path) -> None:
+    args = ["match", str(maps / "q.npy"), str(maps / "db.npy"), "--out", str(maps / "b.npz"),
+            "--top-k", "2"]
+    code = ("import sys\nsys.modules['dask'] = None\nfrom ganloc.cli import main\n"
+            f"sys.exit(main({args!r}))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert [ln for ln in r.stderr.splitlines() if ln.strip()] == [
+        'ganloc: error: --scheduler / --out .zarr / --top-k / --block need Dask: pip install '
+        '"ganloc[distributed]" (import of dask halted; None in sys.modules)']
+    assert not (maps / "b.npz").exists()
+
+
 @pytest.fixture
 def scores(tmp_path: Path) -> Path:
     rng = np.random.default_rng(2)
@@ -230,10 +249,7 @@ def scores(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize(("kind", "fragment"), [
-    ("int", "holds int64 values; expected float32 or float64"),
-    ("bool", "holds bool values"),
-    ("zero-byte", "is empty (0 bytes)"),
-    ("npz", "is a .npz archive"),
+    *_NOT_FLOAT_NPY,
     ("1-D", "expected a (Q, D) score matrix"),
 ])
 def test_evaluate_bad_inputs_are_one_line(scores: Path, capsys: Any, kind: str,

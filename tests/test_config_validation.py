@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 import torch
-from ganloc.cli import main
+from cli_helpers import run_cli
 from ganloc.exceptions import ParameterError
 
 torch.set_num_threads(1)
@@ -66,11 +66,8 @@ def vgg_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, list[str]]:
-    try:
-        rc = main(list(args))
-    except SystemExit as e:  # argparse
-        rc = int(e.code or 0)
-    return rc, [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    rc, _, err = run_cli(capsys, *args)
+    return rc, err
 
 
 @pytest.fixture

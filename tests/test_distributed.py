@@ -266,6 +266,26 @@ def test_cli_match_scheduler_local(maps, tmp_path, capsys):
                           ref[:20])
 
 
+def test_dask_client_is_checked_before_anything_starts():
+    with gd.dask_client(None) as c:
+        assert c is None
+    with pytest.raises(ParameterError, match=r"^workers: only with scheduler local$"):
+        with gd.dask_client(None, 2):
+            pass
+    with pytest.raises(ParameterError, match=r"^--workers: must be in 1\.\.=\d+, got 0$"):
+        with gd.dask_client("local", 0, names=("--scheduler", "--workers")):
+            pass
+    with pytest.raises(ParameterError, match=r"^scheduler: expected 'local' or an address"):
+        with gd.dask_client("nohost"):
+            pass
+
+
+def test_dask_client_of_a_scheduler_is_closed_at_the_end(client):
+    with gd.dask_client(client.scheduler.address) as c:
+        assert c is not client and len(c.scheduler_info()["workers"]) == 2
+    assert c.status == "closed" and client.status == "running"
+
+
 def test_core_import_does_not_need_dask():
     code = ("import sys\nimport ganloc\nassert 'dask' not in sys.modules\n"
             "sys.modules['dask'] = None\n"

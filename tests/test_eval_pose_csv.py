@@ -10,22 +10,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from ganloc.cli import main
+from cli_helpers import run_cli
 from ganloc.data.folder import read_poses_csv
 from ganloc.evaluation.pose import check_poses, evaluate_poses, translation_errors
 from ganloc.exceptions import DatasetError, NonFiniteError, ParameterError
 from ganloc.geometry import normalize_quat, rotation_error_deg, stable_norm
 
 HEADER = "name,x,y,z,qw,qx,qy,qz\n"
-
-
-def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, list[str]]:
-    try:
-        rc = main(list(args))
-    except SystemExit as e:
-        rc = int(e.code or 0)
-    cap = capsys.readouterr()
-    return rc, cap.out, [ln for ln in cap.err.splitlines() if ln.strip()]
 
 
 def _csv(path: Path, rows: str, *, encoding: str = "utf-8") -> Path:
@@ -104,11 +95,11 @@ def test_read_poses_csv_utf16_names_the_file(tmp_path: Path) -> None:
 def test_eval_pose_cli_extreme_values(tmp_path: Path, capsys: Any) -> None:
     gt = _csv(tmp_path / "gt.csv", "a,0,0,0,1,0,0,0\nb,0,0,0,1,0,0,0\n")
     q = _csv(tmp_path / "q.csv", "a,0,0,0,1e200,1e200,0,0\nb,0,0,0,1,0,0,0\n")
-    rc, out, err = _run(capsys, "eval-pose", str(q), str(gt))
+    rc, out, err = run_cli(capsys, "eval-pose", str(q), str(gt))
     assert rc == 0 and err == [], err
     assert out.startswith("0.00 m, 45.00 deg (mean); 0.00 m, 45.00 deg (median)")
     x = _csv(tmp_path / "x.csv", "a,1e308,0,0,1,0,0,0\nb,1e308,0,0,1,0,0,0\n")
-    rc, out, err = _run(capsys, "eval-pose", str(x), str(gt))
+    rc, out, err = run_cli(capsys, "eval-pose", str(x), str(gt))
     assert rc == 0 and err == [], err
     assert out.startswith("1e+308 m, 0.00 deg (mean); 1e+308 m, 0.00 deg (median)"), out
 
@@ -118,7 +109,7 @@ def test_eval_pose_cli_header_only(tmp_path: Path, capsys: Any, which: str) -> N
     full = _csv(tmp_path / "full.csv", "a,0,0,0,1,0,0,0\n")
     empty = _csv(tmp_path / "empty.csv", "")
     args = (empty, full) if which == "predicted" else (full, empty)
-    rc, _, err = _run(capsys, "eval-pose", *map(str, args))
+    rc, _, err = run_cli(capsys, "eval-pose", *map(str, args))
     assert rc == 2 and len(err) == 1, err
     assert err[0].startswith("ganloc: error: ") and "empty.csv" in err[0], err
     assert "stack" not in err[0]
@@ -128,8 +119,8 @@ def test_eval_pose_cli_bom_and_utf16(tmp_path: Path, capsys: Any) -> None:
     gt = _csv(tmp_path / "gt.csv", "a,0,0,0,1,0,0,0\n")
     bom = tmp_path / "bom.csv"
     bom.write_bytes(b"\xef\xbb\xbf" + (HEADER + "a,3,4,0,1,0,0,0\n").encode())
-    rc, out, err = _run(capsys, "eval-pose", str(bom), str(gt))
+    rc, out, err = run_cli(capsys, "eval-pose", str(bom), str(gt))
     assert rc == 0 and out.startswith("5.00 m, 0.00 deg (mean)"), (out, err)
     u16 = _csv(tmp_path / "u16.csv", "a,0,0,0,1,0,0,0\n", encoding="utf-16")
-    rc, _, err = _run(capsys, "eval-pose", str(u16), str(gt))
+    rc, _, err = run_cli(capsys, "eval-pose", str(u16), str(gt))
     assert rc == 2 and len(err) == 1 and "u16.csv" in err[0], err

@@ -7,24 +7,9 @@ import sys
 
 import cv2
 import numpy as np
-import torch
+from cli_helpers import tiny_netvlad_weights
 from ganloc.data import load_folder
-from ganloc.models.netvlad_weights import load_netvlad, vgg16_conv_indices
-
-CH = [4, 4, 8, 8, 16, 16, 16, 32, 32, 32, 32, 32, 32]
-
-
-def _weights(path):
-    g = torch.Generator().manual_seed(0)
-    sd, cin = {}, 3
-    for i, cout in zip(vgg16_conv_indices(), CH):
-        sd[f"encoder.{i}.weight"] = torch.randn(cout, cin, 3, 3, generator=g) * 0.3
-        sd[f"encoder.{i}.bias"] = torch.zeros(cout)
-        cin = cout
-    sd["pool.conv.weight"] = torch.randn(3, 32, 1, 1, generator=g)
-    sd["pool.centroids"] = torch.rand(3, 32, generator=g)
-    torch.save({"state_dict": sd, "epoch": 1}, path)
-    return path
+from ganloc.models.netvlad_weights import load_netvlad
 
 
 def test_extract_netvlad(tmp_path, rng):
@@ -32,7 +17,7 @@ def test_extract_netvlad(tmp_path, rng):
     folder.mkdir(parents=True)
     for i in range(5):
         cv2.imwrite(str(folder / f"{i:03d}.png"), rng.integers(0, 255, (40, 48, 3), np.uint8))
-    w = _weights(tmp_path / "Tiny.pth.tar")
+    w = tiny_netvlad_weights(tmp_path / "Tiny.pth.tar", epoch=1)
     out = tmp_path / "d.npy"
     r = subprocess.run([sys.executable, "-m", "ganloc", "extract", "--method", "netvlad",
                         "--checkpoint", str(w), "--images", str(folder), "--out", str(out),

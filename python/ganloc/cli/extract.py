@@ -139,11 +139,7 @@ def _extract_netvlad(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``extract`` to the ``ganloc`` subparsers.
-
-    Args:
-        sub: The top-level parser's subparsers.
-    """
+    """Add ``extract`` to ``sub``, the ganloc subparsers."""
     sp = sub.add_parser("extract", help="fused feature maps (or NetVLAD descriptors) of a "
                         "folder of images", formatter_class=FMT)
     sp.add_argument("--method", default="fused", choices=["fused", "netvlad"],

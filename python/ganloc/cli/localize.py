@@ -151,11 +151,7 @@ def _cmd_eval_pose(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``map`` (``map build``), ``localize`` and ``eval-pose`` to the ``ganloc`` subparsers.
-
-    Args:
-        sub: The top-level parser's subparsers.
-    """
+    """Add ``map build``, ``localize`` and ``eval-pose`` to ``sub``, the ganloc subparsers."""
     sp = sub.add_parser("map", help="build a localization map of one traversal",
                         formatter_class=FMT)
     msub = sp.add_subparsers(dest="map_command", required=True, metavar="ACTION")

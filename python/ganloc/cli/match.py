@@ -103,11 +103,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``match`` and ``evaluate`` to the ``ganloc`` subparsers.
-
-    Args:
-        sub: The top-level parser's subparsers.
-    """
+    """Add ``match`` and ``evaluate`` to ``sub``, the ganloc subparsers."""
     sp = sub.add_parser("match", help="SSIM score matrix (or top-K) of two .npy stacks of maps",
                         formatter_class=FMT)
     sp.add_argument("queries", type=Path, help="(Q, H, W) .npy")

@@ -139,11 +139,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add the pipeline commands, ``config show`` and ``synth`` to the ``ganloc`` subparsers.
-
-    Args:
-        sub: The top-level parser's subparsers.
-    """
+    """Add the pipeline commands, ``config show``, ``synth`` to ``sub``, the ganloc subparsers."""
     for name, help_, preset, stop in _PIPELINE:
         sp = sub.add_parser(name, help=help_, description=help_, formatter_class=FMT)
         config_args(sp, preset)
