@@ -17,13 +17,14 @@ from ganloc.cli._common import FMT, config_args, resolve
 
 __all__ = ["register"]
 
-#: (command, help, default preset, last stage run).
+#: (command, help, default preset, the module of the last stage run; its ``NAME`` is read
+#: when the command runs, so that ``--help`` does not import the pipeline).
 _PIPELINE = (
     ("demo", "the whole protocol on ganloc's synthetic route, with a report "
              "(no arguments needed)", "cpu-demo", None),
     ("experiment", "the whole protocol on a dataset, with a report", None, None),
-    ("train-gan", "data + multi-condition CycleGAN training only", None, "train-gan"),
-    ("select-layer", "... + layer selection by F1 (Fig. 5)", None, "select-layer"),
+    ("train-gan", "data + multi-condition CycleGAN training only", None, "train_gan"),
+    ("select-layer", "... + layer selection by F1 (Fig. 5)", None, "select_layer"),
     ("train-pose", "... + place recognition + PoseNet training and evaluation", None, None),
 )
 
@@ -100,13 +101,23 @@ def _pipeline(args: argparse.Namespace) -> int:
         args.run_dir = run_dir  # named by main() if interrupted
         if main:
             print(f"run directory: {run_dir}", file=sys.stderr)
-        summary = run_pipeline(cfg, run_dir, stop_after=args.stop_after)
+        summary = run_pipeline(cfg, run_dir, stop_after=_stage_name(args.stop_after))
         if not main:
             return 0
         return _finish(args, summary, run_dir)
     finally:
         if lock is not None:
             lock.release()
+
+
+def _stage_name(module: Optional[str]) -> Optional[str]:
+    """The stage name of a stage module of :mod:`ganloc.pipeline.stages` (None = all)."""
+    if module is None:
+        return None
+    import importlib
+
+    name: str = importlib.import_module(f"ganloc.pipeline.stages.{module}").NAME
+    return name
 
 
 def _finish(args: argparse.Namespace, summary: dict[str, Any], run_dir: Path) -> int:
