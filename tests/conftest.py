@@ -65,3 +65,16 @@ def plateau_maps(n: int, levels: tuple[float, ...], noise: float, seed: int) -> 
     rows, cols = np.arange(64)[:, None] // 16, np.arange(64)[None, :] // 21
     maps = [np.asarray(levels)[r.integers(0, len(levels), (4, 4))][rows, cols] for _ in range(n)]
     return np.stack(maps) + noise * r.standard_normal((n, 64, 64))
+
+
+@pytest.fixture(scope="module")
+def tiny_features():
+    """A 1-block random generator with a 16 x 16 channel-sum read-out (for map tests)."""
+    import torch
+    from ganloc.localization import FusedFeatures, Readout
+    from ganloc.models import define_G
+
+    torch.manual_seed(0)
+    gen = define_G(ngf=4, n_blocks=1)
+    return FusedFeatures(gen, Readout(layers=("conv2",), image_size=32, out_size=16),
+                         generator_sha256="a" * 64, source="test", device="cpu")

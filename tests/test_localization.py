@@ -137,17 +137,6 @@ def _write_folder(root: Path, conds: dict[str, np.ndarray], poses: np.ndarray,
 
 
 @pytest.fixture(scope="module")
-def tiny_features() -> FusedFeatures:
-    import torch
-    from ganloc.models import define_G
-
-    torch.manual_seed(0)
-    gen = define_G(ngf=4, n_blocks=1)
-    return FusedFeatures(gen, Readout(layers=("conv2",), image_size=32, out_size=16),
-                         generator_sha256="a" * 64, source="test", device="cpu")
-
-
-@pytest.fixture(scope="module")
 def tiny_route(tmp_path_factory: pytest.TempPathFactory):
     from ganloc.data import load_folder
 

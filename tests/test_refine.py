@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from ganloc.exceptions import ParameterError
@@ -136,3 +138,44 @@ def test_from_settings_refuses_unknown_keys():
     assert DenseRefiner.from_settings({"huber": 0.3}).huber == 0.3
     with pytest.raises(ParameterError, match="unknown settings"):
         DenseRefiner.from_settings({"hubber": 0.3})
+
+
+def test_localizer_refines_against_a_map_with_depth(tmp_path, tiny_features):
+    """Map.build stores gray + depth; the localizer's refined pose beats the unrefined one."""
+    import cv2
+    from ganloc.data import load_folder, write_depth_png
+    from ganloc.data.folder import write_poses_csv
+    from ganloc.localization import Localizer, Map
+    from ganloc.localization.io import read_localizations, write_localizations
+
+    map_poses = np.stack([_pose([x, 2.0, 1.6], 0.05) for x in (-2.0, 0.0, 2.0, 4.0)])
+    root = tmp_path / "route"
+    (root / "summer" / "depth").mkdir(parents=True)
+    names = [f"{i:06d}.png" for i in range(len(map_poses))]
+    for nm, p in zip(names, map_poses):
+        g, d = _render(p)
+        cv2.imwrite(str(root / "summer" / nm), g)
+        write_depth_png(root / "summer" / "depth" / nm, d)
+    write_poses_csv(root / "summer" / "poses.csv", names, map_poses)
+    (root / "intrinsics.json").write_text(json.dumps(K.tolist()))
+    m = Map.build(load_folder(root), "summer", tiny_features, out=tmp_path / "map",
+                  progress=False)
+    assert m.has_dense and m.dense_gray.shape == (4, SIZE, SIZE)
+    # the depth PNG holds centimetres: the map holds what was read
+    np.testing.assert_allclose(m.dense_depth[1], _render(map_poses[1])[1], atol=0.006)
+    query, _ = _render(TRUE_POSE, gain=0.5, offset=90.0)
+    rgb = np.repeat(query[:, :, None], 3, axis=2)
+    # from retrieval + interpolation alone (no PnP): the start is the map's poses
+    plain = Localizer(m, tiny_features, verify=False, refine=False).localize(rgb)[0]
+    refined = Localizer(m, tiny_features, verify=False).localize(rgb)[0]
+    assert not plain.refined and refined.refined and refined.method == plain.method
+    assert _errors(refined.pose, TRUE_POSE)[0] < 0.02 < 0.2 < _errors(plain.pose, TRUE_POSE)[0]
+    assert Localizer(m, tiny_features).localize(rgb)[0].refined   # after PnP too
+    csv_path = write_localizations(tmp_path / "poses.csv", [plain, refined])
+    assert [r["refined"] for r in read_localizations(csv_path)] == ["0", "1"]
+    # a map built without them has nothing to refine with: the pose is the unrefined one
+    bare = Map.build(load_folder(root), "summer", tiny_features, dense=False, progress=False)
+    assert not bare.has_dense
+    again = Localizer(bare, tiny_features, verify=False).localize(rgb)[0]
+    assert not again.refined
+    np.testing.assert_array_equal(again.pose, plain.pose)
