@@ -22,17 +22,14 @@ named by digest), :mod:`~ganloc.localization.pnp` (local features, lifting, PnP)
 
 from ganloc.localization.features import BUNDLED_READOUT, FusedFeatures, MapError, Readout
 from ganloc.localization.io import CSV_HEADER, read_localizations, write_localizations
-from ganloc.localization.localizer import (
-    METHODS,
-    Localization,
-    LocalizationStream,
-    Localizer,
-    average_poses,
-)
+from ganloc.localization.localizer import METHODS, Localization, Localizer, average_poses
 from ganloc.localization.map import MAP_VERSION, Map
 from ganloc.localization.pnp import LocalFeatures, lift_keypoints, match_features, solve_pnp
+from ganloc.localization.refine import DenseRefiner
+from ganloc.localization.stream import LocalizationStream
 
 __all__ = [
+    "DenseRefiner",
     "BUNDLED_READOUT",
     "CSV_HEADER",
     "MAP_VERSION",

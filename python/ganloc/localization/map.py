@@ -43,7 +43,7 @@ from typing import Any, Mapping, Optional, Union
 import numpy as np
 
 from ganloc._logging import logger
-from ganloc.exceptions import DatasetError, ParameterError
+from ganloc.exceptions import DatasetError, ParameterError, ShapeError, check_ndim
 from ganloc.localization.features import FusedFeatures, MapError, Readout
 from ganloc.localization.pnp import LocalFeatures, lift_keypoints
 
@@ -517,6 +517,23 @@ class Map:
         src = self.manifest["source"]
         return (f"Map({len(self)} images of {src.get('route')}/{src.get('condition')}, "
                 f"{'with' if self.has_keypoints else 'without'} 3-D keypoints, {self.path})")
+
+
+def check_images(images: Any, size: tuple[int, int], name: str = "images") -> np.ndarray:
+    """``images`` as (N, H, W, 3) uint8 RGB of the map's ``size`` (a clear error if not)."""
+    a = np.asarray(images)
+    if a.dtype != np.uint8:
+        raise TypeError(f"{name}: expected uint8 RGB images, got dtype {a.dtype}")
+    if a.ndim == 3:
+        a = a[None]
+    check_ndim(a, name, 4, "(N, H, W, 3)")
+    if a.shape[-1] != 3:
+        raise ShapeError(f"{name}: expected (N, H, W, 3) RGB images, got shape {a.shape}")
+    if a.shape[1:3] != size:
+        raise ShapeError(f"{name}: images of {a.shape[1]} x {a.shape[2]} pixels; the map's "
+                         f"are {size[0]} x {size[1]} (the same camera is needed: resize "
+                         "them, or build the map at this size)")
+    return a
 
 
 def _depth(route: Any, condition: str, i: int, shape: tuple[int, int]) -> np.ndarray:

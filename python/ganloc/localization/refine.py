@@ -22,6 +22,7 @@ Conventions as in :mod:`ganloc.localization.pnp`: camera-to-world poses
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Sequence
@@ -131,9 +132,8 @@ class DenseRefiner:
     @classmethod
     def from_settings(cls, settings: Mapping[str, Any]) -> DenseRefiner:
         """From a ``[localize.refine]`` table (keys as the arguments; missing = default)."""
-        unknown = sorted(set(settings) - {"sigma", "floor", "huber", "max_points",
-                                          "grad_threshold", "iterations", "max_step",
-                                          "max_turn"})
+        known = {f.name for f in dataclasses.fields(cls)} - {"schedule"}
+        unknown = sorted(set(settings) - known)
         if unknown:
             raise ParameterError(f"refine: unknown settings {unknown}")
         return cls(**dict(settings))
