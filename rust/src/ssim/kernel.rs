@@ -93,6 +93,53 @@ pub(super) fn ssim_pixel<V: Simd>(
     a1.mul(a2).div_add(den, acc)
 }
 
+/// The vertical pass of output row `o` fused with the SSIM formula, added to the per-lane
+/// sums `total` (in `f64`) of one unit: `block(c)` gives the cross terms `w * (a'b')` of the
+/// [`CB`] outputs from column `c` (the kernel's vertical pass), `one(c)` that of output `c`
+/// alone. The pixels alternate between two accumulators (independent `div_add` chains).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn add_row<V: Simd>(
+    t: V::Token,
+    o: usize,
+    q: &PackedQuery,
+    grp: &PackedGroup,
+    g: Geom,
+    kc: &KernelConsts<'_>,
+    mean_b: V,
+    total: &mut [f64; LANES],
+    block: impl Fn(usize) -> [V; CB],
+    one: impl Fn(usize) -> [V; 1],
+) {
+    let wo = g.wo;
+    let qpx = &q.px[o * wo..(o + 1) * wo];
+    let gst = &grp.st[o * wo..(o + 1) * wo];
+    let mut row_acc = [V::splat(t, 0.0); 2];
+    let mut c = 0;
+    for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
+        for (j, vj) in block(c).into_iter().enumerate() {
+            row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
+        }
+        c += CB;
+    }
+    while c < wo {
+        let [v] = one(c);
+        row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
+        c += 1;
+    }
+    let mut lanes = [0.0f32; LANES];
+    row_acc[0].add(row_acc[1]).store(&mut lanes);
+    for l in 0..LANES {
+        total[l] += f64::from(lanes[l]);
+    }
+}
+
+/// The mean SSIM per lane of one unit, from its per-lane sums over the valid pixels.
+#[inline(always)]
+fn lane_means(total: &[f64; LANES], kc: &KernelConsts<'_>) -> Lane {
+    std::array::from_fn(|l| (total[l] * kc.inv_area) as f32)
+}
+
 /// Mean SSIM of one query against the maps of one group. `W` is the window side when known
 /// at compile time (0: use `kc.coef.len()`), so the common windows get fully unrolled loops.
 ///
@@ -176,33 +223,20 @@ pub(super) fn unit<const W: usize, V: Simd>(
         let rows = &ring[..(win - 1) * wo];
         let cs = (o + half) % hn;
         let centre = &hring[cs * wo..(cs + 1) * wo];
-        let qpx = &q.px[o * wo..(o + 1) * wo];
-        let gst = &grp.st[o * wo..(o + 1) * wo];
-        let mut row_acc = [V::splat(t, 0.0); 2];
-        let mut c = 0;
-        for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = taps::<CB, V>(t, coef, rows, |m| offs[m], c, centre);
-            for (j, vj) in v.into_iter().enumerate() {
-                row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
-            }
-            c += CB;
-        }
-        while c < wo {
-            let [v] = taps::<1, V>(t, coef, rows, |m| offs[m], c, centre);
-            row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
-            c += 1;
-        }
-        let mut lanes = [0.0f32; LANES];
-        row_acc[0].add(row_acc[1]).store(&mut lanes);
-        for l in 0..LANES {
-            total[l] += f64::from(lanes[l]);
-        }
+        add_row::<V>(
+            t,
+            o,
+            q,
+            grp,
+            g,
+            kc,
+            mean_b,
+            &mut total,
+            |c| taps::<CB, V>(t, coef, rows, |m| offs[m], c, centre),
+            |c| taps::<1, V>(t, coef, rows, |m| offs[m], c, centre),
+        );
     }
-    let mut out = [0.0f32; LANES];
-    for l in 0..LANES {
-        out[l] = (total[l] * kc.inv_area) as f32;
-    }
-    out
+    lane_means(&total, kc)
 }
 
 /// The scores of the queries `qs` against one group, one [`Lane`] per query; fewer when
@@ -288,33 +322,20 @@ pub(super) fn unit_plain<const W: usize, V: Simd>(
         }
         let offs = &offs[..win];
         let rows = &ring[..win * wo];
-        let qpx = &q.px[o * wo..(o + 1) * wo];
-        let gst = &grp.st[o * wo..(o + 1) * wo];
-        let mut row_acc = [V::splat(t, 0.0); 2];
-        let mut c = 0;
-        for (qb, gb) in qpx.as_chunks::<CB>().0.iter().zip(gst.as_chunks::<CB>().0) {
-            let v = weighted::<CB, 0, V>(t, w, rows, |k| offs[k], c);
-            for (j, vj) in v.into_iter().enumerate() {
-                row_acc[j % 2] = ssim_pixel(t, vj, &qb[j], &gb[j], mean_b, kc, row_acc[j % 2]);
-            }
-            c += CB;
-        }
-        while c < wo {
-            let [v] = weighted::<1, 0, V>(t, w, rows, |k| offs[k], c);
-            row_acc[0] = ssim_pixel(t, v, &qpx[c], &gst[c], mean_b, kc, row_acc[0]);
-            c += 1;
-        }
-        let mut lanes = [0.0f32; LANES];
-        row_acc[0].add(row_acc[1]).store(&mut lanes);
-        for l in 0..LANES {
-            total[l] += f64::from(lanes[l]);
-        }
+        add_row::<V>(
+            t,
+            o,
+            q,
+            grp,
+            g,
+            kc,
+            mean_b,
+            &mut total,
+            |c| weighted::<CB, 0, V>(t, w, rows, |k| offs[k], c),
+            |c| weighted::<1, 0, V>(t, w, rows, |k| offs[k], c),
+        );
     }
-    let mut out = [0.0f32; LANES];
-    for l in 0..LANES {
-        out[l] = (total[l] * kc.inv_area) as f32;
-    }
-    out
+    lane_means(&total, kc)
 }
 
 simd_dispatch! {
