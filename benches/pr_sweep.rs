@@ -5,6 +5,7 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use ndarray::{Array1, Array2};
 use std::hint::black_box;
+use std::sync::atomic::AtomicBool;
 
 use _core::pr::{
     binary_sweep, binary_sweep_binned, classify_matches, curve_from_sorted, key32, radix_sort, scan_rows, unkey32,
@@ -28,10 +29,13 @@ fn bench_flat(c: &mut Criterion) {
     g.sample_size(10);
     g.throughput(Throughput::Elements(n as u64));
     g.bench_function("exact", |b| {
-        b.iter(|| binary_sweep(black_box(s.view()), black_box(l.view()), true).expect("valid"))
+        b.iter(|| binary_sweep(black_box(s.view()), black_box(l.view()), true, &AtomicBool::new(false)).expect("valid"))
     });
     g.bench_function("binned_65536", |b| {
-        b.iter(|| binary_sweep_binned(black_box(s.view()), black_box(l.view()), true, 1 << 16).expect("valid"))
+        b.iter(|| {
+            binary_sweep_binned(black_box(s.view()), black_box(l.view()), true, 1 << 16, &AtomicBool::new(false))
+                .expect("valid")
+        })
     });
     let keys: Vec<u32> = s.iter().map(|&x| key32(x)).collect();
     g.bench_function("radix_sort_u32", |b| {
@@ -65,7 +69,7 @@ fn bench_matrix(c: &mut Criterion) {
     g.throughput(Throughput::Elements((nq * nd) as u64));
     g.bench_function("scan_rows+single_curve", |b| {
         b.iter(|| {
-            let r = scan_rows(black_box(s.view()), Some(&gt), true).expect("valid");
+            let r = scan_rows(black_box(s.view()), Some(&gt), true, &AtomicBool::new(false)).expect("valid");
             classify_matches(&r.best_index, &r.best_score, &gt, true).expect("valid").single_curve(true)
         })
     });

@@ -144,6 +144,20 @@ impl Threads {
     }
 }
 
+/// `Err(`[`GanlocError::Interrupted`]`)` once `stop` is set: the check that work run by
+/// [`Threads::install_polled`] makes between its pieces (chunks, rows, stages).
+///
+/// # Errors
+/// [`GanlocError::Interrupted`] when `stop` is set.
+#[inline]
+pub fn stopped(stop: &AtomicBool) -> Result<()> {
+    if stop.load(Ordering::Relaxed) {
+        Err(GanlocError::Interrupted)
+    } else {
+        Ok(())
+    }
+}
+
 /// Runs `f` on rayon's global pool (`threads = None`, all cores, or `RAYON_NUM_THREADS`)
 /// or on a cached pool with exactly `threads` workers.
 ///

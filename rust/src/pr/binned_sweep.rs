@@ -12,6 +12,8 @@
 //! [`Binned::max_recall_gap`] `= max_k positives(bin k) / n_relevant` in recall from the binned
 //! curve, and precision is bracketed by the two neighbouring binned points' counts.
 
+use std::sync::atomic::AtomicBool;
+
 use ndarray::{ArrayView1, ArrayView2};
 use rayon::prelude::*;
 
@@ -19,6 +21,7 @@ use super::curve::{check_flat, check_matrix, PrCurve, Sweep};
 use super::gt::{GroundTruth, Label, RowLabeler};
 use super::rows::Score;
 use crate::error::{GanlocError, Result};
+use crate::parallel::stopped;
 
 /// A binned curve and its error bound.
 #[derive(Clone, Debug, PartialEq)]
@@ -98,11 +101,13 @@ impl<T: Score> Items for Matrix<'_, T> {
     }
 }
 
-/// Runs `work(chunk, acc)` over all chunks with one accumulator per thread, then merges.
+/// Runs `work(chunk, acc)` over all chunks with one accumulator per thread, then merges
+/// (`stop` is checked before every chunk).
 fn per_thread<I: Items, A: Send>(
     items: &I,
     init: impl Fn() -> A + Sync,
     work: impl Fn(usize, &mut A) -> Result<()> + Sync,
+    stop: &AtomicBool,
 ) -> Result<Vec<A>> {
     let n = items.n_chunks();
     let groups = rayon::current_num_threads().max(1).min(n.max(1));
@@ -111,6 +116,7 @@ fn per_thread<I: Items, A: Send>(
         .map(|g| {
             let mut acc = init();
             for c in (g..n).step_by(groups) {
+                stopped(stop)?;
                 work(c, &mut acc)?;
             }
             Ok(acc)
@@ -118,7 +124,7 @@ fn per_thread<I: Items, A: Send>(
         .collect()
 }
 
-fn binned<I: Items>(items: &I, n_bins: usize, higher: bool) -> Result<Binned> {
+fn binned<I: Items>(items: &I, n_bins: usize, higher: bool, stop: &AtomicBool) -> Result<Binned> {
     if n_bins == 0 || n_bins > MAX_BINS {
         return Err(GanlocError::parameter(
             "binned",
@@ -134,6 +140,7 @@ fn binned<I: Items>(items: &I, n_bins: usize, higher: bool) -> Result<Binned> {
                 acc.1 = acc.1.max(e);
             })
         },
+        stop,
     )?;
     let lo = ranges.iter().map(|r| r.0).fold(f64::INFINITY, f64::min);
     let hi = ranges.iter().map(|r| r.1).fold(f64::NEG_INFINITY, f64::max);
@@ -175,6 +182,7 @@ fn binned<I: Items>(items: &I, n_bins: usize, higher: bool) -> Result<Binned> {
                 }
             })
         },
+        stop,
     )?;
     let (mut hp, mut hn) = (vec![0u64; n_bins], vec![0u64; n_bins]);
     for (p, n) in hists {
@@ -198,7 +206,8 @@ fn binned<I: Items>(items: &I, n_bins: usize, higher: bool) -> Result<Binned> {
     Ok(Binned { curve: PrCurve::from_sweep(s, tp), n_bins, max_bin_positives, max_recall_gap })
 }
 
-/// Binned version of [`super::binary_sweep`] (see the module docs for the error bound).
+/// Binned version of [`super::binary_sweep`] (see the module docs for the error bound;
+/// `stop` is checked per chunk).
 ///
 /// # Errors
 /// As [`super::binary_sweep`], plus [`GanlocError::Parameter`] for `n_bins` outside
@@ -208,9 +217,10 @@ pub fn binary_sweep_binned<T: Score>(
     labels: ArrayView1<'_, bool>,
     higher_is_better: bool,
     n_bins: usize,
+    stop: &AtomicBool,
 ) -> Result<Binned> {
     check_flat(scores.len(), labels.len())?;
-    binned(&Flat { s: scores, l: labels, higher: higher_is_better }, n_bins, higher_is_better)
+    binned(&Flat { s: scores, l: labels, higher: higher_is_better }, n_bins, higher_is_better, stop)
 }
 
 /// Binned version of [`super::multi_sweep`] (see the module docs for the error bound).
@@ -222,35 +232,31 @@ pub fn multi_sweep_binned<T: Score>(
     gt: &GroundTruth<'_>,
     higher_is_better: bool,
     n_bins: usize,
+    stop: &AtomicBool,
 ) -> Result<Binned> {
     let (nq, nd) = scores.dim();
     check_matrix(nq, nd, gt)?;
-    binned(&Matrix { s: scores, gt, higher: higher_is_better }, n_bins, higher_is_better)
+    binned(&Matrix { s: scores, gt, higher: higher_is_better }, n_bins, higher_is_better, stop)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::pr::binary_sweep;
+    use crate::testing::{go, xorshift};
     use ndarray::Array1;
 
     #[test]
     fn binned_points_are_exact_points() {
-        let mut s = 99u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut next = xorshift(99);
         let n = 20_000;
         let scores: Array1<f32> = (0..n).map(|_| ((next() >> 40) % 1000) as f32 / 37.0).collect();
         let labels: Array1<bool> = (0..n).map(|i| next() % 3 < 1 || i % 7 < 1).collect();
         for higher in [true, false] {
-            let exact = binary_sweep(scores.view(), labels.view(), higher).expect("ok");
+            let exact = binary_sweep(scores.view(), labels.view(), higher, &go()).expect("ok");
             let (etp, efp) = exact.counts().expect("ok");
             for nb in [1usize, 7, 100, 5000] {
-                let b = binary_sweep_binned(scores.view(), labels.view(), higher, nb).expect("ok");
+                let b = binary_sweep_binned(scores.view(), labels.view(), higher, nb, &go()).expect("ok");
                 assert_eq!(b.curve.n_relevant, exact.n_relevant);
                 for (i, &t) in b.curve.thresholds.iter().enumerate() {
                     // the exact point: most permissive exact threshold passing t... i.e. the
@@ -273,6 +279,6 @@ mod tests {
                 }
             }
         }
-        assert!(binary_sweep_binned(scores.view(), labels.view(), true, 0).is_err());
+        assert!(binary_sweep_binned(scores.view(), labels.view(), true, 0, &go()).is_err());
     }
 }

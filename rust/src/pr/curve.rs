@@ -258,13 +258,7 @@ mod tests {
 
     #[test]
     fn parallel_curve_equals_sequential_count() {
-        let mut st = 7u64;
-        let mut next = || {
-            st ^= st << 13;
-            st ^= st >> 7;
-            st ^= st << 17;
-            st
-        };
+        let mut next = crate::testing::xorshift(7);
         for levels in [3u64, 1000, 1 << 40] {
             let mut pos: Vec<u64> = (0..150_000).map(|_| next() % levels).collect();
             let mut neg: Vec<u64> = (0..90_000).map(|_| next() % levels).collect();

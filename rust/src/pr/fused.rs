@@ -12,6 +12,8 @@
 //! radix passes and a two-array merge by one full pass plus in-cache work. When the items do
 //! not fit, the sweep falls back to sorting positives and negatives separately and merging.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use rayon::prelude::*;
 
 use super::gt::{GroundTruth, Label, RowLabeler};
@@ -22,6 +24,7 @@ const FINE_BITS: u32 = 16;
 use super::curve::{sort_and_curve, split_many, with_slot, PrCurve, Sweep};
 use super::rows::Score;
 use crate::error::{GanlocError, Result};
+use crate::parallel::stopped;
 
 /// A set of labelled items, visited chunk by chunk (chunks may be visited in parallel).
 pub(crate) trait KeySource: Sync {
@@ -108,28 +111,37 @@ fn first_error<T>(rs: Vec<Result<T>>) -> Result<Vec<T>> {
     rs.into_iter().collect()
 }
 
-/// The exact curve of `src` (recall denominator: its number of positives).
+/// The first pass: per chunk, its key range and its items and positives (`par`: chunks in
+/// parallel).
+fn chunk_stats<S: KeySource>(src: &S, par: bool, stop: &AtomicBool) -> Result<Vec<Stats>> {
+    let one = |c: usize| {
+        stopped(stop)?;
+        let mut st = Stats { lo: u64::MAX, hi: 0, n: 0, n_pos: 0 };
+        src.visit(c, |k, y| {
+            let k = k.to_u64();
+            st.lo = st.lo.min(k);
+            st.hi = st.hi.max(k);
+            st.n += 1;
+            st.n_pos += usize::from(y);
+        })?;
+        Ok(st)
+    };
+    let nch = src.n_chunks();
+    first_error(if par { (0..nch).into_par_iter().map(one).collect() } else { (0..nch).map(one).collect() })
+}
+
+/// The exact curve of `src` (recall denominator: its number of positives). `stop` is
+/// checked per chunk, per bucket and between the passes.
 ///
 /// # Errors
-/// The first error of [`KeySource::visit`] in chunk order.
-pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Sync) -> Result<PrCurve> {
-    let nch = src.n_chunks();
-    let stats = first_error(
-        (0..nch)
-            .into_par_iter()
-            .map(|c| {
-                let mut st = Stats { lo: u64::MAX, hi: 0, n: 0, n_pos: 0 };
-                src.visit(c, |k, y| {
-                    let k = k.to_u64();
-                    st.lo = st.lo.min(k);
-                    st.hi = st.hi.max(k);
-                    st.n += 1;
-                    st.n_pos += usize::from(y);
-                })?;
-                Ok(st)
-            })
-            .collect(),
-    )?;
+/// The first error of [`KeySource::visit`] in chunk order; [`GanlocError::Interrupted`]
+/// when `stop` was set.
+pub(crate) fn curve<S: KeySource>(
+    src: &S,
+    threshold: impl Fn(S::K) -> f64 + Sync,
+    stop: &AtomicBool,
+) -> Result<PrCurve> {
+    let stats = chunk_stats(src, true, stop)?;
     let n: usize = stats.iter().map(|s| s.n).sum();
     let n_pos: usize = stats.iter().map(|s| s.n_pos).sum();
     if n == 0 {
@@ -139,7 +151,7 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
     let hi = stats.iter().map(|s| s.hi).max().unwrap_or(0);
     let bits = 64 - (hi - lo).leading_zeros(); // bits of the largest relative key
     if bits + 1 > S::K::BITS {
-        return separate(src, &stats, threshold);
+        return separate(src, &stats, threshold, stop);
     }
     // Items, in chunk order.
     let lens: Vec<usize> = stats.iter().map(|s| s.n).collect();
@@ -149,6 +161,7 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
             .into_par_iter()
             .enumerate()
             .map(|(c, out)| {
+                stopped(stop)?;
                 let mut i = 0;
                 src.visit(c, |k, y| {
                     out[i] = S::K::from_u64(((k.to_u64() - lo) << 1) | u64::from(y));
@@ -179,6 +192,7 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
                 a
             },
         );
+    stopped(stop)?;
     let target = n.div_ceil(RADIX);
     let mut table = vec![0u16; 1 << FINE_BITS];
     let (mut bucket, mut acc) = (0usize, 0usize);
@@ -193,10 +207,14 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
     let mut sorted = vec![S::K::default(); n];
     let bucket_lens = scatter_by(&items, &mut sorted, chunk, |x| usize::from(table[(x.to_u64() >> shift) as usize]));
     drop(items);
-    // Sort and count each bucket.
+    stopped(stop)?;
+    // Sort and count each bucket (all skipped once `stop` is set: the counts are then unused).
     let counts: Vec<(usize, usize)> = split_many(&mut sorted, &bucket_lens)
         .into_par_iter()
         .map(|b| {
+            if stop.load(Ordering::Relaxed) {
+                return (0, 0);
+            }
             sort_bucket(b);
             let (mut distinct, mut pos, mut i) = (0usize, 0usize, 0usize);
             while i < b.len() {
@@ -210,6 +228,7 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
             (distinct, pos)
         })
         .collect();
+    stopped(stop)?;
     let out_lens: Vec<usize> = counts.iter().map(|c| c.0).collect();
     let total: usize = out_lens.iter().sum();
     // Items and positives before each bucket.
@@ -255,6 +274,9 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
             .into_par_iter()
             .map(|((((th, pr), re), b), (nb, pb))| {
                 let mut tail = Vec::new();
+                if stop.load(Ordering::Relaxed) {
+                    return tail;
+                }
                 let (mut seen, mut seen_pos) = (nb, pb);
                 let mut i = 0;
                 for o in 0..th.len() {
@@ -278,6 +300,7 @@ pub(crate) fn curve<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Syn
             .collect();
         c.fp_tail = tails.concat();
     }
+    stopped(stop)?;
     c.precision[total] = 1.0;
     c.recall[total] = 0.0;
     Ok(c)
@@ -330,8 +353,14 @@ fn sort_bucket<K: RadixKey>(b: &mut [K]) {
     }
 }
 
-/// Fallback: keys of positives and negatives sorted separately, then merged.
-fn separate<S: KeySource>(src: &S, stats: &[Stats], threshold: impl Fn(S::K) -> f64 + Sync) -> Result<PrCurve> {
+/// Fallback: keys of positives and negatives sorted separately, then merged (`stop` is
+/// checked per chunk of the pass that collects them).
+fn separate<S: KeySource>(
+    src: &S,
+    stats: &[Stats],
+    threshold: impl Fn(S::K) -> f64 + Sync,
+    stop: &AtomicBool,
+) -> Result<PrCurve> {
     let n_pos: Vec<usize> = stats.iter().map(|s| s.n_pos).collect();
     let n_neg: Vec<usize> = stats.iter().map(|s| s.n - s.n_pos).collect();
     let (tp_all, tn_all): (usize, usize) = (n_pos.iter().sum(), n_neg.iter().sum());
@@ -343,6 +372,7 @@ fn separate<S: KeySource>(src: &S, stats: &[Stats], threshold: impl Fn(S::K) -> 
             .zip(split_many(&mut neg[..tn_all], &n_neg))
             .enumerate()
             .map(|(c, (pd, nd))| {
+                stopped(stop)?;
                 let (mut i, mut j) = (0usize, 0usize);
                 src.visit(c, |k, y| {
                     if y {
@@ -362,34 +392,19 @@ fn separate<S: KeySource>(src: &S, stats: &[Stats], threshold: impl Fn(S::K) -> 
 /// The separate-sort path on any input (for tests comparing both paths).
 #[cfg(test)]
 pub(crate) fn curve_separate<S: KeySource>(src: &S, threshold: impl Fn(S::K) -> f64 + Sync) -> Result<PrCurve> {
-    let stats = first_error(
-        (0..src.n_chunks())
-            .map(|c| {
-                let mut st = Stats { lo: 0, hi: 0, n: 0, n_pos: 0 };
-                src.visit(c, |_, y| {
-                    st.n += 1;
-                    st.n_pos += usize::from(y);
-                })?;
-                Ok(st)
-            })
-            .collect(),
-    )?;
-    separate(src, &stats, threshold)
+    let go = AtomicBool::new(false);
+    let stats = chunk_stats(src, false, &go)?;
+    separate(src, &stats, threshold, &go)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{go, xorshift};
 
     #[test]
     fn fused_equals_separate() {
-        let mut st = 11u64;
-        let mut next = || {
-            st ^= st << 13;
-            st ^= st >> 7;
-            st ^= st << 17;
-            st
-        };
+        let mut next = xorshift(11);
         // narrow, wide (both signs), tie-heavy and huge-range f32 data; sizes around the chunking
         for kind in 0..6 {
             for &n in &[1usize, 1000, 70_000, 300_000] {
@@ -410,7 +425,7 @@ mod tests {
                 for higher in [true, false] {
                     let src = Flat { s: &s, l: &l, higher };
                     let thr = |k| f32::threshold(k, higher);
-                    let a = curve(&src, thr).expect("ok");
+                    let a = curve(&src, thr, &go()).expect("ok");
                     let b = curve_separate(&src, thr).expect("ok");
                     let ctx = format!("kind={kind} n={n} higher={higher}");
                     assert_eq!(
@@ -430,7 +445,7 @@ mod tests {
         s[CHUNK + 5] = f64::NAN;
         s[2 * CHUNK + 1] = f64::INFINITY;
         let l = vec![true; s.len()];
-        match curve(&Flat { s: &s, l: &l, higher: true }, |k| f64::threshold(k, true)) {
+        match curve(&Flat { s: &s, l: &l, higher: true }, |k| f64::threshold(k, true), &go()) {
             Err(GanlocError::NonFinite { msg, .. }) => assert!(msg.contains(&format!("index {}", CHUNK + 5)), "{msg}"),
             other => panic!("expected NonFinite, got {other:?}"),
         }

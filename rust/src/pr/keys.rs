@@ -256,13 +256,7 @@ mod tests {
 
     #[test]
     fn radix_sort_matches_std() {
-        let mut s = 0x1234_5678_9abc_def1u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut next = crate::testing::xorshift(0x1234_5678_9abc_def1);
         for &n in &[0usize, 1, 100, 5000, 70_000, 300_001] {
             // full 64-bit keys, f32-like keys (low bits zero) and heavy ties
             for kind in 0..3 {

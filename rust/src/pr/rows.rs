@@ -2,6 +2,7 @@
 //! rayon task.
 
 use std::borrow::Cow;
+use std::sync::atomic::AtomicBool;
 
 use ndarray::parallel::prelude::*;
 use ndarray::{ArrayView2, Axis};
@@ -9,6 +10,7 @@ use ndarray::{ArrayView2, Axis};
 use super::gt::GroundTruth;
 use super::keys::{key, key32, unkey, unkey32, RadixKey};
 use crate::error::{GanlocError, Result};
+use crate::parallel::stopped;
 
 /// A score element type (`f32` or `f64`); comparisons are done in `f64`, sorting on keys of
 /// the type's own width.
@@ -144,14 +146,17 @@ fn scan_row<T: Score>(q: usize, row: &[T], hard: &[i64], soft: &[i64], higher: b
 ///
 /// Without `gt`, `rank` is all −1. The best match is the largest score (`higher_is_better`)
 /// or the smallest one, the lowest database index among ties (NumPy's `argmax`/`argmin`).
+/// `stop` is checked before every row.
 ///
 /// # Errors
 /// [`GanlocError::Shape`] for an empty matrix or when `gt` is not Q × D;
-/// [`GanlocError::NonFinite`] for a NaN or infinite score (the first one in row order).
+/// [`GanlocError::NonFinite`] for a NaN or infinite score (the first one in row order);
+/// [`GanlocError::Interrupted`] when `stop` was set.
 pub fn scan_rows<T: Score>(
     scores: ArrayView2<'_, T>,
     gt: Option<&GroundTruth<'_>>,
     higher_is_better: bool,
+    stop: &AtomicBool,
 ) -> Result<RowScan> {
     let (nq, nd) = scores.dim();
     if nq == 0 || nd == 0 {
@@ -167,6 +172,7 @@ pub fn scan_rows<T: Score>(
         .into_par_iter()
         .enumerate()
         .map(|(q, r)| {
+            stopped(stop)?;
             let row = row_slice(r);
             let (hard, soft): (&[i64], &[i64]) = match gt {
                 Some(g) => (g.hard_row(q), g.soft_row(q)),
@@ -189,18 +195,19 @@ pub fn scan_rows<T: Score>(
     Ok(out)
 }
 
-/// Best database index and its score per query (see [`scan_rows`]).
+/// Best database index and its score per query (see [`scan_rows`]; not interruptible).
 ///
 /// # Errors
 /// As [`scan_rows`].
 pub fn best_matches<T: Score>(scores: ArrayView2<'_, T>, higher_is_better: bool) -> Result<(Vec<i64>, Vec<f64>)> {
-    let s = scan_rows(scores, None, higher_is_better)?;
+    let s = scan_rows(scores, None, higher_is_better, &AtomicBool::new(false))?;
     Ok((s.best_index, s.best_score))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::go;
     use ndarray::array;
 
     #[test]
@@ -211,15 +218,15 @@ mod tests {
         //     soft {3} makes j=3 ignored -> rank 0 with soft
         // q2: no hard match
         let gt = GroundTruth::new(3, 4, &[0, 1, 3, 3], &[2, 0, 1], &[0, 0, 0, 0], &[]).expect("valid");
-        let r = scan_rows(s.view(), Some(&gt), true).expect("ok");
+        let r = scan_rows(s.view(), Some(&gt), true, &go()).expect("ok");
         assert_eq!(r.best_index, vec![1, 3, 0]);
         assert_eq!(r.best_score, vec![0.9f32 as f64, 0.7f32 as f64, 0.0]);
         assert_eq!(r.rank, vec![1, 1, -1]);
         let gts = GroundTruth::new(3, 4, &[0, 1, 3, 3], &[2, 0, 1], &[0, 0, 1, 1], &[3]).expect("valid");
-        let r = scan_rows(s.view(), Some(&gts), true).expect("ok");
+        let r = scan_rows(s.view(), Some(&gts), true, &go()).expect("ok");
         assert_eq!(r.rank, vec![1, 0, -1]);
         // lower is better: argmin, lowest index
-        let r = scan_rows(s.view(), Some(&gt), false).expect("ok");
+        let r = scan_rows(s.view(), Some(&gt), false, &go()).expect("ok");
         assert_eq!(r.best_index, vec![0, 2, 0]);
         // q0: hard {2} = 0.9, ahead: 0.1, 0.3 and j=1 (0.9, lower index) -> 3
         assert_eq!(r.rank, vec![3, 1, -1]);

@@ -2,6 +2,7 @@
 //! curve types and builders they share with `fused` are in `curve`.
 
 use std::borrow::Cow;
+use std::sync::atomic::AtomicBool;
 
 use ndarray::{ArrayView1, ArrayView2};
 
@@ -13,39 +14,45 @@ use crate::error::{GanlocError, Result};
 
 /// Exact curve of flat `(scores, labels)`: `sklearn.metrics.precision_recall_curve(labels,
 /// scores)` for `higher_is_better`, and the same on the negated scores otherwise (thresholds
-/// reported as given). The recall denominator is the number of positive labels.
+/// reported as given). The recall denominator is the number of positive labels. `stop` is
+/// checked throughout (as [`crate::parallel::Threads::install_polled`] sets it).
 ///
 /// # Errors
 /// [`GanlocError::Shape`] for empty or different-length inputs; [`GanlocError::NonFinite`]
-/// for a NaN or infinite score (the first one).
+/// for a NaN or infinite score (the first one); [`GanlocError::Interrupted`] when `stop`
+/// was set.
 pub fn binary_sweep<T: Score>(
     scores: ArrayView1<'_, T>,
     labels: ArrayView1<'_, bool>,
     higher_is_better: bool,
+    stop: &AtomicBool,
 ) -> Result<PrCurve> {
     check_flat(scores.len(), labels.len())?;
     let s = scores.as_slice().map(Cow::Borrowed).unwrap_or_else(|| Cow::Owned(scores.to_vec()));
     let l = labels.as_slice().map(Cow::Borrowed).unwrap_or_else(|| Cow::Owned(labels.to_vec()));
-    fused::curve(&fused::Flat { s: &s, l: &l, higher: higher_is_better }, |k| T::threshold(k, higher_is_better))
+    let src = fused::Flat { s: &s, l: &l, higher: higher_is_better };
+    fused::curve(&src, |k| T::threshold(k, higher_is_better), stop)
 }
 
 /// Exact all-pairs ("multi") curve of a Q × D score matrix: every pair is an item, hard pairs
 /// are positives, soft-only pairs are dropped. Equal to scikit-learn's
 /// `precision_recall_curve(hard[keep], scores[keep])` with `keep` the non-ignored pairs; the
-/// recall denominator is the number of hard pairs.
+/// recall denominator is the number of hard pairs. `stop` as in [`binary_sweep`].
 ///
 /// # Errors
 /// [`GanlocError::Shape`] for an empty matrix or a mismatched `gt`;
 /// [`GanlocError::NonFinite`] for a NaN or infinite score on a non-ignored pair (the first
-/// one in row order).
+/// one in row order); [`GanlocError::Interrupted`] when `stop` was set.
 pub fn multi_sweep<T: Score>(
     scores: ArrayView2<'_, T>,
     gt: &GroundTruth<'_>,
     higher_is_better: bool,
+    stop: &AtomicBool,
 ) -> Result<PrCurve> {
     let (nq, nd) = scores.dim();
     check_matrix(nq, nd, gt)?;
-    fused::curve(&fused::Matrix { s: scores, gt, higher: higher_is_better }, |k| T::threshold(k, higher_is_better))
+    let src = fused::Matrix { s: scores, gt, higher: higher_is_better };
+    fused::curve(&src, |k| T::threshold(k, higher_is_better), stop)
 }
 
 /// Per-query outcome of a one-match-per-query method.
@@ -153,6 +160,7 @@ pub fn classify_matches(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::go;
     use ndarray::array;
 
     fn close(a: &[f64], b: &[f64]) {
@@ -165,8 +173,9 @@ mod tests {
     #[test]
     fn binary_matches_sklearn_docstring_example() {
         // sklearn: y_true [0,0,1,1], scores [0.1,0.4,0.35,0.8]
-        let c = binary_sweep(array![0.1f64, 0.4, 0.35, 0.8].view(), array![false, false, true, true].view(), true)
-            .expect("ok");
+        let c =
+            binary_sweep(array![0.1f64, 0.4, 0.35, 0.8].view(), array![false, false, true, true].view(), true, &go())
+                .expect("ok");
         close(&c.precision, &[0.5, 2.0 / 3.0, 0.5, 1.0, 1.0]);
         close(&c.recall, &[1.0, 1.0, 0.5, 0.5, 0.0]);
         close(&c.thresholds, &[0.1, 0.35, 0.4, 0.8]);
@@ -176,11 +185,13 @@ mod tests {
     #[test]
     fn ties_cross_together_and_lower_is_better() {
         // scores 1,1,2 ; labels T,F,T -> thresholds [1,2]; at 1: tp 2 fp 1; at 2: tp 1 fp 0
-        let c = binary_sweep(array![1.0f32, 1.0, 2.0].view(), array![true, false, true].view(), true).expect("ok");
+        let c =
+            binary_sweep(array![1.0f32, 1.0, 2.0].view(), array![true, false, true].view(), true, &go()).expect("ok");
         assert_eq!(c.thresholds, vec![1.0, 2.0]);
         assert_eq!(c.counts().expect("ok"), (vec![2, 1], vec![1, 0]));
         // distances: the same data negated must give the same counts, thresholds as given
-        let d = binary_sweep(array![-1.0f32, -1.0, -2.0].view(), array![true, false, true].view(), false).expect("ok");
+        let d = binary_sweep(array![-1.0f32, -1.0, -2.0].view(), array![true, false, true].view(), false, &go())
+            .expect("ok");
         assert_eq!(d.thresholds, vec![-1.0, -2.0]);
         assert_eq!((d.counts().expect("ok"), d.precision, d.recall), (c.counts().expect("ok"), c.precision, c.recall));
     }
@@ -190,15 +201,15 @@ mod tests {
         let s = array![[0.9f64, 0.8, 0.1], [0.7, 0.6, 0.5]];
         // hard: (0,0), (1,1); soft: (0,1) and (1,1) (the latter is hard: stays hard)
         let gt = GroundTruth::new(2, 3, &[0, 1, 2], &[0, 1], &[0, 1, 2], &[1, 1]).expect("valid");
-        let c = multi_sweep(s.view(), &gt, true).expect("ok");
+        let c = multi_sweep(s.view(), &gt, true, &go()).expect("ok");
         // items: 0.9 P, 0.1 N, 0.7 N, 0.6 P, 0.5 N
         close(&c.thresholds, &[0.1, 0.5, 0.6, 0.7, 0.9]);
         assert_eq!(c.counts().expect("ok"), (vec![2, 2, 2, 1, 1], vec![3, 2, 1, 1, 0]));
         assert_eq!(c.n_relevant, 2);
         let bad = array![[0.9f64, f64::NAN, 0.1], [0.7, 0.6, 0.5]];
-        assert!(multi_sweep(bad.view(), &gt, true).is_ok(), "NaN on an ignored pair is never read");
+        assert!(multi_sweep(bad.view(), &gt, true, &go()).is_ok(), "NaN on an ignored pair is never read");
         let bad = array![[0.9f64, 0.2, f64::NAN], [0.7, 0.6, 0.5]];
-        assert!(matches!(multi_sweep(bad.view(), &gt, true), Err(GanlocError::NonFinite { .. })));
+        assert!(matches!(multi_sweep(bad.view(), &gt, true, &go()), Err(GanlocError::NonFinite { .. })));
     }
 
     #[test]
@@ -225,5 +236,20 @@ mod tests {
         assert!(classify_matches(&[-2, 0, 0, 0], &conf, &gt, true).is_err());
         assert!(classify_matches(&[0, 0, 0], &conf[..3], &gt, true).is_err());
         assert!(classify_matches(&[0, 0, 0, 0], &[f64::NAN, 0.0, 0.0, 0.0], &gt, true).is_err());
+    }
+
+    #[test]
+    fn a_set_stop_interrupts_every_sweep() {
+        use crate::pr::{binary_sweep_binned, multi_sweep_binned, scan_rows};
+        let stop = AtomicBool::new(true);
+        let s = array![[0.9f64, 0.8], [0.7, 0.6]];
+        let gt = GroundTruth::new(2, 2, &[0, 1, 2], &[0, 1], &[0, 0, 0], &[]).expect("valid");
+        let (f, l) = (array![0.5f32, 0.2], array![true, false]);
+        let int = |e: GanlocError| assert_eq!(e, GanlocError::Interrupted);
+        int(multi_sweep(s.view(), &gt, true, &stop).expect_err("stopped"));
+        int(multi_sweep_binned(s.view(), &gt, true, 8, &stop).expect_err("stopped"));
+        int(binary_sweep(f.view(), l.view(), true, &stop).expect_err("stopped"));
+        int(binary_sweep_binned(f.view(), l.view(), true, 8, &stop).expect_err("stopped"));
+        int(scan_rows(s.view(), Some(&gt), true, &stop).expect_err("stopped"));
     }
 }
