@@ -54,8 +54,10 @@ def test_core_results_are_named_objects():
     scan = core.pr_scan_rows(s, None)
     assert isinstance(scan, core.RowScan)
     assert np.array_equal(scan.best_index, s.argmax(axis=1))
-    gt = (6, 8, np.arange(7, dtype=np.int64), np.arange(6, dtype=np.int64),
-          np.zeros(7, np.int64), np.zeros(0, np.int64))
+    gt = core.GroundTruth(6, 8, np.arange(7, dtype=np.int64), np.arange(6, dtype=np.int64),
+                          np.zeros(7, np.int64), np.zeros(0, np.int64))
+    with pytest.raises(TypeError):  # ground truth crosses as its class, not a 6-tuple
+        core.pr_multi_curve(s, (6, 8, *([np.zeros(7, np.int64)] * 4)))
     multi = core.pr_multi_curve(s, gt, binned=16)
     assert isinstance(multi, core.Curve) and multi.max_recall_gap is not None
     assert multi.precision.shape == multi.recall.shape == (len(multi.thresholds) + 1,)

@@ -7,12 +7,12 @@ import numpy.typing as npt
 
 __version__: str
 __all__ = [
-    "Curve", "FlowMatch", "GanlocValueError", "NonFiniteError", "ParameterError", "RowScan",
-    "SeqSearch", "SeqStep", "ShapeError", "SsimOptions", "__version__",
+    "Curve", "FlowMatch", "GanlocValueError", "GroundTruth", "NonFiniteError", "ParameterError",
+    "RowScan", "SeqSearch", "SeqStep", "ShapeError", "SsimOptions", "__version__",
     "default_threads", "enhance_contrast_inplace", "flow_match", "pr_binary_curve", "pr_counts",
     "pr_matches_curve", "pr_multi_curve", "pr_scan_rows", "prepare_database", "sad_matrix",
-    "score_matrix", "score_prepared",
-    "seqslam_search", "seqslam_search_last", "seqslam_velocities", "simd_kernel", "ssim",
+    "score_matrix", "score_prepared", "seqslam_search", "seqslam_search_last",
+    "seqslam_velocities", "simd_kernel", "ssim",
 ]
 
 class GanlocValueError(ValueError): ...
@@ -72,7 +72,19 @@ def simd_kernel() -> str: ...
 # --- pr (rust/src/pr.rs) --- public API: ganloc.evaluation.metrics
 _I64 = npt.NDArray[np.int64]
 _F64 = npt.NDArray[np.float64]
-_GtArgs = tuple[int, int, _I64, _I64, _I64, _I64]
+
+@final
+class GroundTruth:
+    """Hard and soft ground truth as CSR patterns (checked where they are used)."""
+    def __new__(
+        cls,
+        n_queries: int,
+        n_db: int,
+        hard_indptr: _I64,
+        hard_indices: _I64,
+        soft_indptr: _I64,
+        soft_indices: _I64,
+    ) -> GroundTruth: ...
 
 @final
 class Curve:
@@ -108,7 +120,7 @@ class RowScan:
 
 def pr_scan_rows(
     scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
-    gt: Optional[_GtArgs] = None,
+    gt: Optional[GroundTruth] = None,
     *,
     higher_is_better: bool = True,
     threads: Optional[int] = None,
@@ -116,14 +128,14 @@ def pr_scan_rows(
 def pr_matches_curve(
     best_index: npt.NDArray[np.int64] | npt.NDArray[np.uint64],
     confidence: npt.NDArray[np.float64],
-    gt: _GtArgs,
+    gt: GroundTruth,
     *,
     higher_is_better: bool = True,
     protocol: Literal["single", "vprbench"] = "single",
 ) -> Curve: ...
 def pr_multi_curve(
     scores: npt.NDArray[np.float32] | npt.NDArray[np.float64],
-    gt: _GtArgs,
+    gt: GroundTruth,
     *,
     higher_is_better: bool = True,
     binned: Optional[int] = None,

@@ -2,12 +2,16 @@
 //!
 //! One submodule per core module (`python/ssim.rs`, ...), each with a `register` function.
 
+use std::sync::atomic::AtomicBool;
+
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 
 use crate::error::GanlocError;
+use crate::parallel::Threads;
 
 mod args;
+mod flow;
 mod pr;
 mod seqslam;
 mod ssim;
@@ -54,6 +58,17 @@ where
     }
 }
 
+/// [`run_detached`] for a core computation that runs on the caller's pool and checks a stop
+/// flag (the PR sweeps): `f(stop)` runs on `pool` ([`Threads::install_polled`]) while this
+/// thread polls for Ctrl-C.
+pub(crate) fn run_polled<R, F>(py: Python<'_>, pool: &Threads, f: F) -> PyResult<R>
+where
+    R: Send,
+    F: FnOnce(&AtomicBool) -> crate::Result<R> + Send,
+{
+    run_detached(py, |keep_going| pool.install_polled(keep_going, f)?)
+}
+
 /// The number of threads `threads=None` uses.
 #[pyfunction]
 fn default_threads() -> usize {
@@ -72,5 +87,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     ssim::register(m)?;
     pr::register(m)?;
     seqslam::register(m)?;
+    flow::register(m)?;
     Ok(())
 }

@@ -4,12 +4,18 @@
 //! `ParameterError`; the allowed ranges are the core's (`SsimParams::kernel`,
 //! `parallel::Threads::new`, ...), so every function applies the same rule.
 //!
-//! The `*_arg` functions are used as `#[pyo3(from_py_with = args::threads_arg)]`.
+//! The `*_arg` functions are used as `#[pyo3(from_py_with = args::threads_arg)]`. Array
+//! arguments that accept two element types are [`EitherArray`]s, read with [`with_view!`].
 
-use numpy::{PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadwriteArray2, PyUntypedArray, PyUntypedArrayMethods};
+use numpy::ndarray::{Dimension, Ix1, Ix2, Ix3};
+use numpy::{
+    Element, PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray, PyReadwriteArray2, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::PyString;
+use pyo3::Borrowed;
 
 use super::{to_py, ParameterError, ShapeError};
 use crate::parallel::threads_error;
@@ -26,6 +32,70 @@ fn type_error(name: &str, want: &str, obj: &Bound<'_, PyAny>) -> PyErr {
 fn is_bool(obj: &Bound<'_, PyAny>) -> bool {
     matches!(type_name(obj).as_str(), "bool" | "bool_")
 }
+
+/// An array argument of element type `T1` or `T2` (tried in that order), `D`-dimensional.
+/// Neither converts: any other dtype or dimension is a `TypeError` naming the two accepted.
+pub(crate) enum EitherArray<'py, T1: Element, T2: Element, D: Dimension> {
+    T1(PyReadonlyArray<'py, T1, D>),
+    T2(PyReadonlyArray<'py, T2, D>),
+}
+
+/// Maps in either float dtype: `Floats<'py, Ix2>` is one (H, W) map, `Ix3` a stack of them.
+pub(crate) type Floats<'py, D> = EitherArray<'py, f32, f64, D>;
+/// A flat vector in either float dtype.
+pub(crate) type Floats1<'py> = Floats<'py, Ix1>;
+/// A matrix in either float dtype.
+pub(crate) type Floats2<'py> = Floats<'py, Ix2>;
+/// A stack of maps in either float dtype.
+pub(crate) type Floats3<'py> = Floats<'py, Ix3>;
+
+fn dtype_name<T: Element>(py: Python<'_>) -> String {
+    numpy::dtype::<T>(py).typeobj().name().map_or_else(|_| "?".to_owned(), |n| n.to_string())
+}
+
+impl<'a, 'py, T1: Element + 'a, T2: Element + 'a, D: Dimension + 'a> FromPyObject<'a, 'py>
+    for EitherArray<'py, T1, T2, D>
+{
+    type Error = PyErr;
+
+    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        if let Ok(a) = obj.extract::<PyReadonlyArray<'py, T1, D>>() {
+            return Ok(Self::T1(a));
+        }
+        if let Ok(a) = obj.extract::<PyReadonlyArray<'py, T2, D>>() {
+            return Ok(Self::T2(a));
+        }
+        let py = obj.py();
+        let got = match obj.cast::<PyUntypedArray>() {
+            Ok(a) => format!("{} array of shape {:?}", a.dtype(), a.shape()),
+            Err(_) => type_name(&obj),
+        };
+        let ndim = D::NDIM.map_or_else(|| "any".to_owned(), |n| n.to_string());
+        Err(PyTypeError::new_err(format!(
+            "expected a {ndim}-D {} or {} array, got {got}",
+            dtype_name::<T1>(py),
+            dtype_name::<T2>(py)
+        )))
+    }
+}
+
+/// Evaluates `$body` with `$v` bound to the `ndarray` view of an [`EitherArray`] `$m`,
+/// whichever its element type (the body is compiled for both).
+macro_rules! with_view {
+    ($m:expr, |$v:ident| $body:expr) => {
+        match $m {
+            $crate::python::args::EitherArray::T1(a) => {
+                let $v = a.as_array();
+                $body
+            }
+            $crate::python::args::EitherArray::T2(a) => {
+                let $v = a.as_array();
+                $body
+            }
+        }
+    };
+}
+pub(crate) use with_view;
 
 /// An integer argument: `Ok(Ok(n))`, or `Ok(Err(text))` for an integer that is negative or
 /// does not fit a `usize` (as the user wrote it).
@@ -47,13 +117,22 @@ pub(crate) fn count(obj: &Bound<'_, PyAny>, name: &'static str) -> PyResult<usiz
     })
 }
 
-/// An optional count (`None` passes through).
-pub(crate) fn opt_count(obj: &Bound<'_, PyAny>, name: &'static str) -> PyResult<Option<usize>> {
+/// `None`, or the argument as `conv` converts it.
+fn optional<T>(
+    obj: &Bound<'_, PyAny>,
+    name: &'static str,
+    conv: fn(&Bound<'_, PyAny>, &'static str) -> PyResult<T>,
+) -> PyResult<Option<T>> {
     if obj.is_none() {
         Ok(None)
     } else {
-        count(obj, name).map(Some)
+        conv(obj, name).map(Some)
     }
+}
+
+/// An optional count (`None` passes through).
+pub(crate) fn opt_count(obj: &Bound<'_, PyAny>, name: &'static str) -> PyResult<Option<usize>> {
+    optional(obj, name, count)
 }
 
 /// A real number (ints and NumPy scalars included).
@@ -66,11 +145,7 @@ pub(crate) fn float(obj: &Bound<'_, PyAny>, name: &'static str) -> PyResult<f64>
 
 /// An optional real number.
 pub(crate) fn opt_float(obj: &Bound<'_, PyAny>, name: &'static str) -> PyResult<Option<f64>> {
-    if obj.is_none() {
-        Ok(None)
-    } else {
-        float(obj, name).map(Some)
-    }
+    optional(obj, name, float)
 }
 
 /// A string option (its allowed values are the core's `FromStr`).
@@ -135,6 +210,32 @@ pub(crate) fn writable<'py, T: numpy::Element>(
             "{name}: shares memory with an input array (or is in use by another call); pass a separate array"
         )),
     })
+}
+
+/// The `out=` convention of the functions that fill a 2-D array of `T` (named `tname` in
+/// messages): with an `out` that is not `None`, `fill` writes into it (borrowed by
+/// [`writable`] as argument `name`) and the result is `None`; otherwise `fill` writes into a
+/// new array of zeros of shape `shape()`, which is the result.
+pub(crate) fn fill_out<'py, T: Element + Default + Clone>(
+    py: Python<'py>,
+    out: Option<Bound<'py, PyAny>>,
+    name: &'static str,
+    tname: &str,
+    shape: impl FnOnce() -> PyResult<(usize, usize)>,
+    fill: impl FnOnce(ndarray::ArrayViewMut2<'_, T>) -> PyResult<()>,
+) -> PyResult<Option<Bound<'py, PyArray2<T>>>> {
+    match out.filter(|o| !o.is_none()) {
+        Some(out) => {
+            let mut out = writable::<T>(&out, name, tname)?;
+            fill(out.as_array_mut())?;
+            Ok(None)
+        }
+        None => {
+            let mut res = ndarray::Array2::<T>::from_elem(shape()?, T::default());
+            fill(res.view_mut())?;
+            Ok(Some(numpy::IntoPyArray::into_pyarray(res, py)))
+        }
+    }
 }
 
 /// `fn $f(obj) -> PyResult<$t> { $conv(obj, "$name") }` for each argument, for `from_py_with`.

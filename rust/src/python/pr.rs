@@ -1,66 +1,95 @@
 //! Glue for the place-recognition metrics of `rust/src/pr.rs`. The public API is
-//! `ganloc.evaluation.metrics`; these functions take already-checked arrays.
+//! `ganloc.evaluation.metrics`; these functions take already-checked arrays. Every sweep runs
+//! through [`run_polled`], so Ctrl-C stops it.
 
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::ndarray::Ix1;
+use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray1};
 use pyo3::prelude::*;
 
-use super::{args, to_py};
+use super::args::{self, with_view, EitherArray, Floats1, Floats2};
+use super::{run_detached, run_polled, to_py};
 use crate::error::GanlocError;
 use crate::parallel::Threads;
-use crate::pr::{self, GroundTruth, PrCurve};
-
-/// A score matrix in either float dtype.
-#[derive(FromPyObject)]
-enum Scores2<'py> {
-    F32(PyReadonlyArray2<'py, f32>),
-    F64(PyReadonlyArray2<'py, f64>),
-}
-
-/// A flat score vector in either float dtype.
-#[derive(FromPyObject)]
-enum Scores1<'py> {
-    F32(PyReadonlyArray1<'py, f32>),
-    F64(PyReadonlyArray1<'py, f64>),
-}
+use crate::pr::{self, PrCurve};
 
 /// Predicted database indices: int64, or uint64 (whose values beyond `i64` are errors, not
 /// wrapped to "no match").
-#[derive(FromPyObject)]
-enum Indices<'py> {
-    I64(PyReadonlyArray1<'py, i64>),
-    U64(PyReadonlyArray1<'py, u64>),
+type Indices<'py> = EitherArray<'py, i64, u64, Ix1>;
+
+fn indices_i64(b: &Indices<'_>, n_db: usize) -> crate::Result<Vec<i64>> {
+    match b {
+        EitherArray::T1(a) => Ok(a.as_array().to_vec()),
+        EitherArray::T2(a) => a
+            .as_array()
+            .iter()
+            .enumerate()
+            .map(|(q, &b)| i64::try_from(b).map_err(|_| pr::index_error(q, &b, n_db)))
+            .collect(),
+    }
 }
 
-impl Indices<'_> {
-    fn to_i64(&self, n_db: usize) -> crate::Result<Vec<i64>> {
-        match self {
-            Indices::I64(a) => Ok(a.as_array().to_vec()),
-            Indices::U64(a) => a
-                .as_array()
-                .iter()
-                .enumerate()
-                .map(|(q, &b)| i64::try_from(b).map_err(|_| pr::index_error(q, &b, n_db)))
-                .collect(),
+/// Sparse hard and soft ground truth as the core takes it (`pr::GroundTruth`): the CSR
+/// arrays of `ganloc.evaluation.metrics.GroundTruth`, int64. The patterns are checked where
+/// they are used, by `pr::GroundTruth::new`.
+#[pyclass(frozen, module = "ganloc._core")]
+pub(super) struct GroundTruth {
+    n_queries: usize,
+    n_db: usize,
+    hard_indptr: Py<PyArray1<i64>>,
+    hard_indices: Py<PyArray1<i64>>,
+    soft_indptr: Py<PyArray1<i64>>,
+    soft_indices: Py<PyArray1<i64>>,
+}
+
+#[pymethods]
+impl GroundTruth {
+    #[new]
+    #[pyo3(signature = (n_queries, n_db, hard_indptr, hard_indices, soft_indptr, soft_indices))]
+    fn new(
+        n_queries: usize,
+        n_db: usize,
+        hard_indptr: PyReadonlyArray1<'_, i64>,
+        hard_indices: PyReadonlyArray1<'_, i64>,
+        soft_indptr: PyReadonlyArray1<'_, i64>,
+        soft_indices: PyReadonlyArray1<'_, i64>,
+    ) -> Self {
+        let own = |a: PyReadonlyArray1<'_, i64>| a.as_unbound().clone_ref(a.py());
+        GroundTruth {
+            n_queries,
+            n_db,
+            hard_indptr: own(hard_indptr),
+            hard_indices: own(hard_indices),
+            soft_indptr: own(soft_indptr),
+            soft_indices: own(soft_indices),
         }
     }
 }
 
-/// `(n_q, n_db, hard_indptr, hard_indices, soft_indptr, soft_indices)`, int64 contiguous.
-type GtArgs<'py> = (
-    usize,
-    usize,
-    PyReadonlyArray1<'py, i64>,
-    PyReadonlyArray1<'py, i64>,
-    PyReadonlyArray1<'py, i64>,
-    PyReadonlyArray1<'py, i64>,
-);
-
-fn slice<'a>(a: &'a PyReadonlyArray1<'_, i64>) -> PyResult<&'a [i64]> {
-    a.as_slice().map_err(|_| to_py(GanlocError::shape("gt", "CSR arrays must be contiguous int64")))
+/// The four CSR arrays of a [`GroundTruth`], borrowed read-only for one call.
+struct GtArrays<'py> {
+    n_queries: usize,
+    n_db: usize,
+    arrays: [PyReadonlyArray1<'py, i64>; 4],
 }
 
-fn gt_view<'a>(g: &'a GtArgs<'_>) -> PyResult<GroundTruth<'a>> {
-    GroundTruth::new(g.0, g.1, slice(&g.2)?, slice(&g.3)?, slice(&g.4)?, slice(&g.5)?).map_err(to_py)
+impl<'py> GtArrays<'py> {
+    fn borrow(py: Python<'py>, g: &GroundTruth) -> PyResult<Self> {
+        let r = |a: &Py<PyArray1<i64>>| a.bind(py).try_readonly().map_err(PyErr::from);
+        Ok(GtArrays {
+            n_queries: g.n_queries,
+            n_db: g.n_db,
+            arrays: [r(&g.hard_indptr)?, r(&g.hard_indices)?, r(&g.soft_indptr)?, r(&g.soft_indices)?],
+        })
+    }
+
+    /// The checked core view.
+    fn view(&self) -> PyResult<pr::GroundTruth<'_>> {
+        fn slice<'a>(a: &'a PyReadonlyArray1<'_, i64>) -> PyResult<&'a [i64]> {
+            a.as_slice().map_err(|_| to_py(GanlocError::shape("gt", "CSR arrays must be contiguous int64")))
+        }
+        let [hp, hi, sp, si] = &self.arrays;
+        pr::GroundTruth::new(self.n_queries, self.n_db, slice(hp)?, slice(hi)?, slice(sp)?, slice(si)?).map_err(to_py)
+    }
 }
 
 /// A precision–recall curve as the core computed it (`pr::PrCurve`), in scikit-learn's layout.
@@ -127,7 +156,7 @@ fn pr_counts<'py>(
         fp_tail: fp_tail.as_array().iter().map(|&x| x.max(0) as u64).collect(),
         n_relevant,
     };
-    let (tp, fp) = py.detach(|| c.counts()).map_err(to_py)?;
+    let (tp, fp) = run_detached(py, |_| c.counts())?;
     Ok((to_i64(tp).into_pyarray(py), to_i64(fp).into_pyarray(py)))
 }
 
@@ -136,24 +165,15 @@ fn pr_counts<'py>(
 #[pyo3(signature = (scores, gt=None, *, higher_is_better=true, threads=None))]
 fn pr_scan_rows<'py>(
     py: Python<'py>,
-    scores: Scores2<'py>,
-    gt: Option<GtArgs<'py>>,
+    scores: Floats2<'py>,
+    gt: Option<PyRef<'py, GroundTruth>>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<RowScan> {
     let t = Threads::new(threads).map_err(to_py)?;
-    let g = gt.as_ref().map(gt_view).transpose()?;
-    let r = match &scores {
-        Scores2::F32(a) => {
-            let v = a.as_array();
-            py.detach(|| t.install(|| pr::scan_rows(v, g.as_ref(), higher_is_better)))
-        }
-        Scores2::F64(a) => {
-            let v = a.as_array();
-            py.detach(|| t.install(|| pr::scan_rows(v, g.as_ref(), higher_is_better)))
-        }
-    }
-    .map_err(to_py)?;
+    let arrays = gt.map(|g| GtArrays::borrow(py, &g)).transpose()?;
+    let g = arrays.as_ref().map(GtArrays::view).transpose()?;
+    let r = with_view!(&scores, |v| run_polled(py, &t, |stop| pr::scan_rows(v, g.as_ref(), higher_is_better, stop)))?;
     Ok(RowScan {
         best_index: r.best_index.into_pyarray(py).unbind(),
         best_score: r.best_score.into_pyarray(py).unbind(),
@@ -172,12 +192,13 @@ fn pr_matches_curve<'py>(
     py: Python<'py>,
     best_index: Indices<'py>,
     confidence: PyReadonlyArray1<'py, f64>,
-    gt: GtArgs<'py>,
+    gt: PyRef<'py, GroundTruth>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::protocol_arg)] protocol: String,
 ) -> PyResult<Curve> {
-    let g = gt_view(&gt)?;
-    let b = best_index.to_i64(g.n_db).map_err(to_py)?;
+    let arrays = GtArrays::borrow(py, &gt)?;
+    let g = arrays.view()?;
+    let b = indices_i64(&best_index, g.n_db).map_err(to_py)?;
     let c = confidence.as_array();
     let vpr = match protocol.as_str() {
         "single" => false,
@@ -189,15 +210,18 @@ fn pr_matches_curve<'py>(
             )))
         }
     };
-    let (curve, outcome) = py
-        .detach(|| -> crate::Result<_> {
-            let c = c.to_vec();
-            let m = pr::classify_matches(&b, &c, &g, higher_is_better)?;
-            let curve = if vpr { m.vprbench_curve(higher_is_better) } else { m.single_curve(higher_is_better) };
-            Ok((curve, m.outcome))
-        })
-        .map_err(to_py)?;
+    let (curve, outcome) = run_detached(py, |_| -> crate::Result<_> {
+        let c = c.to_vec();
+        let m = pr::classify_matches(&b, &c, &g, higher_is_better)?;
+        let curve = if vpr { m.vprbench_curve(higher_is_better) } else { m.single_curve(higher_is_better) };
+        Ok((curve, m.outcome))
+    })?;
     Ok(curve_to_py(py, curve, None, Some(outcome)))
+}
+
+/// A binned sweep's curve and its `max_recall_gap`.
+fn with_gap(b: pr::Binned) -> (PrCurve, Option<f64>) {
+    (b.curve, Some(b.max_recall_gap))
 }
 
 /// The all-pairs ("multi") curve; with `binned`, also the bound `max_recall_gap`.
@@ -205,32 +229,19 @@ fn pr_matches_curve<'py>(
 #[pyo3(signature = (scores, gt, *, higher_is_better=true, binned=None, threads=None))]
 fn pr_multi_curve<'py>(
     py: Python<'py>,
-    scores: Scores2<'py>,
-    gt: GtArgs<'py>,
+    scores: Floats2<'py>,
+    gt: PyRef<'py, GroundTruth>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::binned_arg)] binned: Option<usize>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Curve> {
     let t = Threads::new(threads).map_err(to_py)?;
-    let g = gt_view(&gt)?;
-    macro_rules! run {
-        ($a:expr) => {{
-            let v = $a.as_array();
-            py.detach(|| {
-                t.install(|| match binned {
-                    None => pr::multi_sweep(v, &g, higher_is_better).map(|c| (c, None)),
-                    Some(nb) => {
-                        pr::multi_sweep_binned(v, &g, higher_is_better, nb).map(|b| (b.curve, Some(b.max_recall_gap)))
-                    }
-                })
-            })
-        }};
-    }
-    let (c, gap) = match &scores {
-        Scores2::F32(a) => run!(a),
-        Scores2::F64(a) => run!(a),
-    }
-    .map_err(to_py)?;
+    let arrays = GtArrays::borrow(py, &gt)?;
+    let g = arrays.view()?;
+    let (c, gap) = with_view!(&scores, |v| run_polled(py, &t, |stop| match binned {
+        None => pr::multi_sweep(v, &g, higher_is_better, stop).map(|c| (c, None)),
+        Some(nb) => pr::multi_sweep_binned(v, &g, higher_is_better, nb, stop).map(with_gap),
+    }))?;
     Ok(curve_to_py(py, c, gap, None))
 }
 
@@ -239,7 +250,7 @@ fn pr_multi_curve<'py>(
 #[pyo3(signature = (scores, labels, *, higher_is_better=true, binned=None, threads=None))]
 fn pr_binary_curve<'py>(
     py: Python<'py>,
-    scores: Scores1<'py>,
+    scores: Floats1<'py>,
     labels: PyReadonlyArray1<'py, bool>,
     #[pyo3(from_py_with = args::higher_is_better_arg)] higher_is_better: bool,
     #[pyo3(from_py_with = args::binned_arg)] binned: Option<usize>,
@@ -247,24 +258,10 @@ fn pr_binary_curve<'py>(
 ) -> PyResult<Curve> {
     let t = Threads::new(threads).map_err(to_py)?;
     let l = labels.as_array();
-    macro_rules! run {
-        ($a:expr) => {{
-            let v = $a.as_array();
-            py.detach(|| {
-                t.install(|| match binned {
-                    None => pr::binary_sweep(v, l, higher_is_better).map(|c| (c, None)),
-                    Some(nb) => {
-                        pr::binary_sweep_binned(v, l, higher_is_better, nb).map(|b| (b.curve, Some(b.max_recall_gap)))
-                    }
-                })
-            })
-        }};
-    }
-    let (c, gap) = match &scores {
-        Scores1::F32(a) => run!(a),
-        Scores1::F64(a) => run!(a),
-    }
-    .map_err(to_py)?;
+    let (c, gap) = with_view!(&scores, |v| run_polled(py, &t, |stop| match binned {
+        None => pr::binary_sweep(v, l, higher_is_better, stop).map(|c| (c, None)),
+        Some(nb) => pr::binary_sweep_binned(v, l, higher_is_better, nb, stop).map(with_gap),
+    }))?;
     Ok(curve_to_py(py, c, gap, None))
 }
 
@@ -276,5 +273,6 @@ pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(pr_counts, m)?)?;
     m.add_class::<Curve>()?;
     m.add_class::<RowScan>()?;
+    m.add_class::<GroundTruth>()?;
     Ok(())
 }

@@ -1,18 +1,15 @@
-//! Glue for `rust/src/seqslam.rs` (SeqSLAM) and `rust/src/flow.rs` (network-flow matching).
+//! Glue for `rust/src/seqslam.rs` (SeqSLAM).
 
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2, PyReadonlyArray3};
+use numpy::ndarray::Ix3;
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
-use super::{args, run_detached, to_py};
-use crate::flow as core_flow;
+use super::args::{self, EitherArray};
+use super::{run_detached, to_py};
 use crate::seqslam::{self as core, Border, SearchParams, SeqWindow};
 
-/// Images for the difference matrix, in either supported pixel type.
-#[derive(FromPyObject)]
-enum Images<'py> {
-    U8(PyReadonlyArray3<'py, u8>),
-    F32(PyReadonlyArray3<'py, f32>),
-}
+/// Images for the difference matrix: uint8 (`T1`) or float32 (`T2`).
+type Images<'py> = EitherArray<'py, u8, f32, Ix3>;
 
 /// See `ganloc.evaluation.seqslam.sad_matrix`.
 #[pyfunction]
@@ -24,11 +21,11 @@ fn sad_matrix<'py>(
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Bound<'py, numpy::PyArray2<f32>>> {
     let out = match (&q, &db) {
-        (Images::U8(a), Images::U8(b)) => {
+        (EitherArray::T1(a), EitherArray::T1(b)) => {
             let (a, b) = (a.as_array(), b.as_array());
             run_detached(py, |_| core::sad_matrix(a, b, threads))?
         }
-        (Images::F32(a), Images::F32(b)) => {
+        (EitherArray::T2(a), EitherArray::T2(b)) => {
             let (a, b) = (a.as_array(), b.as_array());
             run_detached(py, |_| core::sad_matrix(a, b, threads))?
         }
@@ -157,43 +154,13 @@ fn seqslam_search_last<'py>(
     })
 }
 
-/// The min-cost-flow association (`flow::FlowResult`).
-#[pyclass(frozen, get_all, module = "ganloc._core")]
-pub(super) struct FlowMatch {
-    index: Py<PyArray1<i64>>,
-    matched: Py<PyArray1<bool>>,
-    node_cost: Py<PyArray1<f64>>,
-    total_cost: f64,
-}
-
-/// See `ganloc.evaluation.flow.flow_match`.
-#[pyfunction]
-#[pyo3(signature = (cost, *, fan_out, hidden_cost))]
-fn flow_match<'py>(
-    py: Python<'py>,
-    cost: PyReadonlyArray2<'py, f32>,
-    #[pyo3(from_py_with = args::fan_out_arg)] fan_out: usize,
-    #[pyo3(from_py_with = args::hidden_cost_arg)] hidden_cost: f64,
-) -> PyResult<FlowMatch> {
-    let c = cost.as_array();
-    let r = run_detached(py, |kg| core_flow::flow_match(c, fan_out, hidden_cost, kg))?;
-    Ok(FlowMatch {
-        index: r.index.into_pyarray(py).unbind(),
-        matched: r.matched.into_pyarray(py).unbind(),
-        node_cost: r.node_cost.into_pyarray(py).unbind(),
-        total_cost: r.total_cost,
-    })
-}
-
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sad_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(enhance_contrast_inplace, m)?)?;
     m.add_function(wrap_pyfunction!(seqslam_velocities, m)?)?;
     m.add_function(wrap_pyfunction!(seqslam_search, m)?)?;
     m.add_function(wrap_pyfunction!(seqslam_search_last, m)?)?;
-    m.add_function(wrap_pyfunction!(flow_match, m)?)?;
     m.add_class::<SeqSearch>()?;
     m.add_class::<SeqStep>()?;
-    m.add_class::<FlowMatch>()?;
     Ok(())
 }

@@ -1,25 +1,12 @@
 //! Glue for the SSIM functions of `rust/src/ssim.rs`.
 
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
+use numpy::{PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
-use super::{args, run_detached, to_py};
+use super::args::{self, with_view, Floats2, Floats3};
+use super::{run_detached, to_py};
 use crate::ssim::prepared as core_prepared;
 use crate::ssim::{self as core_ssim, Isa, SsimParams, Window};
-
-/// A stack of maps in either float dtype.
-#[derive(FromPyObject)]
-enum Maps3<'py> {
-    F32(PyReadonlyArray3<'py, f32>),
-    F64(PyReadonlyArray3<'py, f64>),
-}
-
-/// One map in either float dtype.
-#[derive(FromPyObject)]
-enum Map2<'py> {
-    F32(PyReadonlyArray2<'py, f32>),
-    F64(PyReadonlyArray2<'py, f64>),
-}
 
 /// The SSIM options of `score_matrix` and `ssim`, converted once (`args.rs`; ranges are
 /// checked by the core when they are used).
@@ -48,37 +35,6 @@ impl SsimOptions {
     }
 }
 
-/// Binds `$v` to the `ndarray` view of either float dtype of `$m` (an enum `$e` with
-/// `F32`/`F64` variants) and evaluates `$body` with it.
-macro_rules! with_view {
-    ($e:ident, $m:expr, |$v:ident| $body:expr) => {
-        match $m {
-            $e::F32(a) => {
-                let $v = a.as_array();
-                $body
-            }
-            $e::F64(a) => {
-                let $v = a.as_array();
-                $body
-            }
-        }
-    };
-}
-
-/// Fills `out` with the score matrix of `q` and `db`, GIL released.
-fn fill(
-    py: Python<'_>,
-    q: &Maps3<'_>,
-    db: &Maps3<'_>,
-    p: &SsimParams,
-    threads: Option<usize>,
-    out: ndarray::ArrayViewMut2<'_, f32>,
-) -> PyResult<()> {
-    with_view!(Maps3, q, |qv| with_view!(Maps3, db, |dv| run_detached(py, |kg| {
-        core_ssim::score_matrix_into(qv, dv, p, threads, out, kg)
-    })))
-}
-
 /// See `ganloc.score_matrix`.
 #[pyfunction]
 #[pyo3(
@@ -87,26 +43,19 @@ fn fill(
 )]
 fn score_matrix<'py>(
     py: Python<'py>,
-    q: Maps3<'py>,
-    db: Maps3<'py>,
+    q: Floats3<'py>,
+    db: Floats3<'py>,
     options: PyRef<'py, SsimOptions>,
     out: Option<Bound<'py, PyAny>>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Option<Bound<'py, PyArray2<f32>>>> {
     let p = &options.0;
-    match out.filter(|o| !o.is_none()) {
-        Some(out) => {
-            let mut out = args::writable_f32(&out, "out")?;
-            fill(py, &q, &db, p, threads, out.as_array_mut())?;
-            Ok(None)
-        }
-        None => {
-            let (nq, nd) = (with_view!(Maps3, &q, |v| v.dim().0), with_view!(Maps3, &db, |v| v.dim().0));
-            let mut res = ndarray::Array2::<f32>::zeros((nq, nd));
-            fill(py, &q, &db, p, threads, res.view_mut())?;
-            Ok(Some(res.into_pyarray(py)))
-        }
-    }
+    let shape = || Ok((with_view!(&q, |v| v.dim().0), with_view!(&db, |v| v.dim().0)));
+    args::fill_out(py, out, "out", "float32", shape, |out| {
+        with_view!(&q, |qv| with_view!(&db, |dv| run_detached(py, |kg| {
+            core_ssim::score_matrix_into(qv, dv, p, threads, out, kg)
+        })))
+    })
 }
 
 /// See `ganloc.ssim`.
@@ -115,9 +64,9 @@ fn score_matrix<'py>(
     signature = (a, b, options),
     text_signature = "(a, b, options)"
 )]
-fn ssim(py: Python<'_>, a: Map2<'_>, b: Map2<'_>, options: PyRef<'_, SsimOptions>) -> PyResult<f64> {
+fn ssim(py: Python<'_>, a: Floats2<'_>, b: Floats2<'_>, options: PyRef<'_, SsimOptions>) -> PyResult<f64> {
     let p = &options.0;
-    with_view!(Map2, &a, |av| with_view!(Map2, &b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, p)))).map_err(to_py)
+    with_view!(&a, |av| with_view!(&b, |bv| py.detach(|| core_ssim::ssim_f64(av, bv, p)))).map_err(to_py)
 }
 
 /// See `ganloc.prepare_database`.
@@ -128,31 +77,17 @@ fn ssim(py: Python<'_>, a: Map2<'_>, b: Map2<'_>, options: PyRef<'_, SsimOptions
 )]
 fn prepare_database<'py>(
     py: Python<'py>,
-    db: Maps3<'py>,
+    db: Floats3<'py>,
     options: PyRef<'py, SsimOptions>,
     out: Option<Bound<'py, PyAny>>,
     #[pyo3(from_py_with = args::threads_arg)] threads: Option<usize>,
 ) -> PyResult<Option<Bound<'py, PyArray2<u32>>>> {
     let p = &options.0;
-    let (nd, h, w) = with_view!(Maps3, &db, |v| v.dim());
-    let fill = |out: ndarray::ArrayViewMut2<'_, u32>| {
-        with_view!(Maps3, &db, |dv| run_detached(py, |kg| core_prepared::prepare_database_into(
-            dv, p, threads, out, kg
-        )))
-    };
-    match out.filter(|o| !o.is_none()) {
-        Some(out) => {
-            let mut out = args::writable::<u32>(&out, "out", "uint32")?;
-            fill(out.as_array_mut())?;
-            Ok(None)
-        }
-        None => {
-            let len = core_prepared::prepared_len(h, w, p).map_err(to_py)?;
-            let mut res = ndarray::Array2::<u32>::zeros((nd, len));
-            fill(res.view_mut())?;
-            Ok(Some(res.into_pyarray(py)))
-        }
-    }
+    let (nd, h, w) = with_view!(&db, |v| v.dim());
+    let shape = || Ok((nd, core_prepared::prepared_len(h, w, p).map_err(to_py)?));
+    args::fill_out(py, out, "out", "uint32", shape, |out| {
+        with_view!(&db, |dv| run_detached(py, |kg| core_prepared::prepare_database_into(dv, p, threads, out, kg)))
+    })
 }
 
 /// `rows` as database indices (each checked non-negative; the core checks the upper bound).
@@ -176,7 +111,7 @@ fn row_indices(rows: Option<PyReadonlyArray1<'_, i64>>) -> PyResult<Option<Vec<u
 #[allow(clippy::too_many_arguments)]
 fn score_prepared<'py>(
     py: Python<'py>,
-    q: Maps3<'py>,
+    q: Floats3<'py>,
     db: PyReadonlyArray2<'py, u32>,
     options: PyRef<'py, SsimOptions>,
     rows: Option<PyReadonlyArray1<'py, i64>>,
@@ -186,25 +121,12 @@ fn score_prepared<'py>(
     let p = &options.0;
     let rows = row_indices(rows)?;
     let dv = db.as_array();
-    let fill = |out: ndarray::ArrayViewMut2<'_, f32>| {
-        with_view!(Maps3, &q, |qv| run_detached(py, |kg| {
+    let shape = || Ok((with_view!(&q, |v| v.dim().0), rows.as_ref().map_or(dv.dim().0, Vec::len)));
+    args::fill_out(py, out, "out", "float32", shape, |out| {
+        with_view!(&q, |qv| run_detached(py, |kg| {
             core_prepared::score_prepared_into(qv, dv, rows.as_deref(), p, threads, out, kg)
         }))
-    };
-    match out.filter(|o| !o.is_none()) {
-        Some(out) => {
-            let mut out = args::writable_f32(&out, "out")?;
-            fill(out.as_array_mut())?;
-            Ok(None)
-        }
-        None => {
-            let nq = with_view!(Maps3, &q, |v| v.dim().0);
-            let nd = rows.as_ref().map_or(dv.dim().0, Vec::len);
-            let mut res = ndarray::Array2::<f32>::zeros((nq, nd));
-            fill(res.view_mut())?;
-            Ok(Some(res.into_pyarray(py)))
-        }
-    }
+    })
 }
 
 /// The SIMD kernel the score matrix uses on this CPU ("avx512", "avx2" or "portable").

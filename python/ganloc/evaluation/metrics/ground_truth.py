@@ -13,6 +13,7 @@ from typing import Any, Literal, Optional, Protocol, Union
 import numpy as np
 import numpy.typing as npt
 
+from ganloc import _core
 from ganloc.exceptions import GanlocValueError, ParameterError, ShapeError, check_int, check_ndim
 
 __all__ = [
@@ -133,12 +134,13 @@ class GroundTruth:
         np.cumsum(np.bincount(rows, minlength=self.n_queries), out=indptr[1:])
         return indptr, cols.astype(np.int64)
 
-    def _core_args(self) -> tuple[int, int, _I64, _I64, _I64, _I64]:
-        return (int(self.n_queries), int(self.n_db),
-                np.ascontiguousarray(self.hard_indptr, dtype=np.int64),
-                np.ascontiguousarray(self.hard_indices, dtype=np.int64),
-                np.ascontiguousarray(self.soft_indptr, dtype=np.int64),
-                np.ascontiguousarray(self.soft_indices, dtype=np.int64))
+    def _core_args(self) -> _core.GroundTruth:
+        """This ground truth as the core takes it (its CSR arrays, contiguous int64)."""
+        return _core.GroundTruth(int(self.n_queries), int(self.n_db),
+                                 np.ascontiguousarray(self.hard_indptr, dtype=np.int64),
+                                 np.ascontiguousarray(self.hard_indices, dtype=np.int64),
+                                 np.ascontiguousarray(self.soft_indptr, dtype=np.int64),
+                                 np.ascontiguousarray(self.soft_indices, dtype=np.int64))
 
     def __repr__(self) -> str:
         return (f"GroundTruth(n_queries={self.n_queries}, n_db={self.n_db}, "
