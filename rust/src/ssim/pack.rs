@@ -6,7 +6,7 @@ use ndarray::{ArrayView2, ArrayView3, Axis};
 use crate::simd::LANES;
 use crate::simd::{simd_dispatch, Lane, Simd};
 
-use super::SsimKernel;
+use super::{MapValue, SsimKernel};
 
 /// Map sizes shared by every map of one computation.
 #[derive(Clone, Copy, Debug)]
@@ -164,7 +164,7 @@ pub(super) fn min_max(x: &[f64]) -> (f64, f64) {
 /// from the map's mean against their local spread ([`RECOMPUTE_RISK`]: plateaus, a
 /// saturated sky) get their variance about the local mean instead.
 #[inline(always)]
-pub(super) fn map_stats<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> MapStats {
+pub(super) fn map_stats<T: MapValue>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> MapStats {
     let mut x: Vec<f64> = map.iter().map(|&v| v.into()).collect();
     if k.normalize {
         let (lo, hi) = min_max(&x);
@@ -252,7 +252,7 @@ pub(super) fn cancellation_risk(sums: &[f64], var: &[f64], skip: Option<&[bool]>
 }
 
 #[inline(always)]
-pub(super) fn pack_query<T: Copy + Into<f64>>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
+pub(super) fn pack_query<T: MapValue>(map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery {
     let s = map_stats(map, g, k);
     let (a, sum32) = kernel_view(&s, g, k);
     let two_cn = 2.0 * k.cov_norm;
@@ -314,7 +314,7 @@ pub(super) struct PackedGroup {
 }
 
 #[inline(always)]
-pub(super) fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
+pub(super) fn pack_group<T: MapValue>(maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup {
     let n = maps.dim().0.min(LANES);
     // A plain loop (not an iterator adapter's closure), so that this code is inlined into the
     // `#[target_feature]` wrapper `pack_group_isa` and vectorised for its instruction set.
@@ -351,7 +351,7 @@ pub(super) fn pack_group<T: Copy + Into<f64> + Sync>(maps: ArrayView3<'_, T>, g:
 /// flavour's instruction set (the results are the same for every flavour: no operation is
 /// reordered).
 #[inline(always)]
-pub(super) fn pack_query_simd<V: Simd, T: Copy + Into<f64>>(
+pub(super) fn pack_query_simd<V: Simd, T: MapValue>(
     _: V::Token,
     map: ArrayView2<'_, T>,
     g: Geom,
@@ -362,7 +362,7 @@ pub(super) fn pack_query_simd<V: Simd, T: Copy + Into<f64>>(
 
 /// [`pack_group`] for the dispatch (as [`pack_query_simd`]).
 #[inline(always)]
-pub(super) fn pack_group_simd<V: Simd, T: Copy + Into<f64> + Sync>(
+pub(super) fn pack_group_simd<V: Simd, T: MapValue>(
     _: V::Token,
     maps: ArrayView3<'_, T>,
     g: Geom,
@@ -373,12 +373,12 @@ pub(super) fn pack_group_simd<V: Simd, T: Copy + Into<f64> + Sync>(
 
 simd_dispatch! {
     /// [`pack_query`] compiled for `isa`.
-    pub(super) fn pack_query_isa[T: Copy + Into<f64>](map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery
+    pub(super) fn pack_query_isa[T: MapValue](map: ArrayView2<'_, T>, g: Geom, k: &SsimKernel) -> PackedQuery
         => pack_query_simd[T];
 }
 
 simd_dispatch! {
     /// [`pack_group`] compiled for `isa`.
-    pub(super) fn pack_group_isa[T: Copy + Into<f64> + Sync](maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup
+    pub(super) fn pack_group_isa[T: MapValue](maps: ArrayView3<'_, T>, g: Geom, k: &SsimKernel) -> PackedGroup
         => pack_group_simd[T];
 }

@@ -24,9 +24,10 @@ use crate::error::{GanlocError, Result};
 use crate::parallel::Threads;
 use crate::simd::{Isa, LANES};
 
+use super::driver::{check_inputs, check_values, compute_groups};
 use super::pack::risk_max;
 use super::pack::{pack_group_isa, Geom, PackedGroup};
-use super::{check_inputs, check_values, compute_groups, SsimKernel, SsimParams};
+use super::{MapValue, SsimKernel, SsimParams};
 
 /// Words after the per-pixel data: mean, risk (2), fingerprint (2).
 const TAIL: usize = 5;
@@ -95,7 +96,7 @@ pub fn prepare_database_into<T>(
     keep_going: &mut dyn FnMut() -> bool,
 ) -> Result<()>
 where
-    T: Copy + Into<f64> + Send + Sync,
+    T: MapValue,
 {
     let (k, g) = check_inputs(&db, &db, params, ("db", "db"))?;
     let (nd, h, w) = db.dim();
@@ -194,7 +195,7 @@ pub fn score_prepared_into<TQ>(
     keep_going: &mut dyn FnMut() -> bool,
 ) -> Result<()>
 where
-    TQ: Copy + Into<f64> + Send + Sync,
+    TQ: MapValue,
 {
     let (k, g) = check_inputs(&q, &q, params, ("q", "q"))?;
     let (nq, h, w) = q.dim();

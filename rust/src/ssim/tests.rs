@@ -1,7 +1,10 @@
 //! Tests of the SSIM core against direct evaluations of the definitions.
 
-use super::pack::{cancellation_risk, kernel_view};
+use super::driver::compute;
+use super::pack::{cancellation_risk, kernel_view, risk_max, Geom};
 use super::*;
+use crate::error::GanlocError;
+use crate::parallel::Threads;
 use ndarray::{Array2, Array3};
 
 /// A small deterministic generator (xorshift), so tests need no extra crates.
@@ -448,10 +451,16 @@ fn plateau_maps_at_any_scale_and_small_data_ranges_are_exact() {
                     let data_range = if normalize { data_range } else { data_range.max(max_abs * 1.01e-8) };
                     let p = SsimParams { window, normalize, data_range, ..Default::default() };
                     let want: Vec<f64> = (0..17)
-                        .map(|j| two_pass(&q.index_axis(Axis(0), 0).to_owned(), &db.index_axis(Axis(0), j).to_owned(), &p))
+                        .map(|j| {
+                            two_pass(&q.index_axis(Axis(0), 0).to_owned(), &db.index_axis(Axis(0), j).to_owned(), &p)
+                        })
                         .collect();
                     let one = ssim_f64(q.index_axis(Axis(0), 0), db.index_axis(Axis(0), 0), &p).expect("valid");
-                    assert!((one - want[0]).abs() < 1e-9, "{window:?} {normalize} {data_range:e} s={s:e}: {one} vs {}", want[0]);
+                    assert!(
+                        (one - want[0]).abs() < 1e-9,
+                        "{window:?} {normalize} {data_range:e} s={s:e}: {one} vs {}",
+                        want[0]
+                    );
                     for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
                         if !isa.supported() {
                             continue;
