@@ -146,13 +146,8 @@ mod tests {
     use ndarray::Array2;
 
     fn rand2(q: usize, d: usize, seed: u64) -> Array2<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        Array2::from_shape_fn((q, d), |_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) % 1000) as f32 / 100.0
-        })
+        let mut r = crate::testing::xorshift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        Array2::from_shape_fn((q, d), |_| ((r() >> 40) % 1000) as f32 / 100.0)
     }
 
     /// Every path by exhaustive enumeration (tiny sizes only).

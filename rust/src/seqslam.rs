@@ -67,7 +67,7 @@
 use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 use rayon::prelude::*;
 
-use crate::error::{GanlocError, Result};
+use crate::error::{named_options, GanlocError, Result};
 use crate::parallel::Threads;
 use crate::simd::Isa;
 
@@ -100,16 +100,7 @@ pub enum SeqWindow {
     Causal,
 }
 
-impl std::str::FromStr for SeqWindow {
-    type Err = GanlocError;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "centred" | "centered" => Ok(Self::Centred),
-            "causal" => Ok(Self::Causal),
-            o => Err(GanlocError::parameter("window", format!("must be 'centred' or 'causal', got {o:?}"))),
-        }
-    }
-}
+named_options!(SeqWindow, "window", { "centred" | "centered" => Centred, "causal" => Causal });
 
 /// What to do with queries whose window does not fit into the query sequence.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -120,16 +111,7 @@ pub enum Border {
     Skip,
 }
 
-impl std::str::FromStr for Border {
-    type Err = GanlocError;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "truncate" => Ok(Self::Truncate),
-            "skip" => Ok(Self::Skip),
-            o => Err(GanlocError::parameter("border", format!("must be 'truncate' or 'skip', got {o:?}"))),
-        }
-    }
-}
+named_options!(Border, "border", { "truncate" => Truncate, "skip" => Skip });
 
 /// Sequence-search options. OpenSeqSLAM's defaults: `ds = 10`, velocities
 /// `velocities(10, 0.8, 1.2, None)` (0.8, 0.9, …, 1.2), `r_window = 10`, centred.

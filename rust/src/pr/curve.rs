@@ -160,17 +160,8 @@ fn curve_sentinel<K: RadixKey>(pos: &[K], neg: &[K], n_relevant: u64, threshold:
         .map(|&((mut i, mut j), (i1, j1))| {
             let mut n = 0;
             while i < i1 || j < j1 {
-                let (a, b) = (pos[i], neg[j]);
-                let k = a.min(b);
+                (_, i, j) = next_key(pos, neg, i, j);
                 n += 1;
-                i += usize::from(a == k);
-                j += usize::from(b == k);
-                while pos[i] == k {
-                    i += 1;
-                }
-                while neg[j] == k {
-                    j += 1;
-                }
             }
             n
         })
@@ -197,28 +188,37 @@ fn curve_sentinel<K: RadixKey>(pos: &[K], neg: &[K], n_relevant: u64, threshold:
             .collect::<Vec<_>>();
         parts.into_par_iter().for_each(|(((((th, tp), fp), pr), re), ((mut i, mut j), _))| {
             for o in 0..th.len() {
-                let (a, b) = (pos[i], neg[j]);
-                let k = a.min(b);
                 let (t, f) = ((np - i) as u64, (nn - j) as u64);
+                let k;
+                (k, i, j) = next_key(pos, neg, i, j);
                 th[o] = threshold(k);
                 tp[o] = t;
                 fp[o] = f;
                 pr[o] = t as f64 / (t + f) as f64;
                 re[o] = if n_relevant > 0 { t as f64 / den } else { 0.0 };
-                i += usize::from(a == k);
-                j += usize::from(b == k);
-                while pos[i] == k {
-                    i += 1;
-                }
-                while neg[j] == k {
-                    j += 1;
-                }
             }
         });
     }
     c.precision[total] = 1.0;
     c.recall[total] = 0.0;
     c
+}
+
+/// One step of the merge of `pos` and `neg` (sorted, each ending with a sentinel above every
+/// key) from positions `(i, j)`: the smallest key there and the positions after all its copies.
+#[inline(always)]
+fn next_key<K: RadixKey>(pos: &[K], neg: &[K], mut i: usize, mut j: usize) -> (K, usize, usize) {
+    let (a, b) = (pos[i], neg[j]);
+    let k = a.min(b);
+    i += usize::from(a == k);
+    j += usize::from(b == k);
+    while pos[i] == k {
+        i += 1;
+    }
+    while neg[j] == k {
+        j += 1;
+    }
+    (k, i, j)
 }
 
 /// Cuts `buf` into consecutive slices of the given lengths (which must sum to `buf.len()`).

@@ -5,18 +5,14 @@
 use super::*;
 use ndarray::{Array2, Array3};
 
-fn xorshift(seed: u64) -> impl FnMut() -> f64 {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 11) as f64 / (1u64 << 53) as f64
-    }
+/// Uniform values in [0, 1) from a seeded xorshift stream.
+fn uniform(seed: u64) -> impl FnMut() -> f64 {
+    let mut r = crate::testing::xorshift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    move || (r() >> 11) as f64 / (1u64 << 53) as f64
 }
 
 fn rand2(q: usize, d: usize, seed: u64) -> Array2<f32> {
-    let mut r = xorshift(seed);
+    let mut r = uniform(seed);
     Array2::from_shape_fn((q, d), |_| r() as f32)
 }
 
@@ -72,7 +68,7 @@ fn velocities_match_openseqslam() {
 
 #[test]
 fn sad_u8_exact_and_f32_close() {
-    let mut r = xorshift(3);
+    let mut r = uniform(3);
     let q = Array3::from_shape_fn((3, 5, 29), |_| (r() * 256.0) as u8);
     let db = Array3::from_shape_fn((4, 5, 29), |_| (r() * 256.0) as u8);
     let m = sad_matrix(q.view(), db.view(), Some(2)).unwrap();
@@ -256,7 +252,7 @@ fn search_matches_brute_force_on_random_shapes_and_velocity_sets() {
     // than a trajectory), velocity sets that share no prefix or many, zero and fast
     // velocities, both windows and borders: the unchecked loads must stay in bounds and
     // every answer must equal the definition.
-    let mut r = xorshift(77);
+    let mut r = uniform(77);
     let mut pick = |n: usize| (r() * n as f64) as usize;
     for case in 0..120 {
         let nq = 1 + pick(40);
@@ -402,7 +398,7 @@ fn search_last_equals_the_causal_search_row_on_random_cases() {
     // Windows shorter than ds + 1 (stream start) and full ones, deep and shallow tries,
     // velocities that leave the database (D barely longer than the shortest trajectory),
     // zero and fast velocities, exclusion windows from 0 to wider than the database.
-    let mut r = xorshift(4242);
+    let mut r = uniform(4242);
     let mut pick = |n: usize| (r() * n as f64) as usize;
     for case in 0..80 {
         let ds = pick(13);
@@ -425,7 +421,7 @@ fn search_last_ties_pick_the_same_first_minimum() {
     // Small integers: every sum is exact, so many starts tie exactly, in every order of
     // summation; the first minimum, its velocity and the ratio (1 when both are 0) must be the
     // batch search's and the definition's.
-    let mut r = xorshift(99);
+    let mut r = uniform(99);
     for (case, levels) in [(0u64, 1usize), (1, 2), (2, 3), (3, 2)] {
         let dd = Array2::from_shape_fn((25, 90 + 40 * case as usize), |_| (r() * levels as f64).floor() as f32);
         let vel = velocities(6, 0.5, 1.5, None).unwrap();

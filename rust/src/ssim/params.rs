@@ -2,7 +2,7 @@
 //! window's weights, their `f32` coefficients in difference form, the covariance factor and
 //! `C1`, `C2`.
 
-use crate::error::{GanlocError, Result};
+use crate::error::{named_options, GanlocError, Result};
 
 /// The SSIM window.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -14,17 +14,7 @@ pub enum Window {
     Uniform,
 }
 
-impl std::str::FromStr for Window {
-    type Err = GanlocError;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "gaussian" => Ok(Self::Gaussian),
-            "uniform" => Ok(Self::Uniform),
-            other => Err(GanlocError::parameter("window", format!("must be 'gaussian' or 'uniform', got {other:?}"))),
-        }
-    }
-}
+named_options!(Window, "window", { "gaussian" => Gaussian, "uniform" => Uniform });
 
 /// SSIM options; the defaults are the paper's setting (Gaussian σ = 1.5, 11 × 11).
 #[derive(Clone, Debug, PartialEq)]

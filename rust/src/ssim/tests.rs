@@ -5,17 +5,13 @@ use super::pack::{cancellation_risk, kernel_view, risk_max, Geom};
 use super::*;
 use crate::error::GanlocError;
 use crate::parallel::Threads;
+use crate::testing::xorshift;
 use ndarray::{Array2, Array3};
 
-/// A small deterministic generator (xorshift), so tests need no extra crates.
+/// Maps of uniform values in [0, 1) from a seeded xorshift stream.
 fn rand_maps(n: usize, h: usize, w: usize, seed: u64) -> Array3<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    Array3::from_shape_fn((n, h, w), |_| {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 40) as f32 / (1u64 << 24) as f32
-    })
+    let mut r = xorshift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    Array3::from_shape_fn((n, h, w), |_| (r() >> 40) as f32 / (1u64 << 24) as f32)
 }
 
 /// Textbook SSIM straight from the definition: full 2-D window sums, no centring, f64.
