@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -51,3 +52,39 @@ def plateau_maps(n: int, levels: tuple[float, ...], noise: float, seed: int) -> 
     rows, cols = np.arange(64)[:, None] // 16, np.arange(64)[None, :] // 21
     maps = [np.asarray(levels)[r.integers(0, len(levels), (4, 4))][rows, cols] for _ in range(n)]
     return np.stack(maps) + noise * r.standard_normal((n, 64, 64))
+
+
+def sigint_latency(call: Callable[[], object], delay: float) -> float:
+    """Seconds from a SIGINT sent ``delay`` s into ``call()`` to its return; the call must
+    raise KeyboardInterrupt (a handler raises it only while the call runs, never outside,
+    which would abort the session). POSIX only."""
+    import signal
+    import threading
+    import time
+
+    in_call = threading.Event()
+    sent: list[float] = []
+
+    def handler(signum: int, frame: object) -> None:
+        if in_call.is_set():
+            raise KeyboardInterrupt
+
+    def send() -> None:
+        sent.append(time.perf_counter())
+        os.kill(os.getpid(), signal.SIGINT)
+
+    old = signal.signal(signal.SIGINT, handler)
+    timer = threading.Timer(delay, send)
+    try:
+        in_call.set()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            call()
+        returned = time.perf_counter()
+    finally:
+        in_call.clear()
+        timer.cancel()
+        timer.join()
+        signal.signal(signal.SIGINT, old)
+    assert sent, "the timer did not fire"
+    return returned - sent[0]

@@ -4,13 +4,12 @@ call raises KeyboardInterrupt (as ``ganloc.score_matrix`` does, tests/test_score
 from __future__ import annotations
 
 import os
-import signal
-import threading
 import time
 from typing import Any, Callable
 
 import numpy as np
 import pytest
+from conftest import sigint_latency
 from ganloc.evaluation import metrics as M
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "kill") or os.name != "posix",
@@ -52,30 +51,5 @@ def test_ctrl_c_stops_a_long_pr_sweep_within_a_fraction_of_it(
     rows = int(np.clip(3.0 / per_row, 2000, 12_000))
     s = _scores(rows)
     full = per_row * rows
-    in_call = threading.Event()
-    sent: list[float] = []
-
-    def handler(signum: int, frame: Any) -> None:
-        if in_call.is_set():  # never raise outside the call (that would abort the session)
-            raise KeyboardInterrupt
-
-    def send() -> None:
-        sent.append(time.perf_counter())
-        os.kill(os.getpid(), signal.SIGINT)
-
-    old = signal.signal(signal.SIGINT, handler)
-    timer = threading.Timer(min(0.3, full / 10), send)
-    try:
-        in_call.set()
-        timer.start()
-        with pytest.raises(KeyboardInterrupt):
-            sweep(s)
-        returned = time.perf_counter()
-    finally:
-        in_call.clear()
-        timer.cancel()
-        timer.join()
-        signal.signal(signal.SIGINT, old)
-    assert sent, "the timer did not fire"
-    latency = returned - sent[0]
+    latency = sigint_latency(lambda: sweep(s), min(0.3, full / 10))
     assert latency < min(1.0, full / 4), (latency, full)

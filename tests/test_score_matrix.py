@@ -9,7 +9,7 @@ import time
 import ganloc
 import numpy as np
 import pytest
-from conftest import load_nordland, plateau_maps
+from conftest import load_nordland, plateau_maps, sigint_latency
 from ganloc import NonFiniteError, ParameterError, ShapeError
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -222,39 +222,12 @@ def test_gil_is_released_during_the_work(rng):
 def test_ctrl_c_stops_a_one_block_call_within_a_fraction_of_it(rng):
     """Issue 16.6: a 3,000 x 3,000 call on 32 x 32 maps is one block; SIGINT used to take
     effect only when the whole call ended."""
-    import signal
-
     q = rng.random((3000, 32, 32), dtype=np.float32)
     t = time.perf_counter()
     ganloc.score_matrix(q[:150], q)
     full = (time.perf_counter() - t) * 3000 / 150  # what the whole call would take (~8 s here)
-    in_call = threading.Event()
-    sent: list[float] = []
-
-    def handler(signum, frame):
-        if in_call.is_set():  # never raise outside the call (that would abort the session)
-            raise KeyboardInterrupt
-
-    def send():
-        sent.append(time.perf_counter())
-        os.kill(os.getpid(), signal.SIGINT)
-
-    old = signal.signal(signal.SIGINT, handler)
-    timer = threading.Timer(0.3, send)
     out = np.full((3000, 3000), -7.0, np.float32)
-    try:
-        in_call.set()
-        timer.start()
-        with pytest.raises(KeyboardInterrupt):
-            ganloc.score_matrix(q, q, out=out)
-        returned = time.perf_counter()
-    finally:
-        in_call.clear()
-        timer.cancel()
-        timer.join()
-        signal.signal(signal.SIGINT, old)
-    assert sent, "the timer did not fire"
-    latency = returned - sent[0]
+    latency = sigint_latency(lambda: ganloc.score_matrix(q, q, out=out), 0.3)
     assert latency < min(1.0, full / 5), (latency, full)
     assert np.all(out == -7.0)  # one block: nothing of the interrupted block is written
 
