@@ -53,9 +53,9 @@ from _results import load_rows, mean_sd, merged_rows, save_rows, write_block
 from ganloc.data import load_route
 from ganloc.evaluation import metrics
 from ganloc.evaluation.seqslam import patch_normalize, seqslam, seqslam_on_difference
-from ganloc.features import FeatureExtractor, fused_score_matrix, select_layer
+from ganloc.features import FeatureExtractor, fit_fusion_weights, fused_score_matrix, select_layer
 from ganloc.features.fusion import layer_names, tap_index
-from ganloc.features.weights import solve_fusion_weights
+from ganloc.features.images import to_network_input
 from ganloc.models.cyclegan import ResnetGenerator, define_G, load_generator
 from ganloc.training import CycleGANConfig, CycleGANTrainer
 
@@ -184,17 +184,30 @@ def train(variant: str, seed: int, data: dict[str, Any], work: Path
 
 
 # ----------------------------------------------------------------------------- read-out
-def to_input(images: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(images).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+#: Every read-out of the study: the ``conv`` taps of the frames at their native 32 x 64,
+#: fused maps resized to 32 x 64.
+READ_OUT: dict[str, Any] = {"image_size": None, "out_size": (32, 64), "device": "cpu",
+                            "batch_size": 64}
+CPU = torch.device("cpu")
+
+
+def extractor(gen: ResnetGenerator, layers: list[str],
+              weights: dict[str, np.ndarray] | None = None) -> FeatureExtractor:
+    """The package's read-out of ``layers`` (channel sums, or ``weights`` per layer)."""
+    return FeatureExtractor(gen, layers=tuple(layers), weights=weights, **READ_OUT)
 
 
 @torch.inference_mode()
 def activations(gen: ResnetGenerator, images: np.ndarray, layers: list[str]
                 ) -> dict[str, np.ndarray]:
-    """Layer -> (N, C, h, w) float32 at the ``conv`` tap, native resolution (32 x 64 in)."""
+    """Layer -> (N, C, h, w) float32 at the ``conv`` tap, native resolution (32 x 64 in).
+
+    Raw activations, for ``bench_protocol.py`` (this study reads layers out through
+    :func:`extractor`).
+    """
     idx = {tap_index(gen, n, "conv"): n for n in layers}
     out: dict[str, list[np.ndarray]] = {n: [] for n in layers}
-    x_all = to_input(images)
+    x_all = to_network_input(images, CPU)
     for s in range(0, len(x_all), 64):
         x = x_all[s:s + 64]
         for i, module in enumerate(gen.model):
@@ -207,26 +220,12 @@ def activations(gen: ResnetGenerator, images: np.ndarray, layers: list[str]
 
 
 def resize_maps(m: np.ndarray, hw: tuple[int, int] = (32, 64)) -> np.ndarray:
+    """(N, h, w) maps resized to ``hw`` as the extractor resizes (for ``bench_protocol.py``)."""
     t = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[:, None]
     if tuple(t.shape[-2:]) != hw:
         shrink = t.shape[-2] > hw[0] or t.shape[-1] > hw[1]
         t = F.interpolate(t, size=hw, mode="bilinear", align_corners=False, antialias=shrink)
     return t[:, 0].numpy()
-
-
-def zscore_channels(a: np.ndarray) -> np.ndarray:
-    mu = a.mean(axis=(2, 3), keepdims=True)
-    sd = a.std(axis=(2, 3), keepdims=True)
-    return (a - mu) / np.maximum(sd, 1e-6)
-
-
-def fit_channel_weights(za: np.ndarray, zb: np.ndarray) -> np.ndarray:
-    """One fitted map's weights from (N, C, P) paired standardised maps (the package's solver)."""
-    n, c, p = za.shape
-    s = np.einsum("ncp,ndp->cd", za, zb) / (n * p)
-    m = za.mean(0) @ zb.mean(0).T / p
-    t = (np.einsum("ncp,ndp->cd", za, za) + np.einsum("ncp,ndp->cd", zb, zb)) / (2 * n * p)
-    return solve_fusion_weights(s, m, t, n_maps=1)[:, 0]
 
 
 def robust01(m: np.ndarray) -> np.ndarray:
@@ -257,31 +256,28 @@ def f1(s: np.ndarray, gt: Any) -> float:
 
 def fused_sets(g_a: ResnetGenerator, g_b: ResnetGenerator, data: dict[str, Any],
                layers: list[str]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
-    """split -> fusion -> layer -> (db maps, query maps) pairs stacked as (2, N, 32, 64)."""
+    """split -> fusion -> layer -> (db maps, query maps) pairs stacked as (2, N, 32, 64).
+
+    Fusions: ``sum`` (Eq. 4), ``zsum`` (the sum of the per-image standardised channels),
+    ``fitted`` (one map of channel weights fitted on the first-half pairs,
+    :func:`ganloc.features.fit_fusion_weights`) and ``swap`` (the queries through G_BA's
+    encoder), all read out by :func:`extractor`.
+    """
+    fitted = fit_fusion_weights(g_a, data["sel"]["summer"], data["sel"]["winter"], layers,
+                                n_maps=1, image_size=None, device="cpu", batch_size=64)
+    channels = g_a.layers()
+    weights = {"zsum": {ly: np.ones(channels[ly].channels, np.float32) for ly in layers},
+               "fitted": {ly: fitted[ly][:, 0] for ly in layers}}
+    fx = {"sum": extractor(g_a, layers), **{k: extractor(g_a, layers, w)
+                                            for k, w in weights.items()}}
+    fx_b = extractor(g_b, layers)
     res: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-    acts = {split: {c: activations(g_a, data[split][c], layers) for c in ("summer", "winter")}
-            for split in ("sel", "eval")}
-    acts_b = {split: activations(g_b, data[split]["winter"], layers) for split in ("sel", "eval")}
-    weights = {}
-    for ly in layers:
-        za = zscore_channels(acts["sel"]["summer"][ly])
-        zb = zscore_channels(acts["sel"]["winter"][ly])
-        n, c = za.shape[:2]
-        weights[ly] = fit_channel_weights(za.reshape(n, c, -1), zb.reshape(n, c, -1))
     for split in ("sel", "eval"):
-        a = acts[split]
-        res[split] = {"sum": {}, "zsum": {}, "fitted": {}, "swap": {}}
-        for ly in layers:
-            s_db, s_q = a["summer"][ly], a["winter"][ly]
-            res[split]["sum"][ly] = np.stack([resize_maps(s_db.sum(1)), resize_maps(s_q.sum(1))])
-            res[split]["zsum"][ly] = np.stack([resize_maps(zscore_channels(s_db).sum(1)),
-                                               resize_maps(zscore_channels(s_q).sum(1))])
-            w = weights[ly][None, :, None, None]
-            res[split]["fitted"][ly] = np.stack([
-                resize_maps((zscore_channels(s_db) * w).sum(1)),
-                resize_maps((zscore_channels(s_q) * w).sum(1))])
-            res[split]["swap"][ly] = np.stack([resize_maps(s_db.sum(1)),
-                                               resize_maps(acts_b[split][ly].sum(1))])
+        db, q = data[split]["summer"], data[split]["winter"]
+        maps = {k: (f.extract(db), f.extract(q)) for k, f in fx.items()}
+        maps["swap"] = (maps["sum"][0], fx_b.extract(q))
+        res[split] = {k: {ly: np.stack([m_db[ly], m_q[ly]]) for ly in layers}
+                      for k, (m_db, m_q) in maps.items()}
     return res
 
 
@@ -290,7 +286,7 @@ def translate(g_b: ResnetGenerator, images: np.ndarray) -> np.ndarray:
     """G_BA(images) as (N, 32, 64) grayscale in [0, 1]."""
     out = []
     for s in range(0, len(images), 64):
-        y = g_b(to_input(images[s:s + 64])).clamp(-1, 1).add(1).mul(127.5)
+        y = g_b(to_network_input(images[s:s + 64], CPU)).clamp(-1, 1).add(1).mul(127.5)
         rgb = y.round().byte().permute(0, 2, 3, 1).numpy()
         out.append(gray(rgb))
     return np.concatenate(out)
@@ -428,17 +424,24 @@ def write_readme(rows: list[dict[str, Any]]) -> None:
     write_block("invariance", "Invariance study (issue 12)", markdown(rows))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+def study_parser(doc: str, variants: list[str], work: str, results: Path,
+                 results_help: str) -> argparse.ArgumentParser:
+    """The command line of a study over training variants and seeds (``--variants``,
+    ``--seeds``, ``--work``, ``--threads``, ``--report-only``, ``--results``)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--variants", nargs="+", default=variants, choices=list(VARIANTS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--work", type=Path, default=Path("runs/bench_invariance"))
+    ap.add_argument("--work", type=Path, default=Path(work))
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--report-only", action="store_true")
-    ap.add_argument("--results", type=Path, default=RESULTS,
-                    help="results file of this run (benches/results/invariance*.json are "
-                         "merged for the tables)")
-    args = ap.parse_args()
+    ap.add_argument("--results", type=Path, default=results, help=results_help)
+    return ap
+
+
+def main() -> None:
+    args = study_parser(__doc__, list(VARIANTS), "runs/bench_invariance", RESULTS,
+                        "results file of this run (benches/results/invariance*.json are "
+                        "merged for the tables)").parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = load_rows(args.results)
