@@ -102,11 +102,11 @@ impl<T: Copy + Into<f64> + Send + Sync> MapValue for T {}
 ///
 /// # Errors
 /// As [`score_matrix_into`].
-pub fn ssim_f64<TA, TB>(a: ArrayView2<'_, TA>, b: ArrayView2<'_, TB>, params: &SsimParams) -> Result<f64>
-where
-    TA: MapValue,
-    TB: MapValue,
-{
+pub fn ssim_f64<TA: MapValue, TB: MapValue>(
+    a: ArrayView2<'_, TA>,
+    b: ArrayView2<'_, TB>,
+    params: &SsimParams,
+) -> Result<f64> {
     let qa = a.insert_axis(Axis(0));
     let qb = b.insert_axis(Axis(0));
     let (k, g) = check_inputs(&qa, &qb, params, ("a", "b"))?;

@@ -115,18 +115,14 @@ const QUERY_CHUNK: usize = 8;
 /// [`GanlocError::Shape`] for mismatched or too small maps or a wrong `out` shape,
 /// [`GanlocError::Parameter`] for invalid options or a `threads` that [`crate::parallel::Threads::new`] rejects,
 /// [`GanlocError::NonFinite`] for NaN/Inf inputs (checked before anything is written).
-pub fn score_matrix_into<TQ, TD>(
+pub fn score_matrix_into<TQ: MapValue, TD: MapValue>(
     q: ArrayView3<'_, TQ>,
     db: ArrayView3<'_, TD>,
     params: &SsimParams,
     threads: Option<usize>,
     out: ArrayViewMut2<'_, f32>,
     keep_going: &mut dyn FnMut() -> bool,
-) -> Result<()>
-where
-    TQ: MapValue,
-    TD: MapValue,
-{
+) -> Result<()> {
     score_matrix_into_isa(q, db, params, threads, out, keep_going, Isa::detect())
 }
 
@@ -134,7 +130,7 @@ where
 ///
 /// # Errors
 /// As [`score_matrix_into`], and [`GanlocError::Parameter`] when `isa` is not supported here.
-pub fn score_matrix_into_isa<TQ, TD>(
+pub fn score_matrix_into_isa<TQ: MapValue, TD: MapValue>(
     q: ArrayView3<'_, TQ>,
     db: ArrayView3<'_, TD>,
     params: &SsimParams,
@@ -142,11 +138,7 @@ pub fn score_matrix_into_isa<TQ, TD>(
     out: ArrayViewMut2<'_, f32>,
     keep_going: &mut dyn FnMut() -> bool,
     isa: Isa,
-) -> Result<()>
-where
-    TQ: MapValue,
-    TD: MapValue,
-{
+) -> Result<()> {
     if !isa.supported() {
         return Err(GanlocError::parameter("isa", format!("{} is not supported by this CPU", isa.name())));
     }
@@ -174,7 +166,7 @@ where
 
 /// The score matrix of `q` against the maps `db`, packed group by group ([`compute_groups`]).
 #[allow(clippy::too_many_arguments)]
-pub(super) fn compute<TQ, TD>(
+pub(super) fn compute<TQ: MapValue, TD: MapValue>(
     q: ArrayView3<'_, TQ>,
     db: ArrayView3<'_, TD>,
     k: &SsimKernel,
@@ -184,11 +176,7 @@ pub(super) fn compute<TQ, TD>(
     isa: Isa,
     pool: &Threads,
     risk_max: f64,
-) -> Result<()>
-where
-    TQ: MapValue,
-    TD: MapValue,
-{
+) -> Result<()> {
     let group = |s: usize, e: usize| pack_group_isa(isa, db.slice(ndarray::s![s..e, .., ..]), g, k);
     compute_groups(q, db.dim().0, group, k, g, out, keep_going, isa, pool, risk_max)
 }
@@ -293,16 +281,12 @@ where
 ///
 /// # Errors
 /// As [`score_matrix_into`].
-pub fn score_matrix<TQ, TD>(
+pub fn score_matrix<TQ: MapValue, TD: MapValue>(
     q: ArrayView3<'_, TQ>,
     db: ArrayView3<'_, TD>,
     params: &SsimParams,
     threads: Option<usize>,
-) -> Result<ndarray::Array2<f32>>
-where
-    TQ: MapValue,
-    TD: MapValue,
-{
+) -> Result<ndarray::Array2<f32>> {
     let mut out = ndarray::Array2::<f32>::zeros((q.dim().0, db.dim().0));
     score_matrix_into(q, db, params, threads, out.view_mut(), &mut || true)?;
     Ok(out)

@@ -88,16 +88,13 @@ pub fn prepared_len(h: usize, w: usize, params: &SsimParams) -> Result<usize> {
 /// # Errors
 /// As [`super::score_matrix_into`] for the maps and options; [`GanlocError::Shape`] for an
 /// `out` of the wrong shape.
-pub fn prepare_database_into<T>(
+pub fn prepare_database_into<T: MapValue>(
     db: ArrayView3<'_, T>,
     params: &SsimParams,
     threads: Option<usize>,
     mut out: ArrayViewMut2<'_, u32>,
     keep_going: &mut dyn FnMut() -> bool,
-) -> Result<()>
-where
-    T: MapValue,
-{
+) -> Result<()> {
     let (k, g) = check_inputs(&db, &db, params, ("db", "db"))?;
     let (nd, h, w) = db.dim();
     let len = row_len(h, w, k.win);
@@ -185,7 +182,7 @@ fn gather(rows: &[&[u32]], g: Geom, k: &SsimKernel) -> PackedGroup {
 /// whose rows do not fit `q`'s map size or are not contiguous, an `out` of the wrong shape or
 /// an index of `rows` out of range; [`GanlocError::Parameter`] for a row prepared with other
 /// options or another map size.
-pub fn score_prepared_into<TQ>(
+pub fn score_prepared_into<TQ: MapValue>(
     q: ArrayView3<'_, TQ>,
     db: ArrayView2<'_, u32>,
     rows: Option<&[usize]>,
@@ -193,10 +190,7 @@ pub fn score_prepared_into<TQ>(
     threads: Option<usize>,
     out: ArrayViewMut2<'_, f32>,
     keep_going: &mut dyn FnMut() -> bool,
-) -> Result<()>
-where
-    TQ: MapValue,
-{
+) -> Result<()> {
     let (k, g) = check_inputs(&q, &q, params, ("q", "q"))?;
     let (nq, h, w) = q.dim();
     let (nd, len) = db.dim();
