@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -78,3 +79,39 @@ def tiny_features():
     gen = define_G(ngf=4, n_blocks=1)
     return FusedFeatures(gen, Readout(layers=("conv2",), image_size=32, out_size=16),
                          generator_sha256="a" * 64, source="test", device="cpu")
+
+
+def sigint_latency(call: Callable[[], object], delay: float) -> float:
+    """Seconds from a SIGINT sent ``delay`` s into ``call()`` to its return; the call must
+    raise KeyboardInterrupt (a handler raises it only while the call runs, never outside,
+    which would abort the session). POSIX only."""
+    import signal
+    import threading
+    import time
+
+    in_call = threading.Event()
+    sent: list[float] = []
+
+    def handler(signum: int, frame: object) -> None:
+        if in_call.is_set():
+            raise KeyboardInterrupt
+
+    def send() -> None:
+        sent.append(time.perf_counter())
+        os.kill(os.getpid(), signal.SIGINT)
+
+    old = signal.signal(signal.SIGINT, handler)
+    timer = threading.Timer(delay, send)
+    try:
+        in_call.set()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            call()
+        returned = time.perf_counter()
+    finally:
+        in_call.clear()
+        timer.cancel()
+        timer.join()
+        signal.signal(signal.SIGINT, old)
+    assert sent, "the timer did not fire"
+    return returned - sent[0]
