@@ -113,8 +113,9 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     else:
         results = loc.localize(np.stack(images), names, progress=True)
     write_localizations(args.out, results)
-    counts = {k: sum(r.method == k for r in results) for k in ("pnp", "interpolated",
-                                                               "retrieval")}
+    from ganloc.localization.localizer import method_counts
+
+    counts = method_counts(results)
     print(f"{len(results)} poses ({', '.join(f'{v} {k}' for k, v in counts.items())}) -> "
           f"{args.out}", file=sys.stderr)
     print(args.out)

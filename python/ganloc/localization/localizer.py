@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -44,7 +44,8 @@ from ganloc.localization.refine import DenseRefiner
 if TYPE_CHECKING:
     from ganloc.localization.stream import LocalizationStream
 
-__all__ = ["METHODS", "Localization", "Localizer", "average_poses", "check_settings"]
+__all__ = ["METHODS", "Localization", "Localizer", "average_poses", "check_settings",
+           "method_counts"]
 
 #: How a pose was obtained.
 METHODS = ("pnp", "interpolated", "retrieval")
@@ -93,6 +94,14 @@ class Localization:
                 "qz": qz, "place": self.place_name, "score": float(self.score),
                 "method": self.method, "inliers": int(self.inliers),
                 "confidence": float(self.confidence), "refined": int(self.refined)}
+
+
+def method_counts(results: Iterable[Localization]) -> dict[str, int]:
+    """How many poses each method gave (:data:`METHODS`), and how many were ``refined``."""
+    rs = list(results)
+    counts = {m: sum(r.method == m for r in rs) for m in METHODS}
+    counts["refined"] = sum(bool(r.refined) for r in rs)
+    return counts
 
 
 def average_poses(poses: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -180,11 +180,13 @@ def _blocks(summary: Mapping[str, Any]) -> list[Block]:
             b.append(("p", "Ours + PnP and Retrieval (ours) + interpolation are ganloc's "
                            "localizer (ganloc.localization) on a map of the database frames: "
                            "top-K retrieval by the fused maps, SIFT keypoints lifted with the "
-                           "database's depth, PnP with RANSAC; how each pose was obtained:"))
-            rows = [[t, m, str(c.get("pnp", 0)), str(c.get("interpolated", 0)),
-                     str(c.get("retrieval", 0))]
+                           "database's depth, PnP with RANSAC; Ours + PnP then refines the "
+                           "pose densely against the nearest map images (every textured pixel "
+                           "with depth). How each pose was obtained:"))
+            cols = ("pnp", "interpolated", "retrieval", "refined")
+            rows = [[t, m, *(str(c.get(k, 0)) for k in cols)]
                     for t, per in how.items() for m, c in per.items()]
-            b.append(("table", ["test", "method", "pnp", "interpolated", "retrieval"], rows))
+            b.append(("table", ["test", "method", *cols], rows))
         for t, fig in res["figures"].items():
             b.append(("img", Path(fig), f"Top-down trajectories, test on {t} (cf. Fig. 8)"))
     if summary.get("stage_seconds"):

@@ -81,7 +81,7 @@ class PoseComparison:
         parameters: Regressor -> parameter count of its network.
         input_shape: Regressor -> (C, H, W) of its training inputs.
         localizer_methods: Test set -> localizer baseline -> how many poses came from
-            ``"pnp"``, ``"interpolated"`` and ``"retrieval"``.
+            ``"pnp"``, ``"interpolated"`` and ``"retrieval"``, and how many were refined.
     """
 
     gt: dict[str, np.ndarray] = field(default_factory=dict)
@@ -305,9 +305,10 @@ def compare_on_route(route: Route, train_conditions: Sequence[str],
             for label, c, idx in test_sets:
                 found = localizer(route, db, db_idx, c, idx, verify=b == "Ours + PnP")
                 record(b, label, np.stack([r.pose for r in found]))
-                result.localizer_methods.setdefault(label, {})[b] = {
-                    k: sum(r.method == k for r in found) for k in ("pnp", "interpolated",
-                                                                  "retrieval")}
+                counts = {k: sum(r.method == k for r in found)
+                          for k in ("pnp", "interpolated", "retrieval")}
+                counts["refined"] = sum(bool(getattr(r, "refined", False)) for r in found)
+                result.localizer_methods.setdefault(label, {})[b] = counts
         else:
             tc = [db]
             if b == "Retrieval (ours)":
