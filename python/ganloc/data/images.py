@@ -1,6 +1,7 @@
 """Image files and sizes: reading RGB images, parsing ``size`` arguments, resizing.
 
-Also :func:`name_list`, the loaders' parsing of condition-name arguments.
+Also :func:`name_list`, the loaders' parsing of condition-name arguments, and
+:func:`text_lines`, their reading of line-per-entry text files.
 
 A leaf module (OpenCV and NumPy only), shared by :class:`ganloc.data.Route`, its torch view
 (:mod:`ganloc.data.torch_dataset`), the synthetic renderer and the feature extractor's
@@ -10,7 +11,7 @@ image inputs.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Union
 
@@ -20,7 +21,7 @@ import numpy as np
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
 
 __all__ = ["PathLike", "Size", "decode_image_file", "gray_images", "name_list", "read_rgb",
-           "resize_image", "size_hw"]
+           "resize_image", "size_hw", "text_lines"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 #: An image size argument: an int (square), ``(height, width)``, or None (keep the size).
@@ -134,3 +135,12 @@ def name_list(names: Union[str, Sequence[str]], arg: str, item: str) -> list[str
     if not out:
         raise GanlocValueError(f"{arg}: at least one {item} is needed")
     return out
+
+
+def text_lines(path: PathLike) -> Iterator[tuple[int, str]]:
+    """The non-blank lines of a UTF-8 text file, stripped, with their 1-based line numbers."""
+    with open(path, encoding="utf-8") as f:
+        for ln, line in enumerate(f, 1):
+            text = line.strip()
+            if text:
+                yield ln, text

@@ -32,7 +32,7 @@ from ganloc._logging import logger
 from ganloc.data._safe_npy import read_npy
 from ganloc.data.base import Route
 from ganloc.data.folder import list_images
-from ganloc.data.images import PathLike, name_list
+from ganloc.data.images import PathLike, name_list, text_lines
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError
 
 __all__ = ["NORDLAND_SEASONS", "load_nordland", "load_nordland_lists",
@@ -253,16 +253,12 @@ def _read_list(path: Path, root: Path) -> list[Path]:
     if not path.is_file():
         raise DatasetNotFoundError(f"image list not found: {path}")
     out = []
-    with open(path, encoding="utf-8") as f:
-        for ln, line in enumerate(f, 1):
-            name = line.strip()
-            if not name:
-                continue
-            rel = name[2:] if name.startswith("./") else name
-            p = root / rel
-            if not p.is_file():
-                raise DatasetNotFoundError(f"{path}, line {ln}: image not found: {p}")
-            out.append(p)
+    for ln, name in text_lines(path):
+        rel = name[2:] if name.startswith("./") else name
+        p = root / rel
+        if not p.is_file():
+            raise DatasetNotFoundError(f"{path}, line {ln}: image not found: {p}")
+        out.append(p)
     if not out:
         raise DatasetError(f"{path}: empty image list")
     return out

@@ -34,7 +34,7 @@ import numpy as np
 
 from ganloc._logging import logger
 from ganloc.data.base import Route
-from ganloc.data.images import PathLike, decode_image_file
+from ganloc.data.images import PathLike, decode_image_file, text_lines
 from ganloc.exceptions import DatasetError, DatasetNotFoundError, GanlocValueError, ParameterError
 from ganloc.geometry import interpolate_poses, invert_se3, pose_from_matrix, se3_from_xyzrpy
 
@@ -228,16 +228,12 @@ def _image_times(run: Path, camera: str) -> tuple[np.ndarray, list[Path]]:
     ts_file = next((c for c in cands if c.is_file()), None)
     if ts_file is not None:
         times = []
-        with open(ts_file, encoding="utf-8") as f:
-            for ln, line in enumerate(f, 1):
-                parts = line.split()
-                if not parts:
-                    continue
-                try:
-                    times.append(int(parts[0]))
-                except ValueError:
-                    raise DatasetError(f"{ts_file}, line {ln}: bad timestamp "
-                                       f"{parts[0]!r}") from None
+        for ln, line in text_lines(ts_file):
+            first = line.split()[0]
+            try:
+                times.append(int(first))
+            except ValueError:
+                raise DatasetError(f"{ts_file}, line {ln}: bad timestamp {first!r}") from None
         present = [(t, img_dir / f"{t}.png") for t in times if (img_dir / f"{t}.png").is_file()]
         if len(present) < len(times):
             logger.info("%s: %d of %d listed images absent (chunks not downloaded?)", ts_file,
