@@ -4,6 +4,7 @@
 use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 use rayon::prelude::*;
 
+use super::kernel::min16;
 use crate::error::{GanlocError, Result};
 use crate::parallel::Threads;
 use crate::simd::{simd_dispatch, Isa, Simd};
@@ -128,15 +129,7 @@ pub(super) fn enhance_row_impl(x: &[f64], h: usize, mean: &mut [f64], ss: &mut [
         let n = (j + h).min(d - 1) - j.saturating_sub(h) + 1;
         out[j] = z(x[j], mean[j], ss[j], n);
     }
-    let mut m = [f32::INFINITY; 16];
-    let c = out.chunks_exact(16);
-    let rest = c.remainder();
-    for ch in c {
-        for t in 0..16 {
-            m[t] = if ch[t] < m[t] { ch[t] } else { m[t] };
-        }
-    }
-    m.iter().chain(rest).fold(f32::INFINITY, |acc, &v| if v < acc { v } else { acc })
+    min16(out)
 }
 
 #[inline(always)]
