@@ -6,12 +6,30 @@ use super::*;
 use crate::error::GanlocError;
 use crate::parallel::Threads;
 use crate::testing::xorshift;
-use ndarray::{Array2, Array3};
+use ndarray::{Array2, Array3, ArrayView3};
 
 /// Maps of uniform values in [0, 1) from a seeded xorshift stream.
 fn rand_maps(n: usize, h: usize, w: usize, seed: u64) -> Array3<f32> {
     let mut r = xorshift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
     Array3::from_shape_fn((n, h, w), |_| (r() >> 40) as f32 / (1u64 << 24) as f32)
+}
+
+/// The kernel choices this CPU runs.
+fn supported_isas() -> impl Iterator<Item = Isa> {
+    [Isa::Avx512, Isa::Avx2, Isa::Portable].into_iter().filter(|isa| isa.supported())
+}
+
+/// [`score_matrix_into_isa`] into a new matrix, for valid inputs.
+fn matrix_isa<TQ: MapValue, TD: MapValue>(
+    q: ArrayView3<'_, TQ>,
+    db: ArrayView3<'_, TD>,
+    p: &SsimParams,
+    threads: Option<usize>,
+    isa: Isa,
+) -> Array2<f32> {
+    let mut out = Array2::<f32>::zeros((q.dim().0, db.dim().0));
+    score_matrix_into_isa(q, db, p, threads, out.view_mut(), &mut || true, isa).expect("valid input");
+    out
 }
 
 /// Textbook SSIM straight from the definition: full 2-D window sums, no centring, f64.
@@ -75,13 +93,8 @@ fn matrix_matches_naive_definition_for_every_isa_and_window() {
     for window in [Window::Gaussian, Window::Uniform] {
         for (normalize, data_range) in [(true, 1.0), (false, 1.0), (true, 2.5), (false, 0.7)] {
             let p = SsimParams { window, normalize, data_range, ..Default::default() };
-            for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
-                if !isa.supported() {
-                    continue;
-                }
-                let mut out = Array2::<f32>::zeros((5, 21));
-                score_matrix_into_isa(q.view(), db.view(), &p, Some(2), out.view_mut(), &mut || true, isa)
-                    .expect("valid input");
+            for isa in supported_isas() {
+                let out = matrix_isa(q.view(), db.view(), &p, Some(2), isa);
                 for i in 0..5 {
                     for j in 0..21 {
                         let a = q.index_axis(Axis(0), i).mapv(f64::from);
@@ -106,13 +119,8 @@ fn any_scale_with_a_matching_data_range_gives_the_same_finite_scores() {
         let s = 10f64.powi(e);
         let (qs, ds) = (q.mapv(|v| f64::from(v) * s), db.mapv(|v| f64::from(v) * s));
         let p = SsimParams { data_range: s, ..p1.clone() };
-        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
-            if !isa.supported() {
-                continue;
-            }
-            let mut out = Array2::<f32>::zeros((3, 17));
-            score_matrix_into_isa(qs.view(), ds.view(), &p, None, out.view_mut(), &mut || true, isa)
-                .expect("valid input");
+        for isa in supported_isas() {
+            let out = matrix_isa(qs.view(), ds.view(), &p, None, isa);
             for (g, w) in out.iter().zip(want.iter()) {
                 assert!(g.is_finite() && (g - w).abs() < 1e-6, "scale {s:e} {isa:?}: {g} vs {w}");
             }
@@ -189,10 +197,7 @@ fn both_kernels_are_exact_and_the_risky_pairs_take_the_difference_form() {
         };
         assert!(risk(&rq) * risk(&rd) <= risk_max(&k), "{} {}", risk(&rq), risk(&rd));
         assert!(risk(&pq) * risk(&pd) > 100.0 * risk_max(&k));
-        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
-            if !isa.supported() {
-                continue;
-            }
+        for isa in supported_isas() {
             for (q, db, tol) in [(&rq, &rd, 2e-6), (&pq, &pd, 1e-5)] {
                 let auto = forced(q, db, &p, isa, risk_max(&k));
                 let diff = forced(q, db, &p, isa, -1.0);
@@ -457,13 +462,8 @@ fn plateau_maps_at_any_scale_and_small_data_ranges_are_exact() {
                         "{window:?} {normalize} {data_range:e} s={s:e}: {one} vs {}",
                         want[0]
                     );
-                    for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
-                        if !isa.supported() {
-                            continue;
-                        }
-                        let mut out = Array2::<f32>::zeros((2, 17));
-                        score_matrix_into_isa(q.view(), db.view(), &p, Some(2), out.view_mut(), &mut || true, isa)
-                            .expect("valid input");
+                    for isa in supported_isas() {
+                        let out = matrix_isa(q.view(), db.view(), &p, Some(2), isa);
                         for (j, w) in want.iter().enumerate() {
                             let got = f64::from(out[[0, j]]);
                             assert!(
