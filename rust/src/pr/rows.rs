@@ -26,43 +26,31 @@ pub trait Score: Copy + Send + Sync + 'static {
     fn threshold(k: Self::Key, higher_is_better: bool) -> f64;
 }
 
-impl Score for f32 {
-    type Key = u32;
-    #[inline]
-    fn to_f64(self) -> f64 {
-        f64::from(self)
-    }
-    #[inline(always)]
-    fn eff_key(self, higher: bool) -> Option<u32> {
-        self.is_finite().then(|| key32(if higher { self } else { -self }))
-    }
-    #[inline]
-    fn threshold(k: u32, higher: bool) -> f64 {
-        let e = unkey32(k);
-        f64::from(if higher { e } else { -e })
-    }
+/// [`Score`] for one float type, sorted on the keys of `$key`/`$unkey` (`f64::from` is exact,
+/// the identity for `f64`).
+macro_rules! impl_score {
+    ($f:ty, $k:ty, $key:ident, $unkey:ident) => {
+        impl Score for $f {
+            type Key = $k;
+            #[inline]
+            fn to_f64(self) -> f64 {
+                f64::from(self)
+            }
+            #[inline(always)]
+            fn eff_key(self, higher: bool) -> Option<$k> {
+                self.is_finite().then(|| $key(if higher { self } else { -self }))
+            }
+            #[inline]
+            fn threshold(k: $k, higher: bool) -> f64 {
+                let e = $unkey(k);
+                f64::from(if higher { e } else { -e })
+            }
+        }
+    };
 }
 
-impl Score for f64 {
-    type Key = u64;
-    #[inline]
-    fn to_f64(self) -> f64 {
-        self
-    }
-    #[inline(always)]
-    fn eff_key(self, higher: bool) -> Option<u64> {
-        self.is_finite().then(|| key(if higher { self } else { -self }))
-    }
-    #[inline]
-    fn threshold(k: u64, higher: bool) -> f64 {
-        let e = unkey(k);
-        if higher {
-            e
-        } else {
-            -e
-        }
-    }
-}
+impl_score!(f32, u32, key32, unkey32);
+impl_score!(f64, u64, key, unkey);
 
 /// Per-query results of [`scan_rows`].
 #[derive(Clone, Debug, PartialEq)]
