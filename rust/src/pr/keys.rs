@@ -2,40 +2,49 @@
 
 use rayon::prelude::*;
 
-/// The order-preserving key of a finite `f64`: `a < b ⇔ key(a) < key(b)` and
-/// `a == b ⇔ key(a) == key(b)` (so −0.0 and +0.0 share a key).
-#[inline]
-pub fn key(x: f64) -> u64 {
-    let b = (x + 0.0).to_bits(); // -0.0 + 0.0 == +0.0
-    if b >> 63 == 1 {
-        !b
-    } else {
-        b | (1 << 63)
-    }
+/// An order-preserving key of a float type and its inverse: `$key` flips every bit of a
+/// negative value and only the sign bit of a positive one (after `+ 0.0`, so −0.0 and +0.0
+/// share a key).
+macro_rules! float_key {
+    ($(#[$kd:meta])* $key:ident, $(#[$ud:meta])* $unkey:ident, $f:ty, $u:ty) => {
+        $(#[$kd])*
+        #[inline]
+        pub fn $key(x: $f) -> $u {
+            const SIGN: u32 = <$u>::BITS - 1;
+            let b = (x + 0.0).to_bits(); // -0.0 + 0.0 == +0.0
+            if b >> SIGN == 1 {
+                !b
+            } else {
+                b | (1 << SIGN)
+            }
+        }
+
+        $(#[$ud])*
+        #[inline]
+        pub fn $unkey(k: $u) -> $f {
+            const SIGN: u32 = <$u>::BITS - 1;
+            <$f>::from_bits(if k >> SIGN == 1 { k & !(1 << SIGN) } else { !k })
+        }
+    };
 }
 
-/// The inverse of [`key`] (−0.0 comes back as +0.0).
-#[inline]
-pub fn unkey(k: u64) -> f64 {
-    f64::from_bits(if k >> 63 == 1 { k & !(1 << 63) } else { !k })
-}
-
-/// [`key`] for `f32` scores: half the bytes to sort.
-#[inline]
-pub fn key32(x: f32) -> u32 {
-    let b = (x + 0.0).to_bits();
-    if b >> 31 == 1 {
-        !b
-    } else {
-        b | (1 << 31)
-    }
-}
-
-/// The inverse of [`key32`].
-#[inline]
-pub fn unkey32(k: u32) -> f32 {
-    f32::from_bits(if k >> 31 == 1 { k & !(1 << 31) } else { !k })
-}
+float_key!(
+    /// The order-preserving key of a finite `f64`: `a < b ⇔ key(a) < key(b)` and
+    /// `a == b ⇔ key(a) == key(b)` (so −0.0 and +0.0 share a key).
+    key,
+    /// The inverse of [`key`] (−0.0 comes back as +0.0).
+    unkey,
+    f64,
+    u64
+);
+float_key!(
+    /// [`key`] for `f32` scores: half the bytes to sort.
+    key32,
+    /// The inverse of [`key32`].
+    unkey32,
+    f32,
+    u32
+);
 
 pub(crate) const DIGIT: u32 = 11;
 pub(crate) const RADIX: usize = 1 << DIGIT;
@@ -58,41 +67,31 @@ pub trait RadixKey: Copy + Ord + Default + Send + Sync + 'static {
     fn digit(self, pass: usize) -> usize;
 }
 
-impl RadixKey for u32 {
-    const PASSES: usize = 3;
-    const SENTINEL: Self = u32::MAX;
-    const BITS: u32 = 32;
-    #[inline(always)]
-    fn to_u64(self) -> u64 {
-        u64::from(self)
-    }
-    #[inline(always)]
-    fn from_u64(x: u64) -> Self {
-        x as u32
-    }
-    #[inline(always)]
-    fn digit(self, pass: usize) -> usize {
-        ((u64::from(self) >> (pass as u32 * DIGIT)) & MASK) as usize
-    }
+/// [`RadixKey`] for one unsigned type: `BITS / DIGIT` rounded up passes.
+macro_rules! impl_radix_key {
+    ($t:ty) => {
+        impl RadixKey for $t {
+            const PASSES: usize = <$t>::BITS.div_ceil(DIGIT) as usize;
+            const SENTINEL: Self = <$t>::MAX;
+            const BITS: u32 = <$t>::BITS;
+            #[inline(always)]
+            fn to_u64(self) -> u64 {
+                u64::from(self)
+            }
+            #[inline(always)]
+            fn from_u64(x: u64) -> Self {
+                x as $t
+            }
+            #[inline(always)]
+            fn digit(self, pass: usize) -> usize {
+                ((u64::from(self) >> (pass as u32 * DIGIT)) & MASK) as usize
+            }
+        }
+    };
 }
 
-impl RadixKey for u64 {
-    const PASSES: usize = 6;
-    const SENTINEL: Self = u64::MAX;
-    const BITS: u32 = 64;
-    #[inline(always)]
-    fn to_u64(self) -> u64 {
-        self
-    }
-    #[inline(always)]
-    fn from_u64(x: u64) -> Self {
-        x
-    }
-    #[inline(always)]
-    fn digit(self, pass: usize) -> usize {
-        ((self >> (pass as u32 * DIGIT)) & MASK) as usize
-    }
-}
+impl_radix_key!(u32);
+impl_radix_key!(u64);
 
 /// Sorts `v` ascending. LSD radix sort with 11-bit digits; digits on which all keys agree
 /// (e.g. the high exponent bits of scores in [0, 1]) are skipped. Above `PARALLEL_MIN` (65,536)
