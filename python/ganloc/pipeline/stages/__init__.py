@@ -48,12 +48,12 @@ them. :data:`ganloc.pipeline.config.DEFAULTS` is assembled from the owners' tabl
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property, partial
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, Mapping, Optional
+from typing import TYPE_CHECKING, Any, Generic, Mapping, Optional, TypeVar, overload
 
 import numpy as np
 
@@ -82,6 +82,41 @@ __all__ = ["STAGES", "STAGE_NAMES", "Context", "run_stages", "upstream_tokens"]
 STAGES: tuple[ModuleType, ...] = (synth, train_gan, select_layer, extract, netvlad, match,
                                   pose)
 STAGE_NAMES: tuple[str, ...] = tuple(m.NAME for m in STAGES)
+
+_T = TypeVar("_T")
+
+
+class _Built(Generic[_T]):
+    """A :class:`Context` property that ``build`` makes once from the results of ``stages``.
+
+    Every read first checks (:meth:`Context._require`) that the stage being computed may read
+    ``stages``; the value is kept in the instance (as :func:`functools.cached_property`).
+    """
+
+    def __init__(self, build: Callable[[Context], _T], stages: tuple[str, ...]) -> None:
+        self.build, self.stages = build, stages
+        self.__doc__ = build.__doc__
+        self.key = f"_{build.__name__}"
+
+    @overload
+    def __get__(self, ctx: None, owner: type) -> _Built[_T]: ...
+
+    @overload
+    def __get__(self, ctx: Context, owner: type) -> _T: ...
+
+    def __get__(self, ctx: Optional[Context], owner: type) -> _Built[_T] | _T:
+        if ctx is None:
+            return self
+        ctx._require(*self.stages)
+        if self.key not in ctx.__dict__:
+            ctx.__dict__[self.key] = self.build(ctx)
+        value: _T = ctx.__dict__[self.key]
+        return value
+
+
+def _built(*stages: str) -> Callable[[Callable[[Context], _T]], _Built[_T]]:
+    """Decorator: a :class:`_Built` property readable with the results of ``stages``."""
+    return partial(_Built, stages=stages)
 
 
 @dataclass
@@ -179,14 +214,9 @@ class Context:
         return key
 
     # ------------------------------------------------------------------ networks
-    @property
+    @_built(train_gan.NAME)
     def generator(self) -> ResnetGenerator:
         """G_AB of the train-gan stage, loaded once (:func:`train_gan.generator`)."""
-        self._require(train_gan.NAME)
-        return self._generator
-
-    @cached_property
-    def _generator(self) -> ResnetGenerator:
         return train_gan.generator(self.runner.path(self.input(train_gan.NAME)["checkpoint"]))
 
     @property
@@ -208,14 +238,9 @@ class Context:
             return None
         return [int(sel["layers"][ly]["n_maps"]) for ly in self.feature_layers]
 
-    @property
+    @_built(train_gan.NAME, select_layer.NAME)
     def extractor(self) -> FeatureExtractor:
         """The fused-feature extractor of :attr:`feature_layers` (built once)."""
-        self._require(train_gan.NAME, select_layer.NAME)
-        return self._extractor
-
-    @cached_property
-    def _extractor(self) -> FeatureExtractor:
         from ganloc.features import FeatureExtractor
 
         f = self.cfg["features"]
@@ -228,14 +253,9 @@ class Context:
                                 tap=f["tap"], out_size=f["out_size"],
                                 image_size=f["image_size"], device=self.device, weights=weights)
 
-    @property
+    @_built(train_gan.NAME, select_layer.NAME)
     def fused_features(self) -> FusedFeatures:
         """The generator and read-out as :mod:`ganloc.localization` uses them (by digest)."""
-        self._require(train_gan.NAME, select_layer.NAME)
-        return self._fused_features
-
-    @cached_property
-    def _fused_features(self) -> FusedFeatures:
         from ganloc.localization import FusedFeatures, Readout
         from ganloc.utils.files import file_sha256
 
