@@ -119,8 +119,13 @@ def test_whole_demo_with_tiny_budget_then_resume(tmp_path):
             assert per[m]["median_translation_m"] >= 0.0
     how = summary["pose"]["localizer_methods"]
     assert set(how) == set(errors)
-    assert all(sum(c.values()) == errors[t]["Ours + PnP"]["n"]
+    from ganloc.localization import METHODS
+
+    assert all(sum(c[k] for k in METHODS) == errors[t]["Ours + PnP"]["n"]
                for t, per in how.items() for c in per.values())
+    assert all(0 <= c["refined"] <= errors[t]["Ours + PnP"]["n"]
+               for t, per in how.items() for c in per.values())
+    assert all(per["Retrieval (ours) + interpolation"]["refined"] == 0 for per in how.values())
     assert "Ours + PnP" in md and "Median translation" in md
     # A second demo never overwrites the first; resuming reuses every finished stage.
     r2 = ganloc("demo", "--preset", "tiny", "--runs-root", str(tmp_path), "--resume",

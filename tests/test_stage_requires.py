@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import ganloc.pipeline
 import pytest
 from ganloc.exceptions import ParameterError
 from ganloc.pipeline import StageRunner, config
@@ -29,7 +30,9 @@ from ganloc.pipeline.stages import (
     upstream_tokens,
 )
 
-PIPELINE = Path(__file__).resolve().parent.parent / "python" / "ganloc" / "pipeline"
+#: The installed package's pipeline (an editable install: the source tree; a plain install:
+#: site-packages), the same files the stage modules were imported from.
+PIPELINE = Path(ganloc.pipeline.__file__).resolve().parent
 #: Top-level keys every stage may read.
 RUN_KEYS = set(config.RUN_DEFAULTS)
 
