@@ -54,9 +54,10 @@ def localize_all(loc, images, gt):
     out = errors(pred, gt)
     half = len(images) // 2   # frames 0 .. half-1 chose min_inliers; the rest never chose
     out["test_stretch"] = errors(pred[half:], gt[half:])
-    out["methods"] = {m: sum(r.method == m for r in res) for m in ("pnp", "interpolated",
-                                                                   "retrieval")}
-    out["refined"] = int(sum(r.refined for r in res))
+    from ganloc.localization.localizer import method_counts
+
+    out["methods"] = method_counts(res)
+    out["refined"] = out["methods"].pop("refined")
     out["seconds_per_query_with_cnn"] = dt / len(images)
     out["median_inliers"] = float(np.median([r.inliers for r in res]))
     return out, res
